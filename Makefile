@@ -1,0 +1,42 @@
+# Every target depends on `setup`, so a fresh clone needs nothing else.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+
+.PHONY: setup test test-slow lint bench-sim render-fold eval-hard clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+# The default (fast) suite and ruff. pytest exit code 5 (no tests collected) fails the target.
+test: setup
+	$(BIN)/ruff check ffan_jax tests
+	$(BIN)/pytest -q
+
+test-slow: setup
+	$(BIN)/pytest -q -m slow
+
+lint: setup
+	$(BIN)/ruff check ffan_jax tests
+	$(BIN)/ruff format --check ffan_jax tests
+
+bench-sim: setup
+	$(BIN)/ffan bench sim --json
+
+render-fold: setup
+	$(BIN)/ffan render-fold --out fold.png
+
+# The policy, goal sets and bundled checkpoint arrive with issues 3-5.
+eval-hard: setup
+	@echo "make eval-hard: not available yet: needs the FFAN policy, goal sets and bundled checkpoint (issues 3-5)" >&2
+	@exit 2
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,23 @@
+"""MuJoCo flex-cloth simulation: the cloth, the pick-and-place primitive and the camera."""
+
+from ffan_jax.sim.cloth import (
+    ActionResult,
+    Camera,
+    ClothConfig,
+    ClothSim,
+    SimulationDiverged,
+    build_mjcf,
+)
+from ffan_jax.sim.folds import corner_indices, half_fold_action, diagonal_fold_action
+
+__all__ = [
+    "ActionResult",
+    "Camera",
+    "ClothConfig",
+    "ClothSim",
+    "SimulationDiverged",
+    "build_mjcf",
+    "corner_indices",
+    "diagonal_fold_action",
+    "half_fold_action",
+]

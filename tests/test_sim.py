@@ -1,0 +1,219 @@
+"""Simulator behaviour: folds land where asked, state round-trips, bad input raises."""
+
+import numpy as np
+import pytest
+
+from ffan_jax.sim import (
+    ClothConfig,
+    ClothSim,
+    SimulationDiverged,
+    corner_indices,
+    diagonal_fold_action,
+    half_fold_action,
+)
+
+
+def test_mesh_layout(sim25):
+    n = 25
+    x = sim25.flat_positions
+    assert x.shape == (n * n, 3)
+    # vertex k = i * n + j: i walks x, j walks y.
+    assert np.allclose(x[1] - x[0], [0, 0.29 / (n - 1), 0], atol=1e-9)
+    assert np.allclose(x[n] - x[0], [0.29 / (n - 1), 0, 0], atol=1e-9)
+    assert np.allclose(x[:, :2].min(0), [-0.145, -0.145]) and np.allclose(
+        x[:, :2].max(0), [0.145, 0.145]
+    )
+    e, t = sim25.edges, sim25.triangles
+    assert e.shape == (1776, 2) and t.shape == (1152, 3)
+    assert e.min() == 0 and e.max() == n * n - 1
+    # Every edge joins grid neighbours (including the triangulation diagonal).
+    lengths = np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1)
+    assert lengths.max() < 0.29 / (n - 1) * 1.5
+
+
+def test_half_fold_lands_corners(sim25):
+    sim25.reset()
+    flat = sim25.positions()
+    pick, place = half_fold_action(25)
+    res = sim25.pick_and_place(pick, place)
+    x = sim25.positions()
+    assert res.stable and res.settled
+    assert list(res.grasped) == list(pick)
+    err = np.linalg.norm(x[pick] - flat[place], axis=1)
+    assert np.all(err < 0.015), err
+    i = np.arange(625) // 25
+    folded, bottom = i < 12, i > 12
+    # The folded half now lies over the other half, and above it.
+    assert np.mean(x[folded, 0] > -0.01) > 0.95
+    assert x[folded, 2].mean() > x[bottom, 2].mean() + 0.002
+    assert x[:, 2].max() < 0.02 and x[:, 2].min() > -0.002
+
+
+def test_diagonal_fold(sim25):
+    sim25.reset()
+    flat = sim25.positions()
+    pick, place = diagonal_fold_action(25)
+    res = sim25.pick_and_place(pick, place)
+    x = sim25.positions()
+    assert list(res.grasped) == [pick[0], -1]
+    assert np.linalg.norm(x[pick[0]] - flat[place[0]]) < 0.015
+    # Vertices on the picked side of the diagonal (i + j < n - 1) now lie beyond it, on top.
+    i, j = np.divmod(np.arange(625), 25)
+    moved = i + j < 20
+    assert np.mean(x[moved, 0] + x[moved, 1] > -0.01) > 0.9
+    assert x[moved, 2].mean() > x[i + j > 28, 2].mean() + 0.002
+    assert x[:, 2].max() < 0.02
+
+
+def test_point_actions_snap_to_vertices(sim25):
+    sim25.reset()
+    c = corner_indices(25)
+    flat = sim25.positions()
+    pick = np.stack([flat[c["x-y-"]] + [0.003, 0.002, 0.0], [np.nan] * 3])
+    place = np.stack([[0.0, 0.0, 0.0], [np.nan] * 3])
+    res = sim25.pick_and_place(pick, place)
+    assert list(res.grasped) == [c["x-y-"], -1]
+    # One corner to the centre: it travels 205 mm; the drape carries it a little past the target.
+    assert np.linalg.norm(sim25.positions()[c["x-y-"], :2]) < 0.03
+
+
+def test_save_restore_reproduces_fold_exactly(sim25):
+    """A saved folded state, restored (here or in a fresh simulator), folds identically."""
+    sim25.reset()
+    sim25.pick_and_place(*diagonal_fold_action(25))
+    start = sim25.get_state()
+    pick, place = half_fold_action(25)
+    runs = []
+    for sim in (sim25, sim25, ClothSim(ClothConfig(grid=25))):
+        sim.set_state(start)
+        sim.pick_and_place(pick, place)
+        runs.append(sim.positions())
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0], runs[2])
+    # And the fold really moved the cloth (the comparison is not between unchanged states).
+    sim25.set_state(start)
+    assert np.abs(runs[0] - sim25.positions()).max() > 0.1
+
+
+def test_state_includes_grasps_and_mocap(sim25):
+    """A state saved mid-carry restores the active grasp and gripper poses."""
+    sim25.reset()
+    saved = {}
+
+    def grab(phase, i, n):
+        if phase == "carry" and i == 10:
+            saved["state"] = sim25.get_state()
+            saved["eq"] = sim25.data.eq_active.copy()
+            saved["mocap"] = sim25.data.mocap_pos.copy()
+            saved["target"] = sim25.model.eq_obj2id.copy()
+            for _ in range(20):
+                sim25._step("test")
+            saved["after"] = sim25.positions()
+
+    sim25.pick_and_place(*half_fold_action(25), on_step=grab)
+    sim25.reset()
+    sim25.model.eq_obj2id[sim25._grasp_eq] = 0
+    sim25.set_state(saved["state"])
+    np.testing.assert_array_equal(sim25.data.eq_active, saved["eq"])
+    np.testing.assert_array_equal(sim25.data.mocap_pos, saved["mocap"])
+    np.testing.assert_array_equal(sim25.model.eq_obj2id, saved["target"])
+    for _ in range(20):
+        sim25._step("test")
+    np.testing.assert_array_equal(sim25.positions(), saved["after"])
+
+
+def test_reset_to_positions(sim25):
+    sim25.reset()
+    target = sim25.flat_positions + [0.01, -0.02, 0.0]
+    sim25.reset(target)
+    np.testing.assert_allclose(sim25.positions(), target, atol=1e-12)
+    sim25.reset()
+    np.testing.assert_allclose(sim25.positions(), sim25.flat_positions)
+
+
+@pytest.mark.parametrize(
+    "pick, place, match",
+    [
+        (np.zeros((3, 3)), np.zeros((3, 3)), "shape"),
+        (np.zeros((2, 3)), np.zeros((2, 2)), "differ"),
+        (np.array([[np.nan, 0, 0], [0.1, np.inf, 0]]), np.zeros((2, 3)), "NaN or inf"),
+        (np.array([[0.9, 0, 0], [np.nan] * 3]), np.zeros((2, 3)), "workspace"),
+        (np.array([[0.0, 0.0, 0.2], [np.nan] * 3]), np.zeros((2, 3)), "from the cloth"),
+        (np.full((2, 3), np.nan), np.zeros((2, 3)), "at least one arm"),
+        (np.array([0, 0]), np.array([5, 6]), "same vertex"),
+        (np.array([0, 9999]), np.array([5, 6]), "vertex indices"),
+        (np.array([0.5, 1.0]), np.array([5, 6]), "integers"),
+    ],
+)
+def test_bad_actions_raise(sim25, pick, place, match):
+    sim25.reset()
+    before = sim25.get_state()
+    with pytest.raises(ValueError, match=match):
+        sim25.pick_and_place(pick, place)
+    # Nothing moved: a rejected action leaves the state untouched.
+    np.testing.assert_array_equal(sim25.get_state(), before)
+
+
+def test_bad_reset_and_state_raise(sim25):
+    with pytest.raises(ValueError, match="shape"):
+        sim25.reset(np.zeros((10, 3)))
+    bad = sim25.flat_positions.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        sim25.reset(bad)
+    with pytest.raises(ValueError, match="state must have shape"):
+        sim25.set_state(np.zeros(7))
+    with pytest.raises(ValueError, match="grid"):
+        ClothConfig(grid=2)
+
+
+def test_divergence_is_reported(sim25):
+    """A cloth pushed through the table is reported by name, not returned."""
+    below = sim25.flat_positions.copy()
+    below[:, 2] = -0.05
+    sim25.reset(below)
+    with pytest.raises(SimulationDiverged, match="through the table"):
+        sim25.pick_and_place(np.array([0, -1]), np.array([600, -1]))
+    sim25.reset()
+    sim25.data.qvel[:] = 500.0
+    with pytest.raises(SimulationDiverged, match="velocity|acceleration|aborted|table"):
+        sim25.pick_and_place(np.array([0, -1]), np.array([600, -1]))
+    sim25.reset()
+
+
+def test_depth_deprojection_recovers_flat_cloth(sim25):
+    sim25.reset()
+    size = 200
+    depth = sim25.render_depth(size)
+    cam = sim25.camera(size)
+    x = sim25.positions()
+    uv, _ = cam.project(x)
+    # Edge vertices lie on the cloth's rendered border: sample the pixel half a pixel inward.
+    inward = uv - 0.5 * np.sign(uv - size / 2)
+    rows, cols = np.floor(inward[:, 1]).astype(int), np.floor(inward[:, 0]).astype(int)
+    d = depth[rows, cols]
+    assert np.all(d > 0), "every vertex projects onto a cloth pixel"
+    centres = np.stack([cols + 0.5, rows + 0.5], axis=1)
+    back = cam.deproject(centres, d)
+    px = cam.pixel_size_at_table
+    assert np.abs(back[:, :2] - x[:, :2]).max() < px
+    # Depth sees the top of the cloth's contact shell (radius above the vertex).
+    assert np.abs(back[:, 2] - x[:, 2]).max() < sim25.cfg.radius + px
+    # Background (table) is 0, and the cloth covers about the expected area.
+    cloth_area = (depth > 0).sum() * px**2
+    assert abs(cloth_area - 0.29**2) / 0.29**2 < 0.15
+    # Pixels and vertices agree: deprojected cloth pixels lie within the cloth square.
+    pts, _ = cam.deproject_image(depth)
+    assert np.abs(pts[:, :2]).max() < 0.145 + 2 * px
+
+
+def test_camera_round_trip():
+    from ffan_jax.sim import Camera
+
+    cam = Camera.top_down(0.65, 45.0, 200)
+    rng = np.random.default_rng(0)
+    p = rng.uniform([-0.2, -0.2, 0.0], [0.2, 0.2, 0.1], size=(50, 3))
+    uv, d = cam.project(p)
+    np.testing.assert_allclose(cam.deproject(uv, d), p, atol=1e-12)
+    # FFN's camera: about 2.7 mm per pixel on the table at 200 px.
+    assert abs(cam.pixel_size_at_table - 0.0027) < 2e-4
