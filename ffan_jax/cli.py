@@ -21,14 +21,23 @@ def _cmd_bench(args) -> None:
         sc = {"on": (True,), "off": (False,), "both": (True, False)}[args.self_collision]
         total = len(grids) * len(sc) * (args.repeats + 1)
         with tqdm(total=total, desc="bench sim", unit="fold", file=sys.stderr) as bar:
-            for row in bench_sim(grids=grids, repeats=args.repeats, workers=args.workers,
-                                 self_collision=sc, reference=not args.no_reference,
-                                 progress=lambda: bar.update(1)):
+            for row in bench_sim(
+                grids=grids,
+                repeats=args.repeats,
+                workers=args.workers,
+                self_collision=sc,
+                reference=not args.no_reference,
+                progress=lambda: bar.update(1),
+            ):
                 if args.json:
                     tqdm.write(json.dumps(row))
                 else:
-                    tqdm.write(" ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
-                                        for k, v in row.items()))
+                    tqdm.write(
+                        " ".join(
+                            f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                            for k, v in row.items()
+                        )
+                    )
     else:  # argparse restricts choices
         raise AssertionError(args.what)
 

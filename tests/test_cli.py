@@ -17,9 +17,18 @@ def test_render_fold_writes_png(tmp_path):
 
 def test_user_error_is_one_line_without_traceback(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "ffan_jax.cli", "render-fold", "--grid", "2",
-         "--out", str(tmp_path / "x.png")],
-        capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "ffan_jax.cli",
+            "render-fold",
+            "--grid",
+            "2",
+            "--out",
+            str(tmp_path / "x.png"),
+        ],
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr

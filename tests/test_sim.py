@@ -217,3 +217,18 @@ def test_camera_round_trip():
     np.testing.assert_allclose(cam.deproject(uv, d), p, atol=1e-12)
     # FFN's camera: about 2.7 mm per pixel on the table at 200 px.
     assert abs(cam.pixel_size_at_table - 0.0027) < 2e-4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("grid", [40, 47])
+def test_half_fold_fine_grid(grid):
+    """FFN's particle count folds too (4 ms steps and near-hard edges; about 20 s a fold)."""
+    sim = ClothSim(ClothConfig(grid=grid))
+    flat = sim.positions()
+    pick, place = half_fold_action(grid)
+    res = sim.pick_and_place(pick, place)
+    x = sim.positions()
+    assert res.stable
+    err = np.linalg.norm(x[pick] - flat[place], axis=1)
+    assert np.all(err < 0.015), err
+    assert x[:, 2].max() < 0.02

@@ -8,7 +8,7 @@ from ffan_jax.sim.cloth import (
     SimulationDiverged,
     build_mjcf,
 )
-from ffan_jax.sim.folds import corner_indices, half_fold_action, diagonal_fold_action
+from ffan_jax.sim.folds import corner_indices, diagonal_fold_action, half_fold_action
 
 __all__ = [
     "ActionResult",

@@ -20,7 +20,8 @@ from ffan_jax.sim.folds import half_fold_action
 
 
 def reference_config(grid: int, self_collision: bool = True) -> ClothConfig:
-    """The straightforward settings facts.md timed (9.9 s per fold at 25 x 25)."""
+    """The straightforward settings: 4 ms steps, pyramidal cones, a tight CG tolerance and
+    MuJoCo's default impedance everywhere (facts.md timed similar ones at 9.9 s per fold)."""
     return ClothConfig(
         grid=grid,
         self_collision=self_collision,
@@ -29,7 +30,7 @@ def reference_config(grid: int, self_collision: bool = True) -> ClothConfig:
         solver_iterations=100,
         solver_tolerance=1e-8,
         solimp=(0.9, 0.95, 0.001),
-        settle_speed=0.02,
+        edge_solimp=(0.9, 0.95, 0.001),
     )
 
 
@@ -66,8 +67,14 @@ def folds_per_second(cfg: ClothConfig, workers: int, folds_per_worker: int = 2) 
         return done / (time.perf_counter() - t0)
 
 
-def bench_sim(grids=(25, 47), repeats: int = 3, workers: int | None = None,
-              self_collision=(True,), reference: bool = True, progress=None):
+def bench_sim(
+    grids=(25, 47),
+    repeats: int = 3,
+    workers: int | None = None,
+    self_collision=(True,),
+    reference: bool = True,
+    progress=None,
+):
     """Yield one result dict per (grid, self_collision)."""
     workers = workers or os.cpu_count() or 1
     for grid in grids:
@@ -81,12 +88,13 @@ def bench_sim(grids=(25, 47), repeats: int = 3, workers: int | None = None,
                     progress()
             secs = [r["seconds"] for r in runs]
             steps = [r["steps"] for r in runs]
+            rates = [st / s for st, s in zip(steps, secs, strict=True)]
             out = {
                 "grid": grid,
                 "self_collision": sc,
                 "fold_seconds": statistics.median(secs),
                 "fold_seconds_all": [round(s, 3) for s in secs],
-                "steps_per_second": statistics.median(st / s for st, s in zip(steps, secs)),
+                "steps_per_second": statistics.median(rates),
                 "steps_per_fold": statistics.median(steps),
                 "corner_error_mm_max": max(max(r["corner_error_mm"]) for r in runs),
                 "workers": workers,

@@ -44,8 +44,9 @@ class ClothConfig:
     # Contact thickness. Flex contacts act between spheres/triangles inflated by this radius.
     radius: float = 0.002
     # Speed settings chosen with `ffan bench sim`: 8 ms steps, elliptic cones and a CG solve to
-    # 1e-4 keep a self-colliding half fold under 2 s on one core at 25 x 25.
-    timestep: float = 0.008
+    # 1e-4 keep a self-colliding half fold under 2 s on one core at 25 x 25. None = by grid:
+    # see `resolved_timestep`.
+    timestep: float | None = None
     solver: str = "CG"
     cone: str = "elliptic"
     solver_iterations: int = 100
@@ -54,11 +55,10 @@ class ClothConfig:
     solref: tuple[float, float] = (0.02, 1.0)
     solimp: tuple[float, float, float] = (0.9, 0.95, 0.001)
     edge_damping: float = 0.002
-    # Edge-length equalities: soft ones add up along the mesh, so a held cloth stretches and
-    # snaps back after release. Stiffer impedance (e.g. 0.95 0.99) folds finer grids better
-    # at a higher cost; see docs/simulator.md.
+    # Edge-length equalities: soft ones add up along the mesh, so on fine grids a held cloth
+    # stretches and springs back after release. None = by grid: see `resolved_edge_solimp`.
     edge_solref: tuple[float, float] = (0.02, 1.0)
-    edge_solimp: tuple[float, float, float] = (0.9, 0.95, 0.001)
+    edge_solimp: tuple[float, float, float] | None = None
     # A grasped vertex weighs ~10 mg yet drags half the cloth: near-hard impedance keeps it from
     # trailing the gripper by centimetres.
     grasp_solref: tuple[float, float] = (0.016, 1.0)
@@ -81,11 +81,31 @@ class ClothConfig:
     camera_height: float = 0.65
     camera_fovy: float = 45.0
 
+    # Grids finer than this get 4 ms steps and near-hard edges (docs/simulator.md).
+    FINE_GRID = 28
+
     def __post_init__(self):
         if self.grid < 3:
             raise ValueError(f"grid must be >= 3, got {self.grid}")
-        if not (self.side > 0 and self.mass > 0 and self.timestep > 0):
-            raise ValueError("side, mass and timestep must be positive")
+        if not (self.side > 0 and self.mass > 0):
+            raise ValueError("side and mass must be positive")
+        if self.timestep is not None and not self.timestep > 0:
+            raise ValueError(f"timestep must be positive, got {self.timestep}")
+
+    @property
+    def resolved_timestep(self) -> float:
+        """8 ms up to 28 x 28; 4 ms on finer grids, whose stiff edges need the smaller step."""
+        if self.timestep is not None:
+            return self.timestep
+        return 0.008 if self.grid <= self.FINE_GRID else 0.004
+
+    @property
+    def resolved_edge_solimp(self) -> tuple[float, float, float]:
+        """MuJoCo's default impedance up to 28 x 28; near-hard edges on finer grids, where soft
+        edges let a 47 x 47 fold spring back by 5-13 cm."""
+        if self.edge_solimp is not None:
+            return self.edge_solimp
+        return (0.9, 0.95, 0.001) if self.grid <= self.FINE_GRID else (0.95, 0.99, 0.001)
 
     @property
     def num_vertices(self) -> int:
@@ -117,14 +137,13 @@ def build_mjcf(cfg: ClothConfig) -> str:
     sp = cfg.spacing
     z0 = cfg.radius + 0.0005
     selfcollide = "auto" if cfg.self_collision else "none"
-    contact = (
-        f'solref="{_fmt(cfg.solref)}" solimp="{_fmt(cfg.solimp)}" friction="{cfg.friction:g}"'
-    )
+    contact = f'solref="{_fmt(cfg.solref)}" solimp="{_fmt(cfg.solimp)}" friction="{cfg.friction:g}"'
     # The camera looks down -z by default; fovy is vertical.
     return f"""
 <mujoco model="ffan_cloth">
-  <option timestep="{cfg.timestep:g}" integrator="implicitfast" solver="{cfg.solver}" cone="{cfg.cone}"
-          iterations="{cfg.solver_iterations}" tolerance="{cfg.solver_tolerance:g}"/>
+  <option timestep="{cfg.resolved_timestep:g}" integrator="implicitfast"
+          solver="{cfg.solver}" cone="{cfg.cone}" iterations="{cfg.solver_iterations}"
+          tolerance="{cfg.solver_tolerance:g}"/>
   <size memory="256M"/>
   <visual><global offwidth="800" offheight="800"/><map znear="0.01" zfar="3"/></visual>
   <asset>
@@ -149,7 +168,7 @@ def build_mjcf(cfg: ClothConfig) -> str:
               spacing="{sp:g} {sp:g} {sp:g}" pos="0 0 {z0:g}" radius="{cfg.radius:g}"
               dim="2" mass="{cfg.mass:g}" rgba="0.2 0.6 0.9 1">
       <edge equality="true" damping="{cfg.edge_damping:g}" solref="{_fmt(cfg.edge_solref)}"
-            solimp="{_fmt(cfg.edge_solimp)}"/>
+            solimp="{_fmt(cfg.resolved_edge_solimp)}"/>
       <contact selfcollide="{selfcollide}" condim="3" {contact}/>
     </flexcomp>
   </worldbody>
@@ -181,15 +200,15 @@ class ClothSim:
             [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp{k}") for k in range(2)]
         )
         self._mocap = np.array(
-            [m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"gripper{k}")]
-             for k in range(2)]
+            [
+                m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"gripper{k}")]
+                for k in range(2)
+            ]
         )
         self._camera = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "top")
         # INTEGRATION covers eq_active and mocap poses (FULLPHYSICS does not); WARMSTART makes a
         # restored run repeat bit for bit, since the solver starts from the saved accelerations.
-        self._state_spec = (
-            mujoco.mjtState.mjSTATE_INTEGRATION | mujoco.mjtState.mjSTATE_WARMSTART
-        )
+        self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION | mujoco.mjtState.mjSTATE_WARMSTART
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         # Depth images show the cloth alone: the gripper markers (geom group 4) are hidden.
         self._cloth_only = mujoco.MjvOption()
@@ -276,8 +295,9 @@ class ClothSim:
         w = self.cfg.workspace
         bad = np.abs(pts[:, :2]).max(axis=1) > w
         if np.any(bad):
-            raise ValueError(f"{name} {pts[bad][0].round(3).tolist()} is outside the workspace "
-                             f"|x|,|y| <= {w} m")
+            raise ValueError(
+                f"{name} {pts[bad][0].round(3).tolist()} is outside the workspace |x|,|y| <= {w} m"
+            )
         if np.any(pts[:, 2] < -0.01) or np.any(pts[:, 2] > 0.5):
             raise ValueError(f"{name} height must lie in [-0.01, 0.5] m")
 
@@ -294,27 +314,35 @@ class ClothSim:
         if not np.all(np.isfinite(x)) or not np.all(np.isfinite(d.qvel)):
             raise SimulationDiverged(f"NaN or inf in the state during {where} at t={d.time:.3f}s")
         if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0:
-            raise SimulationDiverged(f"MuJoCo reported a bad acceleration during {where} "
-                                     f"at t={d.time:.3f}s")
+            raise SimulationDiverged(
+                f"MuJoCo reported a bad acceleration during {where} at t={d.time:.3f}s"
+            )
         vmax = float(np.abs(d.qvel).max())
         if vmax > cfg.max_speed:
-            raise SimulationDiverged(f"exploding velocity {vmax:.1f} m/s during {where} "
-                                     f"at t={d.time:.3f}s")
+            raise SimulationDiverged(
+                f"exploding velocity {vmax:.1f} m/s during {where} at t={d.time:.3f}s"
+            )
         zmin = float(x[:, 2].min())
         if zmin < cfg.min_z:
-            raise SimulationDiverged(f"cloth went through the table (z={zmin * 1000:.1f} mm) "
-                                     f"during {where} at t={d.time:.3f}s")
+            raise SimulationDiverged(
+                f"cloth went through the table (z={zmin * 1000:.1f} mm) "
+                f"during {where} at t={d.time:.3f}s"
+            )
         for w in (mujoco.mjtWarning.mjWARN_CNSTRFULL, mujoco.mjtWarning.mjWARN_CONTACTFULL):
             if d.warning[w].number > 0:
-                raise SimulationDiverged(f"constraint memory overflow during {where} at "
-                                         f"t={d.time:.3f}s (too many contacts)")
+                raise SimulationDiverged(
+                    f"constraint memory overflow during {where} at "
+                    f"t={d.time:.3f}s (too many contacts)"
+                )
 
     def _step(self, where: str) -> None:
         try:
             mujoco.mj_step(self.model, self.data)
         except mujoco.FatalError as e:  # arena overflow: contacts exploded
-            raise SimulationDiverged(f"MuJoCo aborted during {where} at "
-                                     f"t={self.data.time:.3f}s: {str(e).splitlines()[0]}") from e
+            raise SimulationDiverged(
+                f"MuJoCo aborted during {where} at "
+                f"t={self.data.time:.3f}s: {str(e).splitlines()[0]}"
+            ) from e
 
     def _follow(self, path: np.ndarray, where: str, on_step=None) -> int:
         """Step the physics with the grippers along path (T, 2, 3). Returns steps taken."""
@@ -332,7 +360,7 @@ class ClothSim:
     def _segment(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Synchronised straight-line gripper motion a->b (2, 3) at the configured speed."""
         length = float(np.linalg.norm(b - a, axis=1).max())
-        k = max(1, math.ceil(length / (self.cfg.speed * self.cfg.timestep)))
+        k = max(1, math.ceil(length / (self.cfg.speed * self.cfg.resolved_timestep)))
         s = (np.arange(1, k + 1) / k)[:, None, None]
         return a[None] + (b - a)[None] * s
 
@@ -380,7 +408,7 @@ class ClothSim:
         steps = self._follow(self._segment(start, up), "lift", on_step)
         steps += self._follow(self._segment(up, over), "carry", on_step)
         steps += self._follow(self._segment(over, low), "lower", on_step)
-        hold = max(1, round(cfg.hold_time / cfg.timestep))
+        hold = max(1, round(cfg.hold_time / cfg.resolved_timestep))
         steps += self._follow(np.repeat(low[None], hold, axis=0), "hold", on_step)
         d.eq_active[self._grasp_eq] = 0
         # The grippers hold no geoms, so their rise after release does not touch the cloth;
@@ -400,8 +428,14 @@ class ClothSim:
         self._check_stable("settle")
         steps += settle
         grasped = np.where(active, pick_v, -1)
-        return ActionResult(grasped=grasped, steps=steps, settle_steps=settle, settled=settled,
-                            stable=True, sim_time=steps * cfg.timestep)
+        return ActionResult(
+            grasped=grasped,
+            steps=steps,
+            settle_steps=settle,
+            settled=settled,
+            stable=True,
+            sim_time=steps * cfg.resolved_timestep,
+        )
 
     def _parse_action(self, pick, place, pos):
         pick = np.asarray(pick)
@@ -417,8 +451,9 @@ class ClothSim:
             if np.any((pick >= self._nvert) | (place >= self._nvert)) or np.any(
                 active & (place < 0)
             ):
-                raise ValueError(f"vertex indices must lie in [0, {self._nvert}) "
-                                 "(or -1 for an inactive arm)")
+                raise ValueError(
+                    f"vertex indices must lie in [0, {self._nvert}) (or -1 for an inactive arm)"
+                )
             if active.all() and pick[0] == pick[1]:
                 raise ValueError("both arms would grasp the same vertex")
             pick_p = np.where(active[:, None], pos[np.clip(pick, 0, None)], np.nan)
@@ -437,9 +472,11 @@ class ClothSim:
         for k in np.flatnonzero(active):
             v, dist = self.nearest_vertex(pick[k])
             if dist > self.cfg.grasp_radius:
-                raise ValueError(f"pick {k} at {pick[k].round(3).tolist()} is {dist * 1000:.0f} mm "
-                                 f"from the cloth (grasp radius {self.cfg.grasp_radius * 1000:.0f} "
-                                 "mm)")
+                raise ValueError(
+                    f"pick {k} at {pick[k].round(3).tolist()} is {dist * 1000:.0f} mm "
+                    f"from the cloth (grasp radius {self.cfg.grasp_radius * 1000:.0f} "
+                    "mm)"
+                )
             pick_v[k] = v
         if active.all() and pick_v[0] == pick_v[1]:
             raise ValueError("both arms would grasp the same vertex")
@@ -486,7 +523,7 @@ class ClothSim:
         r.update_scene(self.data, camera=cam, scene_option=self._with_grippers)
         return r.render().copy()
 
-    def camera(self, size: int = 200) -> "Camera":
+    def camera(self, size: int = 200) -> Camera:
         """The top camera's pinhole model for images of the given size."""
         return Camera.top_down(self.cfg.camera_height, self.cfg.camera_fovy, size)
 
@@ -506,7 +543,7 @@ class Camera:
     size: int
 
     @classmethod
-    def top_down(cls, height: float, fovy_deg: float, size: int) -> "Camera":
+    def top_down(cls, height: float, fovy_deg: float, size: int) -> Camera:
         f = 0.5 * size / math.tan(math.radians(fovy_deg) / 2)
         c = size / 2.0
         K = np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
@@ -526,7 +563,8 @@ class Camera:
         return np.stack([u, v], axis=1), depth
 
     def deproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Pixel coords (N, 2) (u=col, v=row, pixel centres at +0.5) and depth (N,) -> world (N, 3)."""
+        """Pixel coords (N, 2) (u=col, v=row; pixel centres at +0.5) and depth (N,) -> world
+        points (N, 3)."""
         uv = np.asarray(uv, dtype=np.float64)
         depth = np.asarray(depth, dtype=np.float64)
         x = (uv[:, 0] - self.K[0, 2]) * depth / self.K[0, 0]

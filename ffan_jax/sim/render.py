@@ -12,8 +12,9 @@ from ffan_jax.sim.folds import diagonal_fold_action, half_fold_action
 FOLDS = {"half": half_fold_action, "diagonal": diagonal_fold_action}
 
 
-def render_fold(out: str, fold: str = "half", cfg: ClothConfig | None = None,
-                size: int = 400) -> dict:
+def render_fold(
+    out: str, fold: str = "half", cfg: ClothConfig | None = None, size: int = 400
+) -> dict:
     """Run one scripted fold and save a 3-panel PNG (before, mid-air, after). Returns a summary."""
     if fold not in FOLDS:
         raise ValueError(f"unknown fold {fold!r}; choose from {sorted(FOLDS)}")
@@ -35,15 +36,20 @@ def render_fold(out: str, fold: str = "half", cfg: ClothConfig | None = None,
     res = sim.pick_and_place(pick, place, on_step=grab)
     frames["after"] = sim.render_view(size)
     fig, axes = plt.subplots(1, 3, figsize=(12, 4.3))
-    for ax, (name, img) in zip(axes, frames.items()):
+    for ax, (name, img) in zip(axes, frames.items(), strict=True):
         ax.imshow(img)
         ax.set_title(name)
         ax.axis("off")
-    fig.suptitle(f"{fold} fold, {cfg.grid} x {cfg.grid} cloth, {res.steps} steps, "
-                 f"settled={res.settled}")
+    fig.suptitle(
+        f"{fold} fold, {cfg.grid} x {cfg.grid} cloth, {res.steps} steps, settled={res.settled}"
+    )
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
     sim.close()
-    return {"out": out, "steps": res.steps, "settled": res.settled,
-            "grasped": np.asarray(res.grasped).tolist()}
+    return {
+        "out": out,
+        "steps": res.steps,
+        "settled": res.settled,
+        "grasped": np.asarray(res.grasped).tolist(),
+    }
