@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-slow lint bench-sim render-fold eval-hard clean
+.PHONY: setup test test-slow lint bench-sim bench-data render-fold data goals eval-hard clean
 
 setup: $(STAMP)
 
@@ -29,6 +29,18 @@ lint: setup
 
 bench-sim: setup
 	$(BIN)/ffan bench sim --json
+
+bench-data: setup
+	$(BIN)/ffan bench data --json
+
+# The default fold dataset (2,500 / 125 / 125 episodes, about 10k training samples). Resumable:
+# rerun to continue; shards already written are skipped.
+data: setup
+	$(BIN)/ffan data generate --out datasets/folds
+	$(BIN)/ffan data validate --out datasets/folds
+
+goals: setup
+	$(BIN)/ffan goals build
 
 render-fold: setup
 	$(BIN)/ffan render-fold --out fold.png

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 
@@ -38,6 +39,17 @@ def _cmd_bench(args) -> None:
                             for k, v in row.items()
                         )
                     )
+    elif args.what == "data":
+        from ffan_jax.data.bench import bench_data
+
+        row = bench_data(episodes=args.episodes, workers=args.workers)
+        print(
+            json.dumps(row)
+            if args.json
+            else " ".join(
+                f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()
+            )
+        )
     else:  # argparse restricts choices
         raise AssertionError(args.what)
 
@@ -50,14 +62,91 @@ def _cmd_render_fold(args) -> None:
     print(json.dumps(out))
 
 
+def _cmd_goals(args) -> None:
+
+    from tqdm import tqdm
+
+    from ffan_jax.data.goals import GOAL_SETS, build_goal_sets, scripted_goals
+
+    if args.action == "build":
+        sets = tuple(args.sets.split(",")) if args.sets else GOAL_SETS
+        total = len(scripted_goals(args.grid)) + (4 if "multistep" in sets else 0)
+        with tqdm(total=total, desc="goals build", unit="goal", file=sys.stderr) as bar:
+            paths = build_goal_sets(
+                args.dir, grid=args.grid, sets=sets, progress=lambda: bar.update(1)
+            )
+        print(json.dumps(paths))
+    else:
+        from ffan_jax.data.show import show_goal_set
+
+        count = show_goal_set(os.path.join(args.dir, f"{args.set}.npz"), args.out)
+        print(json.dumps({"out": args.out, "goals": count}))
+
+
+def _cmd_data(args) -> None:
+    from ffan_jax.data.generate import DataConfig, generate
+
+    if args.action == "validate":
+        from ffan_jax.data.validate import validate_dataset
+
+        report = validate_dataset(args.out)
+        print(json.dumps(report, indent=1))
+        if not report["ok"]:
+            names = ", ".join(report["bad"]) or "none"
+            raise ValueError(
+                f"dataset {args.out} failed validation: bad shards: {names}; "
+                f"{report['shards']}/{report['expected_shards']} shards present"
+            )
+        return
+    import time
+
+    from tqdm import tqdm
+
+    cfg = DataConfig(
+        seed=args.seed,
+        grid=args.grid,
+        episodes={"train": args.train, "val": args.val, "test": args.test},
+        episodes_per_shard=args.episodes_per_shard,
+        depth_size=args.depth_size,
+    )
+    splits = tuple(args.splits.split(","))
+    t0 = time.perf_counter()
+    with tqdm(desc="data generate", unit="shard", file=sys.stderr) as bar:
+        count = {"samples": 0}
+
+        def tick(res):
+            count["samples"] += res["samples"]
+            rate = count["samples"] / (time.perf_counter() - t0)
+            bar.set_postfix(samples=count["samples"], samples_per_s=f"{rate:.2f}")
+            bar.update(1)
+
+        def plan(todo, done):
+            bar.reset(total=todo)
+            bar.set_description(f"data generate ({done} shards already done)")
+
+        totals = generate(
+            cfg,
+            args.out,
+            splits=splits,
+            shard_index=args.shard_index,
+            num_shards=args.num_shards,
+            workers=args.workers,
+            progress=tick,
+            plan=plan,
+        )
+    totals["seconds"] = time.perf_counter() - t0
+    print(json.dumps(totals))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ffan", description="FabricFlowAlignNet in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="benchmarks that print ratios against their references")
-    b.add_argument("what", choices=["sim"])
+    b.add_argument("what", choices=["sim", "data"])
     b.add_argument("--json", action="store_true", help="one JSON object per line")
-    b.add_argument("--grids", default="25,47", help="comma-separated grid sizes")
+    b.add_argument("--grids", default="25,47", help="sim: comma-separated grid sizes")
+    b.add_argument("--episodes", type=int, default=8, help="data: episodes per timed run")
     b.add_argument("--repeats", type=int, default=3, help="timed half folds per grid")
     b.add_argument("--workers", type=int, default=None, help="processes for folds/s (all cores)")
     b.add_argument("--self-collision", choices=["on", "off", "both"], default="on")
@@ -69,6 +158,31 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fold", choices=["half", "diagonal"], default="half")
     r.add_argument("--grid", type=int, default=25)
     r.set_defaults(func=_cmd_render_fold)
+
+    d = sub.add_parser("data", help="fold dataset: generate (resumable) or validate")
+    d.add_argument("action", choices=["generate", "validate"])
+    d.add_argument("--out", default="datasets/folds")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--grid", type=int, default=25)
+    d.add_argument("--train", type=int, default=2500, help="training episodes (3-5 samples each)")
+    d.add_argument("--val", type=int, default=125)
+    d.add_argument("--test", type=int, default=125)
+    d.add_argument("--episodes-per-shard", type=int, default=8)
+    d.add_argument("--depth-size", type=int, default=0, help="also store depth images (px)")
+    d.add_argument("--splits", default="train,val,test")
+    d.add_argument("--shard-index", type=int, default=0)
+    d.add_argument("--num-shards", type=int, default=1)
+    d.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    d.set_defaults(func=_cmd_data)
+
+    g = sub.add_parser("goals", help="evaluation goal sets: build them, or draw one")
+    g.add_argument("action", choices=["build", "show"])
+    g.add_argument("--dir", default="datasets/goals")
+    g.add_argument("--grid", type=int, default=25)
+    g.add_argument("--sets", default=None, help="build: comma-separated subset")
+    g.add_argument("--set", default="aligned", help="show: which set")
+    g.add_argument("--out", default="goals.png")
+    g.set_defaults(func=_cmd_goals)
     return p
 
 

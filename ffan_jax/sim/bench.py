@@ -31,6 +31,7 @@ def reference_config(grid: int, self_collision: bool = True) -> ClothConfig:
         solver_tolerance=1e-8,
         solimp=(0.9, 0.95, 0.001),
         edge_solimp=(0.9, 0.95, 0.001),
+        settle_speed=0.02,
     )
 
 

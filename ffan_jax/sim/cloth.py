@@ -70,7 +70,7 @@ class ClothConfig:
     release_height: float = 0.10  # m, grippers rise to this after release
     speed: float = 0.5  # m/s gripper speed
     grasp_radius: float = 0.016  # m, nearest vertex must be this close to a 3D pick point
-    settle_speed: float = 0.02  # m/s: settling ends when max vertex speed falls below this
+    settle_speed: float = 0.05  # m/s: settling ends when max vertex speed falls below this
     settle_min_steps: int = 10
     settle_max_steps: int = 300
     workspace: float = 0.5  # |x|, |y| limit in m for picks and places
