@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-slow lint bench-sim bench-data render-fold data goals eval-hard clean
+.PHONY: setup test test-slow lint bench-sim bench-data bench-train bench-peer render-fold data goals train eval-hard clean
 
 setup: $(STAMP)
 
@@ -39,8 +39,26 @@ data: setup
 	$(BIN)/ffan data generate --out datasets/folds
 	$(BIN)/ffan data validate --out datasets/folds
 
+# FlowNet then PickNet on the default dataset, generating it first when it is missing.
+# Rerun to resume: the data step skips finished shards and training continues from its
+# latest checkpoint.
+train: setup
+	@test -f datasets/folds/config.json && $(BIN)/ffan data validate --out datasets/folds >/dev/null || $(MAKE) data
+	$(BIN)/ffan train --config default --resume
+	$(BIN)/ffan plot-train runs/default
+
 goals: setup
 	$(BIN)/ffan goals build
+
+# The PyTorch + PyG peer for `ffan bench train`, in its own virtual environment.
+bench-peer: .venv-peer/.installed
+.venv-peer/.installed:
+	$(PY) -m venv .venv-peer
+	.venv-peer/bin/pip install --quiet torch==2.13.0 torch-geometric
+	touch $@
+
+bench-train: setup bench-peer
+	$(BIN)/ffan bench train --json
 
 render-fold: setup
 	$(BIN)/ffan render-fold --out fold.png

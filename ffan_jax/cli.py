@@ -39,6 +39,24 @@ def _cmd_bench(args) -> None:
                             for k, v in row.items()
                         )
                     )
+    elif args.what == "train":
+        from ffan_jax.train.bench import bench_train
+
+        sides = [int(g) for g in args.sides.split(",")]
+        for row in bench_train(
+            sides=sides,
+            query_block=args.query_block,
+            repeats=args.repeats,
+            peer=not args.no_reference,
+        ):
+            print(
+                json.dumps(row)
+                if args.json
+                else " ".join(
+                    f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()
+                ),
+                flush=True,
+            )
     elif args.what == "data":
         from ffan_jax.data.bench import bench_data
 
@@ -138,19 +156,57 @@ def _cmd_data(args) -> None:
     print(json.dumps(totals))
 
 
+def _cmd_train(args) -> None:
+    from ffan_jax.train.config import apply_overrides, load_config
+    from ffan_jax.train.trainer import train_stage
+
+    cfg = apply_overrides(load_config(args.config), args.set)
+    run = args.run_dir or os.path.join("runs", cfg["name"])
+    stages = ["flownet", "picknet"] if args.stage == "all" else [args.stage]
+    if not os.path.exists(os.path.join(cfg["data"]["dir"], "config.json")):
+        raise FileNotFoundError(
+            f"no dataset at {cfg['data']['dir']}; run `make data` (or "
+            "`make train`, which generates it first)"
+        )
+    out = {}
+    for stage in stages:
+        out[stage] = train_stage(
+            cfg,
+            os.path.join(run, stage),
+            stage,
+            resume=args.resume,
+            flownet_dir=os.path.join(run, "flownet"),
+        )
+    print(json.dumps(out))
+
+
+def _cmd_plot_train(args) -> None:
+    from ffan_jax.train.plot import plot_run
+
+    outs = []
+    for d in [args.run_dir, *(os.path.join(args.run_dir, s) for s in ("flownet", "picknet"))]:
+        if os.path.exists(os.path.join(d, "metrics.jsonl")):
+            outs.append(plot_run(d))
+    if not outs:
+        raise FileNotFoundError(f"no metrics.jsonl under {args.run_dir}")
+    print(json.dumps({"plots": outs}))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ffan", description="FabricFlowAlignNet in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="benchmarks that print ratios against their references")
-    b.add_argument("what", choices=["sim", "data"])
+    b.add_argument("what", choices=["sim", "data", "train"])
+    b.add_argument("--sides", default="25,40", help="train: cloth sides")
+    b.add_argument("--query-block", type=int, default=125, help="train: attention query block")
     b.add_argument("--json", action="store_true", help="one JSON object per line")
     b.add_argument("--grids", default="25,47", help="sim: comma-separated grid sizes")
     b.add_argument("--episodes", type=int, default=8, help="data: episodes per timed run")
-    b.add_argument("--repeats", type=int, default=3, help="timed half folds per grid")
+    b.add_argument("--repeats", type=int, default=3, help="sim: timed folds; train: processes")
     b.add_argument("--workers", type=int, default=None, help="processes for folds/s (all cores)")
     b.add_argument("--self-collision", choices=["on", "off", "both"], default="on")
-    b.add_argument("--no-reference", action="store_true", help="skip the reference config")
+    b.add_argument("--no-reference", action="store_true", help="skip the reference/peer")
     b.set_defaults(func=_cmd_bench)
 
     r = sub.add_parser("render-fold", help="picture of a fold: before, mid-air, after")
@@ -174,6 +230,24 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--num-shards", type=int, default=1)
     d.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     d.set_defaults(func=_cmd_data)
+
+    t = sub.add_parser("train", help="train FlowNet and/or PickNet from an experiment config")
+    t.add_argument("--config", default="default", help="experiments/NAME.py or a path")
+    t.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config field, e.g. flownet.lr=3e-4 (repeatable)",
+    )
+    t.add_argument("--stage", choices=["flownet", "picknet", "all"], default="all")
+    t.add_argument("--run-dir", default=None, help="default runs/NAME")
+    t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    t.set_defaults(func=_cmd_train)
+
+    pt = sub.add_parser("plot-train", help="draw a run's loss curves to PNG")
+    pt.add_argument("run_dir")
+    pt.set_defaults(func=_cmd_plot_train)
 
     g = sub.add_parser("goals", help="evaluation goal sets: build them, or draw one")
     g.add_argument("action", choices=["build", "show"])

@@ -323,6 +323,9 @@ def generate(
 ) -> dict:
     """Generate (or resume) a dataset. Returns totals: shards written, samples, timings.
 
+    workers > 1 starts processes with the "spawn" method (MuJoCo is not fork-safe), so a script
+    that calls this must guard its entry point with `if __name__ == "__main__":`.
+
     plan(todo, done) is called once the shards still to write are known; progress(summary)
     after each shard.
     """

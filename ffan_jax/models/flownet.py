@@ -1,0 +1,65 @@
+"""3DFlowNet (paper section III-A): per-point flow from the observation to the goal.
+
+Encoder H (two GAT layers, shared by both clouds) -> c'_o, c'_g (B, N, F); transformer T
+(cross-attention from observation to goal nodes) -> c' (B, N, F); c'' = c'_o + c'; head M (two
+dense layers) -> flow (B, N, 3).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jraph
+from flax import nnx
+
+from ffan_jax.models.attention import CrossAttention
+from ffan_jax.models.gat import GATEncoder
+
+# Cloth coordinates and flows are a few centimetres: the network works in decimetres, so its
+# inputs and outputs are O(1).
+POSITION_SCALE = 10.0
+
+
+class FlowNet3D(nnx.Module):
+    def __init__(
+        self,
+        *,
+        width: int = 64,
+        heads: int = 4,
+        in_features: int = 3,
+        query_block: int = 0,
+        rngs: nnx.Rngs,
+    ):
+        self.in_features = in_features
+        self.encoder = GATEncoder(in_features, width, heads, layers=2, rngs=rngs)
+        self.transformer = CrossAttention(width, heads, rngs=rngs, query_block=query_block)
+        self.head1 = nnx.Linear(width, width, rngs=rngs)
+        self.head2 = nnx.Linear(width, 3, rngs=rngs)
+
+    def __call__(
+        self,
+        graph: jraph.GraphsTuple,
+        obs: jax.Array,
+        goal: jax.Array,
+        node_mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """graph: B graphs of N nodes (one mesh, shared by both clouds); obs, goal: (B, N, F_in).
+
+        node_mask (B, N), optional: 0 for padded nodes. Returns flow (B, N, 3).
+        """
+        b, n, f = obs.shape
+        # Both clouds go through the shared encoder in one pass: 2B graphs of N nodes.
+        v = b * n
+        senders = jnp.concatenate([graph.senders, graph.senders + v])
+        receivers = jnp.concatenate([graph.receivers, graph.receivers + v])
+        both = POSITION_SCALE * jnp.concatenate([obs.reshape(v, f), goal.reshape(v, f)])
+        mask = None if node_mask is None else jnp.tile(node_mask.reshape(v), 2)
+        two = graph._replace(senders=senders, receivers=receivers)
+        feats = self.encoder(two, both, mask)  # (2V, F)
+        c_o = feats[:v].reshape(b, n, -1)  # (B, N, F)
+        c_g = feats[v:].reshape(b, n, -1)
+        c = c_o + self.transformer(c_o, c_g, node_mask)  # (B, N, F)
+        flow = self.head2(jax.nn.relu(self.head1(c))) / POSITION_SCALE  # (B, N, 3) in m
+        if node_mask is not None:
+            flow = flow * node_mask[..., None]
+        return flow

@@ -1,0 +1,75 @@
+"""Losses and validation metrics for 3DFlowNet and 3DPickNet (pure JAX)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["flow_error_mm", "flow_loss", "pick_labels", "pick_loss_permutation_min", "weighted_bce"]
+
+
+def _pick_onehot(pick_vertex: jax.Array, n: int) -> jax.Array:
+    """(B, 2) vertex ids (-1 off) -> (B, N) 1 at any active pick vertex."""
+    oh = jax.nn.one_hot(jnp.where(pick_vertex >= 0, pick_vertex, n), n + 1)[..., :n]  # (B, 2, N)
+    return jnp.max(oh, axis=1)
+
+
+def flow_loss(pred, flow, pick_vertex, mask, pick_weight: float = 10.0):
+    """Weighted L2 (paper III-A): sum_i w_i ||f_i - f^_i||^2 / sum_i w_i, w = pick_weight at the
+    ground-truth pick vertices and 1 elsewhere; averaged over the valid samples of the batch.
+
+    pred, flow (B, N, 3); pick_vertex (B, 2); mask (B,).
+    """
+    w = 1.0 + (pick_weight - 1.0) * _pick_onehot(pick_vertex, pred.shape[1])  # (B, N)
+    per = jnp.sum(w * jnp.sum((pred - flow) ** 2, -1), -1) / jnp.sum(w, -1)  # (B,)
+    return jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def flow_error_mm(pred, flow, mask):
+    """Unweighted mean end-point error in mm over the valid samples."""
+    per = jnp.mean(jnp.linalg.norm(pred - flow, axis=-1), -1)  # (B,)
+    return 1000.0 * jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def pick_labels(points, pick_point, sigma: float):
+    """Gaussian node labels around a pick point: points (B, N, 3), pick_point (B, 3) -> (B, N)."""
+    d2 = jnp.sum((points - pick_point[:, None]) ** 2, -1)
+    return jnp.exp(-d2 / (2 * sigma**2))
+
+
+def weighted_bce(logits, labels, pick_weight: float):
+    """Weighted BCE (paper eq. 1), per sample: mean_i w_i * BCE(p_i, y_i), w = 1 + (pw-1) y."""
+    w = 1.0 + (pick_weight - 1.0) * labels
+    bce = jnp.maximum(logits, 0) - logits * labels + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+    return jnp.mean(w * bce, -1)  # (B,)
+
+
+def pick_loss_permutation_min(
+    net1_logits,
+    net2_logits_a,
+    net2_logits_b,
+    obs,
+    pick_vertex,
+    arms,
+    mask,
+    sigma: float,
+    pick_weight: float,
+):
+    """FFN's permutation-invariant pick loss.
+
+    Assignment A: net 1 targets arm 0's pick and net 2 (conditioned on arm 0's pick) arm 1's;
+    B swaps the arms. The loss is min(A, B) per bimanual sample; single-arm samples train net 1
+    on their one pick and leave net 2 out. net2_logits_a / _b are net 2's logits conditioned on
+    arm 0's / arm 1's pick. All logits (B, N); obs (B, N, 3); pick_vertex, arms (B, 2).
+    """
+    b = jnp.arange(obs.shape[0])
+    p0 = obs[b, jnp.clip(pick_vertex[:, 0], 0)]  # (B, 3)
+    p1 = obs[b, jnp.clip(pick_vertex[:, 1], 0)]
+    y0, y1 = pick_labels(obs, p0, sigma), pick_labels(obs, p1, sigma)
+    l1_0 = weighted_bce(net1_logits, y0, pick_weight)
+    l1_1 = weighted_bce(net1_logits, y1, pick_weight)
+    l2_a = weighted_bce(net2_logits_a, y1, pick_weight)
+    l2_b = weighted_bce(net2_logits_b, y0, pick_weight)
+    both = arms[:, 1]
+    per = jnp.where(both, jnp.minimum(l1_0 + l2_a, l1_1 + l2_b), l1_0)  # (B,)
+    return jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1.0)

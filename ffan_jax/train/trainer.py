@@ -1,0 +1,421 @@
+"""Training for 3DFlowNet and 3DPickNet: pure jitted steps, orbax checkpoints, exact resume.
+
+Layout of a run directory (one per stage):
+    RUN/config.json      the full experiment config (checked on resume)
+    RUN/metrics.jsonl    one JSON object per log/validation event
+    RUN/checkpoints/N/   orbax: params, optimizer state, step, data position, together
+
+The train step is a module-level pure function of (params, opt_state, batch, key) built by
+`make_*_step(graphdef, tx, cfg)`; per-step randomness is `fold_in(run_key, step)`, and the data
+order of epoch e is `seed + e`. A run stopped anywhere and resumed therefore replays exactly the
+batches and keys of an uninterrupted run and ends with the same parameters.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from ffan_jax.data.loader import augment_goal, load_split
+from ffan_jax.models import create_model
+from ffan_jax.models.picknet import picknet1_features, picknet2_features
+from ffan_jax.train.losses import flow_error_mm, flow_loss, pick_loss_permutation_min
+
+__all__ = ["load_trained", "make_flownet_step", "make_picknet_step", "train_stage"]
+
+STAGES = ("flownet", "picknet")
+
+
+# ---------------------------------------------------------------------------- steps
+def _graph_arrays(batch):
+    g = batch["graph"]
+    return g._replace(
+        nodes=None, senders=jnp.asarray(g.senders), receivers=jnp.asarray(g.receivers)
+    )
+
+
+def _augment(batch, key, grid: int, aug: dict):
+    """Rotate/translate the batch's goals (vmapped) and relabel them; returns goal, flow."""
+    b = batch["obs"].shape[0]
+    if not aug.get("rotate", False):
+        return batch["goal"], batch["flow"]
+    keys = jax.random.split(key, b)
+    goal, flow, _ = jax.vmap(
+        lambda k, o, g, pv: augment_goal(
+            k, o, g, pv, grid, aug["max_angle_deg"], aug["max_translation"]
+        )
+    )(keys, batch["obs"], batch["goal"], batch["pick_vertex"])
+    return goal, flow
+
+
+def make_flownet_step(graphdef, tx, cfg: dict, grid: int) -> Callable:
+    fcfg = cfg["flownet"]
+
+    def loss_fn(params, graph, batch, key):
+        goal, flow = _augment(batch, key, grid, fcfg["augment"])
+        pred = nnx.merge(graphdef, params)(graph, batch["obs"], goal)
+        loss = flow_loss(pred, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"])
+        return loss, {"loss": loss, "flow_error_mm": flow_error_mm(pred, flow, batch["mask"])}
+
+    @jax.jit
+    def step(params, opt_state, graph, batch, key):
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, graph, batch, key)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    return step
+
+
+def make_flownet_eval(graphdef, cfg: dict, grid: int) -> Callable:
+    fcfg = cfg["flownet"]
+
+    @jax.jit
+    def evaluate(params, graph, batch, key):
+        goal, flow = _augment(batch, key, grid, fcfg["augment"])
+        pred = nnx.merge(graphdef, params)(graph, batch["obs"], goal)
+        return {
+            "loss": flow_loss(pred, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"]),
+            "flow_error_mm": flow_error_mm(pred, flow, batch["mask"]),
+        }
+
+    return evaluate
+
+
+def _picknet_inputs(flow_fn, batch, graph):
+    return flow_fn(graph, batch["obs"], batch["goal"])
+
+
+def make_picknet_step(graphdef, tx, cfg: dict, flow_fn: Callable | None) -> Callable:
+    """flow_fn(graph, obs, goal) -> flow (frozen FlowNet), or None to train on ground truth."""
+    pcfg = cfg["picknet"]
+
+    def forward(params, graph, batch):
+        nets = nnx.merge(graphdef, params)
+        flow = (
+            batch["flow"]
+            if flow_fn is None
+            else jax.lax.stop_gradient(flow_fn(graph, batch["obs"], batch["goal"]))
+        )
+        obs = batch["obs"]
+        b = jnp.arange(obs.shape[0])
+        l1 = nets["picknet1"].logits(graph, picknet1_features(obs, flow))
+        p0 = obs[b, jnp.clip(batch["pick_vertex"][:, 0], 0)]
+        p1 = obs[b, jnp.clip(batch["pick_vertex"][:, 1], 0)]
+        sg = pcfg["gaussian_sigma"]
+        l2a = nets["picknet2"].logits(graph, picknet2_features(obs, flow, p0, sg))
+        l2b = nets["picknet2"].logits(graph, picknet2_features(obs, flow, p1, sg))
+        return l1, l2a, l2b, flow
+
+    def loss_fn(params, graph, batch):
+        l1, l2a, l2b, _ = forward(params, graph, batch)
+        loss = pick_loss_permutation_min(
+            l1,
+            l2a,
+            l2b,
+            batch["obs"],
+            batch["pick_vertex"],
+            batch["arms"],
+            batch["mask"],
+            pcfg["label_sigma"],
+            pcfg["pick_weight"],
+        )
+        return loss, {"loss": loss}
+
+    @jax.jit
+    def step(params, opt_state, graph, batch, key):
+        del key  # PickNet trains on unaugmented samples
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, graph, batch)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    @jax.jit
+    def evaluate(params, graph, batch, key):
+        del key
+        loss, _ = loss_fn(params, graph, batch)
+        nets = nnx.merge(graphdef, params)
+        l1, _, _, flow = forward(params, graph, batch)
+        obs = batch["obs"]
+        b = jnp.arange(obs.shape[0])
+        pick1 = obs[b, jnp.argmax(l1, -1)]  # (B, 3)
+        gt = obs[b[:, None], jnp.clip(batch["pick_vertex"], 0)]  # (B, 2, 3)
+        d = jnp.linalg.norm(gt - pick1[:, None], axis=-1)  # (B, 2)
+        d = jnp.where(batch["arms"], d, jnp.inf)
+        hit1 = jnp.min(d, -1) < 0.02
+        # Net 2, conditioned on the predicted pick 1, must find the other arm's pick.
+        l2 = nets["picknet2"].logits(
+            graph, picknet2_features(obs, flow, pick1, pcfg["gaussian_sigma"])
+        )
+        pick2 = obs[b, jnp.argmax(l2, -1)]
+        other = jnp.where(d[:, 0] <= d[:, 1], 1, 0)
+        d2 = jnp.linalg.norm(gt[b, other] - pick2, axis=-1)
+        both = batch["arms"][:, 1] & hit1
+        m = batch["mask"]
+        acc1 = jnp.sum(hit1 * m) / jnp.maximum(jnp.sum(m), 1)
+        acc2 = jnp.sum((d2 < 0.02) * both * m) / jnp.maximum(jnp.sum(both * m), 1)
+        return {"loss": loss, "pick1_accuracy": acc1, "pick2_accuracy": acc2}
+
+    return step, evaluate
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def _manager(run_dir: str, keep: int = 3) -> ocp.CheckpointManager:
+    return ocp.CheckpointManager(
+        os.path.abspath(os.path.join(run_dir, "checkpoints")),
+        options=ocp.CheckpointManagerOptions(
+            max_to_keep=keep, create=True, enable_async_checkpointing=False
+        ),
+    )
+
+
+def _save(mgr, step: int, params, opt_state, position: dict) -> None:
+    mgr.save(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardSave({"params": params, "opt_state": opt_state}),
+            position=ocp.args.JsonSave(position),
+        ),
+    )
+    mgr.wait_until_finished()
+
+
+def _restore(mgr, step: int, params, opt_state):
+    try:
+        out = mgr.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore({"params": params, "opt_state": opt_state}),
+                position=ocp.args.JsonRestore(),
+            ),
+        )
+    except Exception as e:  # orbax raises many types for truncated or foreign files
+        raise ValueError(
+            f"checkpoint {mgr.directory}/{step} is unreadable or does not match "
+            f"the model: {type(e).__name__}: {str(e)[:300]}"
+        ) from e
+    return out["state"]["params"], out["state"]["opt_state"], out["position"]
+
+
+def _stage_config(cfg: dict, stage: str) -> dict:
+    keep = {"seed", "data", stage}
+    if stage == "picknet":
+        keep.add("flownet")
+    return {k: v for k, v in cfg.items() if k in keep}
+
+
+def _check_run_config(run_dir: str, cfg: dict, stage: str, resume: bool) -> None:
+    path = os.path.join(run_dir, "config.json")
+    want = _stage_config(cfg, stage)
+    if os.path.exists(path):
+        with open(path) as f:
+            have = json.load(f)
+        if have != want:
+            diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+            raise ValueError(
+                f"{path} was written by a different config (differs in {diff}); "
+                "use another run directory"
+            )
+        if not resume and os.path.isdir(os.path.join(run_dir, "checkpoints")):
+            raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it")
+    os.makedirs(run_dir, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(want, f, indent=1, sort_keys=True)
+
+
+def load_trained(run_dir: str, stage: str, step: int | None = None):
+    """Rebuild a stage's model(s) from RUN/config.json and restore the latest (or given) step.
+
+    Returns (model, config): a FlowNet3D, or {"picknet1", "picknet2"} for the pick stage.
+    """
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no trained run at {run_dir} (missing config.json)")
+    with open(path) as f:
+        cfg = json.load(f)
+    if stage not in cfg:
+        raise ValueError(f"{run_dir} holds no {stage} stage (config has {sorted(cfg)})")
+    model = _build(stage, cfg)
+    graphdef, params = nnx.split(model)
+    mgr = _manager(run_dir)
+    step = mgr.latest_step() if step is None else step
+    if step is None:
+        raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
+    tx = _optimizer(cfg[stage])
+    params, _, _ = _restore(mgr, step, params, tx.init(params))
+    return nnx.merge(graphdef, params), cfg
+
+
+def _build(stage: str, cfg: dict):
+    seed = cfg["seed"]
+    if stage == "flownet":
+        return create_model("flownet", cfg["flownet"]["model"], seed=seed)
+    if stage == "picknet":
+        m = cfg["picknet"]["model"]
+        return nnx.Dict(
+            {
+                "picknet1": create_model("picknet1", m, seed=seed + 1),
+                "picknet2": create_model("picknet2", m, seed=seed + 2),
+            }
+        )
+    raise ValueError(f"unknown stage {stage!r}; choose from {list(STAGES)}")
+
+
+def _optimizer(scfg: dict):
+    sched = optax.warmup_cosine_decay_schedule(
+        0.0,
+        scfg["lr"],
+        scfg["warmup_steps"],
+        max(scfg["steps"], scfg["warmup_steps"] + 1),
+        end_value=scfg["lr"] * 0.05,
+    )
+    return optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(sched, weight_decay=1e-5))
+
+
+# ---------------------------------------------------------------------------- loop
+class _Logger:
+    def __init__(self, run_dir: str):
+        self.path = os.path.join(run_dir, "metrics.jsonl")
+        self.tb = None
+        try:  # TensorBoard when installed; the JSONL log is always written
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(os.path.join(run_dir, "tb"))
+        except ImportError:
+            pass
+
+    def write(self, step: int, kind: str, metrics: dict) -> None:
+        row = {
+            "step": step,
+            "kind": kind,
+            "time": time.time(),
+            **{k: float(v) for k, v in metrics.items()},
+        }
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self.tb is not None:
+            for k, v in metrics.items():
+                self.tb.add_scalar(f"{kind}/{k}", float(v), step)
+
+
+def train_stage(
+    cfg: dict,
+    run_dir: str,
+    stage: str,
+    *,
+    resume: bool = False,
+    flownet_dir: str | None = None,
+    stop_after: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Train one stage to cfg[stage]["steps"] (or stop early after `stop_after` steps).
+
+    PickNet with flow_input "predicted" needs the trained FlowNet at `flownet_dir`.
+    Returns the last validation metrics.
+    """
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; choose from {list(STAGES)}")
+    scfg = cfg[stage]
+    _check_run_config(run_dir, cfg, stage, resume)
+    train = load_split(cfg["data"]["dir"], "train")
+    val = load_split(cfg["data"]["dir"], "val")
+    grid = train.grid
+    bs = scfg["batch_size"]
+    model = _build(stage, cfg)
+    graphdef, params = nnx.split(model)
+    tx = _optimizer(scfg)
+    opt_state = tx.init(params)
+    if stage == "flownet":
+        step_fn = make_flownet_step(graphdef, tx, cfg, grid)
+        eval_fn = make_flownet_eval(graphdef, cfg, grid)
+    else:
+        flow_fn = None
+        if scfg["flow_input"] == "predicted":
+            if flownet_dir is None:
+                raise ValueError(
+                    "PickNet on predicted flow needs the trained FlowNet (flownet_dir)"
+                )
+            flownet, _ = load_trained(flownet_dir, "flownet")
+            fgd, fparams = nnx.split(flownet)
+            flow_fn = lambda g, o, gl: nnx.merge(fgd, fparams)(g, o, gl)  # noqa: E731
+        elif scfg["flow_input"] != "gt":
+            raise ValueError(f"flow_input must be 'predicted' or 'gt', got {scfg['flow_input']}")
+        step_fn, eval_fn = make_picknet_step(graphdef, tx, cfg, flow_fn)
+
+    mgr = _manager(run_dir)
+    step, epoch, batch_pos = 0, 0, 0
+    if resume and mgr.latest_step() is not None:
+        params, opt_state, pos = _restore(mgr, mgr.latest_step(), params, opt_state)
+        step, epoch, batch_pos = pos["step"], pos["epoch"], pos["batch"]
+    run_key = jax.random.PRNGKey(cfg["seed"])
+    log = _Logger(run_dir)
+    total = scfg["steps"] if stop_after is None else min(scfg["steps"], step + stop_after)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=scfg["steps"], initial=step, desc=f"train {stage}", unit="step")
+    last_val: dict = {}
+    t0, n0 = time.perf_counter(), step
+
+    def validate():
+        rows = []
+        for i, vb in enumerate(val.batches(bs, shuffle=False, drop_last=False)):
+            vk = jax.random.fold_in(jax.random.PRNGKey(cfg["seed"] + 1), i)
+            rows.append(
+                (
+                    float(vb["mask"].sum()),
+                    {
+                        k: float(v)
+                        for k, v in eval_fn(params, _graph_arrays(vb), _jaxify(vb), vk).items()
+                    },
+                )
+            )
+        w = sum(r[0] for r in rows)
+        return {k: sum(r[0] * r[1][k] for r in rows) / w for k in rows[0][1]}
+
+    while step < total:
+        for batch in train.batches(bs, shuffle=True, seed=cfg["seed"] + epoch, start=batch_pos):
+            key = jax.random.fold_in(run_key, step)
+            params, opt_state, metrics = step_fn(
+                params, opt_state, _graph_arrays(batch), _jaxify(batch), key
+            )
+            step += 1
+            batch_pos += 1
+            if step % scfg["log_every"] == 0 or step == total:
+                m = {k: float(v) for k, v in metrics.items()}
+                if not np.isfinite(m["loss"]):
+                    raise FloatingPointError(f"{stage} loss became {m['loss']} at step {step}")
+                rate = (step - n0) * bs / (time.perf_counter() - t0)
+                log.write(step, "train", {**m, "samples_per_second": rate})
+                if bar is not None:
+                    bar.set_postfix(loss=f"{m['loss']:.4g}", samples_s=f"{rate:.1f}")
+            if step % scfg["eval_every"] == 0 or step == scfg["steps"]:
+                last_val = validate()
+                log.write(step, "val", last_val)
+            if step % scfg["ckpt_every"] == 0 or step == total:
+                _save(
+                    mgr, step, params, opt_state, {"step": step, "epoch": epoch, "batch": batch_pos}
+                )
+            if bar is not None:
+                bar.update(1)
+            if step >= total:
+                break
+        else:
+            epoch += 1
+            batch_pos = 0
+    if bar is not None:
+        bar.close()
+    mgr.close()
+    return last_val
+
+
+def _jaxify(batch: dict) -> dict:
+    return {k: jnp.asarray(v) for k, v in batch.items() if k != "graph"}

@@ -1,0 +1,139 @@
+"""Model shapes, permutation equivariance, rotation, padding invariance, and the factory."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ffan_jax.data.loader import batch_graph
+from ffan_jax.models import create_model
+from ffan_jax.models.attention import attend
+from ffan_jax.sim import ClothConfig, ClothSim
+
+GRID = 6
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    sim = ClothSim(ClothConfig(grid=GRID))
+    return sim.flat_positions.astype(np.float32), sim.edges
+
+
+def _clouds(flat, b, seed=0):
+    rng = np.random.default_rng(seed)
+    obs = np.stack([flat + 0.01 * rng.standard_normal(flat.shape) for _ in range(b)])
+    goal = obs + rng.uniform(-0.05, 0.05, (b, 1, 3)) + 0.005 * rng.standard_normal(obs.shape)
+    return obs.astype(np.float32), goal.astype(np.float32)
+
+
+@pytest.mark.parametrize("name,features", [("flownet", 3), ("picknet1", 6), ("picknet2", 7)])
+def test_shapes(mesh, name, features):
+    flat, edges = mesh
+    b, n = 3, GRID * GRID
+    g = batch_graph(np.zeros((b, n, 3)), edges)
+    m = create_model(name, {"width": 16, "heads": 2})
+    x = jnp.ones((b, n, features))
+    if name == "flownet":
+        out = m(g, x, x + 0.1)
+        assert out.shape == (b, n, 3)
+    else:
+        assert m(g, x).shape == (b, n) and m.logits(g, x).shape == (b, n)
+        assert jnp.all((m(g, x) >= 0) & (m(g, x) <= 1))
+
+
+def test_factory_rejects_unknown():
+    with pytest.raises(ValueError, match="unknown model"):
+        create_model("flownet9", {})
+    with pytest.raises(ValueError, match="unknown model config"):
+        create_model("flownet", {"depth": 3})
+    with pytest.raises(ValueError, match="divisible"):
+        create_model("flownet", {"width": 10, "heads": 4})
+
+
+def test_flownet_permutation_equivariance(mesh):
+    flat, edges = mesh
+    n = GRID * GRID
+    obs, goal = _clouds(flat, 2)
+    m = create_model("flownet", {"width": 16, "heads": 2})
+    base = np.asarray(m(batch_graph(obs, edges), obs, goal))
+    perm = np.random.default_rng(1).permutation(n)
+    inv = np.argsort(perm)
+    # Relabel node k as inv[k]: positions move to new slots, edges are renamed.
+    pedges = inv[edges]
+    out = np.asarray(m(batch_graph(obs[:, perm], pedges), obs[:, perm], goal[:, perm]))
+    np.testing.assert_allclose(out, base[:, perm], atol=2e-5)
+
+
+def test_picknet_permutation_equivariance(mesh):
+    flat, edges = mesh
+    n = GRID * GRID
+    obs, goal = _clouds(flat, 2)
+    x = np.concatenate([obs, goal - obs], -1)
+    m = create_model("picknet1", {"width": 16, "heads": 2})
+    base = np.asarray(m(batch_graph(obs, edges), x))
+    perm = np.random.default_rng(2).permutation(n)
+    out = np.asarray(m(batch_graph(obs, np.argsort(perm)[edges]), x[:, perm]))
+    np.testing.assert_allclose(out, base[:, perm], atol=2e-5)
+
+
+def test_rotation_runs_and_equivariance_is_measured(mesh):
+    """Both clouds rotated about z: the model runs and stays finite. It is not equivariant by
+    construction (positions are raw features); the error is measured, not required to vanish."""
+    flat, edges = mesh
+    obs, goal = _clouds(flat, 2)
+    m = create_model("flownet", {"width": 16, "heads": 2})
+    g = batch_graph(obs, edges)
+    f0 = np.asarray(m(g, obs, goal))
+    a = np.pi / 3
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], np.float32)
+    f1 = np.asarray(m(g, obs @ rot.T, goal @ rot.T))
+    assert np.all(np.isfinite(f1))
+    target = (goal - obs) @ rot.T
+    from ffan_jax.train.losses import flow_loss
+
+    loss = flow_loss(
+        jnp.asarray(f1), jnp.asarray(target), jnp.array([[0, -1], [1, 2]]), jnp.ones(2)
+    )
+    assert np.isfinite(float(loss))
+    err = np.abs(f1 - f0 @ rot.T).mean()
+    print(f"untrained FlowNet equivariance error under a 60 deg turn: {err * 1000:.3f} mm")
+
+
+def test_padding_invariance(mesh):
+    flat, edges = mesh
+    n = GRID * GRID
+    obs, goal = _clouds(flat, 2)
+    m = create_model("flownet", {"width": 16, "heads": 2})
+    p = create_model("picknet2", {"width": 16, "heads": 2})
+    base = np.asarray(m(batch_graph(obs, edges), obs, goal))
+    x = np.concatenate([obs, goal - obs, np.ones((2, n, 1), np.float32)], -1)
+    pbase = np.asarray(p(batch_graph(obs, edges), x))
+    # Pad each cloud with 7 junk nodes (huge coordinates) and junk edges among them.
+    pad = 7
+    junk = np.full((2, pad, 3), 50.0, np.float32)
+    obs_p, goal_p = np.concatenate([obs, junk], 1), np.concatenate([goal, -junk], 1)
+    extra = np.array([[n + i, n + (i + 1) % pad] for i in range(pad)] + [[0, n], [n + 1, 3]])
+    edges_p = np.concatenate([edges, extra])
+    mask = np.concatenate([np.ones((2, n)), np.zeros((2, pad))], 1).astype(np.float32)
+    gp = batch_graph(obs_p, edges_p)
+    out = np.asarray(m(gp, obs_p, goal_p, node_mask=mask))
+    np.testing.assert_allclose(out[:, :n], base, atol=2e-5)
+    assert np.all(out[:, n:] == 0)
+    xp = np.concatenate([x, np.full((2, pad, 7), 9.0, np.float32)], 1)
+    pout = np.asarray(p(gp, xp, node_mask=mask))
+    np.testing.assert_allclose(pout[:, :n], pbase, atol=2e-5)
+    assert np.all(pout[:, n:] < 1e-6)
+
+
+@pytest.mark.parametrize("block", [7, 16])
+def test_blocked_attention_equals_plain(block):
+    rng = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(rng.standard_normal((2, 37, 2, 8)), jnp.float32) for _ in range(3))
+    mask = jnp.asarray(rng.random((2, 37)) > 0.2, jnp.float32)
+    ref = attend(q, k, v, 0, mask)
+    np.testing.assert_allclose(attend(q, k, v, block, mask), ref, atol=1e-5)
+    f = lambda q, k, v, b: jnp.sum(attend(q, k, v, b, mask) ** 2)  # noqa: E731
+    g0 = jax.grad(f, argnums=(0, 1, 2))(q, k, v, 0)
+    g1 = jax.grad(f, argnums=(0, 1, 2))(q, k, v, block)
+    for a, b in zip(g0, g1, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-4)

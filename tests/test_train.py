@@ -1,0 +1,150 @@
+"""Training: losses, a NaN-free step, overfitting, checkpoint round trip and exact resume."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from ffan_jax.data.generate import ActionConfig, DataConfig, generate
+from ffan_jax.data.loader import load_split
+from ffan_jax.train.config import apply_overrides, load_config
+from ffan_jax.train.losses import pick_loss_permutation_min
+from ffan_jax.train.trainer import _graph_arrays, load_trained, train_stage
+
+
+@pytest.fixture(scope="module")
+def cfg(tmp_path_factory):
+    d = str(tmp_path_factory.mktemp("tds"))
+    generate(
+        DataConfig(
+            seed=7,
+            grid=10,
+            episodes={"train": 6, "val": 2, "test": 0},
+            episodes_per_shard=2,
+            action=ActionConfig(min_actions=1, max_actions=2),
+        ),
+        d,
+        workers=1,
+    )
+    c = load_config("test")
+    c["data"]["dir"] = d
+    return c
+
+
+def _params(run_dir, stage):
+    model, _ = load_trained(run_dir, stage)
+    return jax.tree.leaves(nnx.state(model, nnx.Param))
+
+
+def test_every_experiment_config_composes():
+    for name in os.listdir("experiments"):
+        if name.endswith(".py"):
+            c = load_config(os.path.join("experiments", name))
+            assert {"seed", "data", "flownet", "picknet"} <= set(c), name
+    c = apply_overrides(load_config("test"), ["flownet.lr=0.5", "picknet.flow_input=gt"])
+    assert c["flownet"]["lr"] == 0.5 and c["picknet"]["flow_input"] == "gt"
+    with pytest.raises(ValueError, match="unknown config field"):
+        apply_overrides(c, ["flownet.lrr=1"])
+
+
+def test_permutation_min_pick_loss():
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.uniform(-0.1, 0.1, (2, 20, 3)), jnp.float32)
+    l1, la, lb = (jnp.asarray(rng.standard_normal((2, 20)), jnp.float32) for _ in range(3))
+    pv = jnp.array([[3, 11], [5, -1]])
+    arms = pv >= 0
+    mask = jnp.ones(2)
+    loss = pick_loss_permutation_min(l1, la, lb, obs, pv, arms, mask, 0.02, 10.0)
+    # Swapping the arms (and net 2's conditioning with them) leaves the loss unchanged.
+    swapped = jnp.array([[11, 3], [5, -1]])
+    loss2 = pick_loss_permutation_min(l1, lb, la, obs, swapped, swapped >= 0, mask, 0.02, 10.0)
+    np.testing.assert_allclose(float(loss), float(loss2), rtol=1e-6)
+    # A single-arm sample ignores net 2 entirely.
+    only = pick_loss_permutation_min(
+        l1, la * 0 + 5, lb * 0 - 5, obs, pv, arms, jnp.array([0.0, 1.0]), 0.02, 10.0
+    )
+    only2 = pick_loss_permutation_min(l1, la, lb, obs, pv, arms, jnp.array([0.0, 1.0]), 0.02, 10.0)
+    np.testing.assert_allclose(float(only), float(only2), rtol=1e-6)
+
+
+def test_train_resume_and_round_trip(cfg, tmp_path):
+    full, part = str(tmp_path / "full"), str(tmp_path / "part")
+    val = train_stage(cfg, full, "flownet", progress=False)
+    assert np.isfinite(val["flow_error_mm"]) and np.isfinite(val["loss"])
+    # Stop after 13 steps (mid-epoch, between checkpoints), then resume to the end.
+    c = apply_overrides(cfg, ["flownet.ckpt_every=13"])
+    c2 = json.loads(json.dumps(c))
+    train_stage(c2, part, "flownet", progress=False, stop_after=13)
+    with pytest.raises(ValueError, match="--resume"):
+        train_stage(c2, part, "flownet", progress=False)
+    train_stage(c2, part, "flownet", progress=False, resume=True)
+    for a, b in zip(_params(full, "flownet"), _params(part, "flownet"), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # Round trip: a restored model gives the same outputs as the one in memory.
+    model, _ = load_trained(full, "flownet")
+    ds = load_split(cfg["data"]["dir"], "val")
+    batch = next(ds.batches(2, shuffle=False))
+    out1 = model(_graph_arrays(batch), jnp.asarray(batch["obs"]), jnp.asarray(batch["goal"]))
+    again, _ = load_trained(full, "flownet")
+    out2 = again(_graph_arrays(batch), jnp.asarray(batch["obs"]), jnp.asarray(batch["goal"]))
+    np.testing.assert_array_equal(np.asarray(out1), np.asarray(out2))
+    assert np.all(np.isfinite(np.asarray(out1)))
+    # A config that does not match the run is refused with a clear error.
+    with pytest.raises(ValueError, match="different config"):
+        train_stage(
+            apply_overrides(cfg, ["flownet.lr=0.1"]), full, "flownet", progress=False, resume=True
+        )
+    # PickNet on the trained FlowNet's predicted flow: runs, no NaN, metrics in range.
+    pv = train_stage(cfg, str(tmp_path / "pick"), "picknet", flownet_dir=full, progress=False)
+    assert np.isfinite(pv["loss"]) and 0 <= pv["pick1_accuracy"] <= 1
+    lines = open(tmp_path / "pick" / "metrics.jsonl").read().splitlines()
+    assert any(json.loads(row)["kind"] == "val" for row in lines)
+
+
+def test_overfit_one_batch(cfg, tmp_path):
+    """FlowNet fits 4 fixed samples to under 12 mm mean flow error (about 110 mm untrained), and
+    PickNet (on ground-truth
+    flow) finds every first pick, within a few hundred CPU steps."""
+    d = cfg["data"]["dir"]
+    c = apply_overrides(
+        cfg,
+        [
+            "flownet.steps=2000",
+            "flownet.lr=0.003",
+            "flownet.warmup_steps=20",
+            "flownet.model.width=32",
+            "flownet.pick_weight=1",
+            "flownet.augment.rotate=false",
+            "flownet.eval_every=2000",
+            "flownet.log_every=2000",
+            "flownet.ckpt_every=2000",
+            "picknet.steps=800",
+            "picknet.flow_input=gt",
+            "picknet.model.width=32",
+            "picknet.lr=0.003",
+            "picknet.eval_every=800",
+            "picknet.ckpt_every=800",
+            "picknet.log_every=800",
+        ],
+    )
+    # Overfit on 4 samples: the validation split is the training split.
+    small = str(tmp_path / "four")
+    os.makedirs(small)
+    from ffan_jax.data.shards import read_shard, write_shard
+
+    arrays, meta = read_shard(os.path.join(d, "train-00000.npz"))
+    meta.pop("format_version")
+    keep = {k: (v[:4] if k != "edges" else v) for k, v in arrays.items()}
+    for split in ("train", "val"):
+        write_shard(os.path.join(small, f"{split}-00000.npz"), keep, meta)
+    with open(os.path.join(small, "config.json"), "w") as f:
+        json.dump({"grid": 10}, f)
+    c["data"]["dir"] = small
+    val = train_stage(c, str(tmp_path / "of"), "flownet", progress=False)
+    assert val["flow_error_mm"] < 12.0, val  # from about 110 mm untrained
+    pv = train_stage(c, str(tmp_path / "ofp"), "picknet", progress=False)
+    assert pv["pick1_accuracy"] == 1.0, pv
