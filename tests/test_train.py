@@ -103,6 +103,11 @@ def test_train_resume_and_round_trip(cfg, tmp_path):
     assert np.isfinite(pv["loss"]) and 0 <= pv["pick1_accuracy"] <= 1
     lines = open(tmp_path / "pick" / "metrics.jsonl").read().splitlines()
     assert any(json.loads(row)["kind"] == "val" for row in lines)
+    from ffan_jax.cli import main
+
+    assert main(["plot-train", str(tmp_path / "pick")]) == 0
+    assert (tmp_path / "pick" / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["plot-train", str(tmp_path / "nothing")]) == 2
 
 
 def test_overfit_one_batch(cfg, tmp_path):
