@@ -98,6 +98,21 @@ def test_train_resume_and_round_trip(cfg, tmp_path):
         train_stage(
             apply_overrides(cfg, ["flownet.lr=0.1"]), full, "flownet", progress=False, resume=True
         )
+    # A truncated checkpoint gives a clear error naming it, never a silent fallback.
+    import glob
+    import shutil
+
+    broken = str(tmp_path / "broken")
+    shutil.copytree(full, broken)
+    files = [p for p in glob.glob(os.path.join(broken, "checkpoints", "*", "state", "**", "*"),
+                                  recursive=True) if os.path.isfile(p) and os.path.getsize(p) > 64]
+    for p in files:
+        with open(p, "r+b") as f:
+            f.truncate(16)
+    with pytest.raises(ValueError, match="checkpoint .*broken.* unreadable"):
+        load_trained(broken, "flownet")
+    with pytest.raises(FileNotFoundError, match="missing config.json"):
+        load_trained(str(tmp_path / "nowhere"), "flownet")
     # PickNet on the trained FlowNet's predicted flow: runs, no NaN, metrics in range.
     pv = train_stage(cfg, str(tmp_path / "pick"), "picknet", flownet_dir=full, progress=False)
     assert np.isfinite(pv["loss"]) and 0 <= pv["pick1_accuracy"] <= 1
