@@ -104,8 +104,13 @@ def test_train_resume_and_round_trip(cfg, tmp_path):
 
     broken = str(tmp_path / "broken")
     shutil.copytree(full, broken)
-    files = [p for p in glob.glob(os.path.join(broken, "checkpoints", "*", "state", "**", "*"),
-                                  recursive=True) if os.path.isfile(p) and os.path.getsize(p) > 64]
+    files = [
+        p
+        for p in glob.glob(
+            os.path.join(broken, "checkpoints", "*", "state", "**", "*"), recursive=True
+        )
+        if os.path.isfile(p) and os.path.getsize(p) > 64
+    ]
     for p in files:
         with open(p, "r+b") as f:
             f.truncate(16)
