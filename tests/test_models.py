@@ -137,3 +137,20 @@ def test_blocked_attention_equals_plain(block):
     g1 = jax.grad(f, argnums=(0, 1, 2))(q, k, v, block)
     for a, b in zip(g0, g1, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_segment_softmax_matches_jraph():
+    import jraph
+
+    from ffan_jax.models.gat import segment_softmax
+
+    rng = np.random.default_rng(0)
+    logits = jnp.asarray(rng.standard_normal((40, 3)) * 5, jnp.float32)
+    seg = jnp.asarray(rng.integers(0, 7, 40))
+    np.testing.assert_allclose(
+        segment_softmax(logits, seg, 7), jraph.segment_softmax(logits, seg, 7), atol=1e-6
+    )
+    w = jnp.asarray(rng.standard_normal((40, 3)), jnp.float32)
+    g0 = jax.grad(lambda x: jnp.sum(w * jraph.segment_softmax(x, seg, 7)))(logits)
+    g1 = jax.grad(lambda x: jnp.sum(w * segment_softmax(x, seg, 7)))(logits)
+    np.testing.assert_allclose(g1, g0, atol=1e-5)
