@@ -63,9 +63,9 @@ bench-train: setup bench-peer
 render-fold: setup
 	$(BIN)/ffan render-fold --out fold.png
 
-# The policy, goal sets and bundled checkpoint arrive with issues 3-5.
+# The FFAN policy and the bundled checkpoint arrive with issues 4-5.
 eval-hard: setup
-	@echo "make eval-hard: not available yet: needs the FFAN policy, goal sets and bundled checkpoint (issues 3-5)" >&2
+	@echo "make eval-hard: not available yet: needs the FFAN policy and a bundled checkpoint (issues 4-5)" >&2
 	@exit 2
 
 clean:
