@@ -48,6 +48,7 @@ def _cmd_bench(args) -> None:
             query_block=args.query_block,
             repeats=args.repeats,
             peer=not args.no_reference,
+            devices=args.devices,
         ):
             print(
                 json.dumps(row)
@@ -157,6 +158,11 @@ def _cmd_data(args) -> None:
 
 
 def _cmd_train(args) -> None:
+    if args.host_devices > 1:  # before jax is first imported: one CPU device per core
+        os.environ["XLA_FLAGS"] = (
+            os.environ.get("XLA_FLAGS", "")
+            + f" --xla_force_host_platform_device_count={args.host_devices}"
+        )
     from ffan_jax.train.config import apply_overrides, load_config
     from ffan_jax.train.trainer import train_stage
 
@@ -200,6 +206,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", choices=["sim", "data", "train"])
     b.add_argument("--sides", default="25,40", help="train: cloth sides")
     b.add_argument("--query-block", type=int, default=125, help="train: attention query block")
+    b.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="train: host devices for data parallelism (default: one per core)",
+    )
     b.add_argument("--json", action="store_true", help="one JSON object per line")
     b.add_argument("--grids", default="25,47", help="sim: comma-separated grid sizes")
     b.add_argument("--episodes", type=int, default=8, help="data: episodes per timed run")
@@ -243,6 +255,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--stage", choices=["flownet", "picknet", "all"], default="all")
     t.add_argument("--run-dir", default=None, help="default runs/NAME")
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    t.add_argument(
+        "--host-devices",
+        type=int,
+        default=1,
+        help="CPU devices for data-parallel FlowNet steps (e.g. the core count)",
+    )
     t.set_defaults(func=_cmd_train)
 
     pt = sub.add_parser("plot-train", help="draw a run's loss curves to PNG")

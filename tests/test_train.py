@@ -173,3 +173,39 @@ def test_overfit_one_batch(cfg, tmp_path):
     assert val["flow_error_mm"] < 12.0, val  # from about 110 mm untrained
     pv = train_stage(c, str(tmp_path / "ofp"), "picknet", progress=False)
     assert pv["pick1_accuracy"] == 1.0, pv
+
+
+def test_data_parallel_matches_one_device(cfg, tmp_path):
+    """The FlowNet step sharded over 2 host devices follows the 1-device run within float
+    tolerance (same global batch, same per-sample augmentation keys)."""
+    import subprocess
+    import sys
+
+    c = apply_overrides(
+        cfg,
+        ["flownet.steps=8", "flownet.eval_every=8", "flownet.ckpt_every=8", "flownet.log_every=1"],
+    )
+    one = str(tmp_path / "one")
+    train_stage(c, one, "flownet", progress=False)
+    two = str(tmp_path / "two")
+    code = (
+        "import json, sys; from ffan_jax.train.trainer import train_stage; import jax; "
+        "assert len(jax.devices()) == 2; "
+        f"train_stage(json.loads({json.dumps(json.dumps(c))}), {two!r}, 'flownet', "
+        "progress=False)"
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
+    losses = [
+        [
+            json.loads(r)["loss"]
+            for r in open(os.path.join(d, "metrics.jsonl"))
+            if json.loads(r)["kind"] == "train"
+        ]
+        for d in (one, two)
+    ]
+    np.testing.assert_allclose(losses[0], losses[1], rtol=1e-4)
+    for a, b in zip(_params(one, "flownet"), _params(two, "flownet"), strict=True):
+        # Adam's m / sqrt(v) turns reduction-order noise in near-zero gradients into a sizeable
+        # fraction of a step, so parameters agree to within 5% of the total update budget.
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=0.05 * 3e-3 * 8)

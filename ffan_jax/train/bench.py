@@ -38,10 +38,15 @@ def shear_grid_edges(side: int):
 
 
 def _jax_worker(
-    side: int, batch: int, width: int, heads: int, steps: int, query_block: int
+    side: int, batch: int, width: int, heads: int, steps: int, query_block: int, devices: int = 1
 ) -> dict:
     import resource
     import time
+
+    if devices > 1:  # must precede the first jax import in this process
+        os.environ["XLA_FLAGS"] = (
+            os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}"
+        )
 
     import jax
     import jax.numpy as jnp
@@ -51,7 +56,7 @@ def _jax_worker(
 
     from ffan_jax.data.loader import batch_graph
     from ffan_jax.models import create_model
-    from ffan_jax.train.trainer import make_flownet_step
+    from ffan_jax.train.trainer import data_mesh, make_flownet_step
 
     n = side * side
     cfg = {"flownet": {"pick_weight": 1.0, "augment": {"rotate": False}}}
@@ -59,10 +64,12 @@ def _jax_worker(
     graphdef, params = nnx.split(model)
     tx = optax.adam(1e-4)
     opt_state = tx.init(params)
-    step = make_flownet_step(graphdef, tx, cfg, side)
+    mesh = data_mesh(batch)
+    step = make_flownet_step(graphdef, tx, cfg, side, mesh)
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((batch, n, 3)).astype(np.float32)
-    g = batch_graph(obs, shear_grid_edges(side))
+    local = batch // (mesh.size if mesh is not None else 1)
+    g = batch_graph(obs[:local], shear_grid_edges(side))
     graph = g._replace(
         nodes=None, senders=jnp.asarray(g.senders), receivers=jnp.asarray(g.receivers)
     )
@@ -88,14 +95,15 @@ def _jax_worker(
         "ms_per_step": dt * 1000,
         "samples_per_second": batch / dt,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "devices": 1 if mesh is None else mesh.size,
     }
 
 
-def _run_jax(side, batch, width, heads, steps, query_block) -> dict:
+def _run_jax(side, batch, width, heads, steps, query_block, devices) -> dict:
     code = (
         "import json, sys; from ffan_jax.train.bench import _jax_worker; "
         f"print('RESULT', json.dumps(_jax_worker({side}, {batch}, {width}, {heads}, "
-        f"{steps}, {query_block})))"
+        f"{steps}, {query_block}, {devices})))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     line = [x for x in out.stdout.splitlines() if x.startswith("RESULT")][-1]
@@ -147,10 +155,23 @@ def bench_train(
     query_block: int = 125,
     repeats: int = 3,
     peer: bool = True,
+    devices: int | None = None,
 ):
-    """Yield one result per side: JAX and peer samples/s (medians over `repeats` processes)."""
+    """Yield one result per side: JAX and peer samples/s (medians over `repeats` processes).
+
+    devices: host devices for the JAX side's data-parallel step (default: one per core); the
+    one-device figure is measured too.
+    """
+    devices = devices or os.cpu_count() or 1
     for side in sides:
-        jax_runs = [_run_jax(side, batch, width, heads, steps, query_block) for _ in range(repeats)]
+        jax_runs = [
+            _run_jax(side, batch, width, heads, steps, query_block, devices) for _ in range(repeats)
+        ]
+        one = (
+            [_run_jax(side, batch, width, heads, steps, query_block, 1) for _ in range(repeats)]
+            if devices > 1
+            else jax_runs
+        )
         row = {
             "side": side,
             "nodes": side * side,
@@ -161,6 +182,10 @@ def bench_train(
             "jax_samples_per_second": statistics.median(r["samples_per_second"] for r in jax_runs),
             "jax_ms_per_step": statistics.median(r["ms_per_step"] for r in jax_runs),
             "jax_peak_rss_mb": max(r["peak_rss_mb"] for r in jax_runs),
+            "jax_devices": jax_runs[0]["devices"],
+            "jax_one_device_samples_per_second": statistics.median(
+                r["samples_per_second"] for r in one
+            ),
         }
         peer_runs = (
             [_run_peer(side, batch, width, heads, 20) for _ in range(repeats)] if peer else [None]

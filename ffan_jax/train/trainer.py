@@ -24,8 +24,10 @@ import numpy as np
 import optax
 import orbax.checkpoint as ocp
 from flax import nnx
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
-from ffan_jax.data.loader import augment_goal, load_split
+from ffan_jax.data.loader import augment_goal, batch_graph, load_split
 from ffan_jax.models import create_model
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.train.losses import flow_error_mm, flow_loss, pick_loss_permutation_min
@@ -43,12 +45,14 @@ def _graph_arrays(batch):
     )
 
 
-def _augment(batch, key, grid: int, aug: dict):
-    """Rotate/translate the batch's goals (vmapped) and relabel them; returns goal, flow."""
-    b = batch["obs"].shape[0]
+def _augment(batch, keys, grid: int, aug: dict):
+    """Rotate/translate the batch's goals (vmapped) and relabel them; returns goal, flow.
+
+    keys: (B, 2) one PRNG key per sample, so a sample's augmentation does not depend on how the
+    batch is split across devices.
+    """
     if not aug.get("rotate", False):
         return batch["goal"], batch["flow"]
-    keys = jax.random.split(key, b)
     goal, flow, _ = jax.vmap(
         lambda k, o, g, pv: augment_goal(
             k, o, g, pv, grid, aug["max_angle_deg"], aug["max_translation"]
@@ -57,18 +61,43 @@ def _augment(batch, key, grid: int, aug: dict):
     return goal, flow
 
 
-def make_flownet_step(graphdef, tx, cfg: dict, grid: int) -> Callable:
+def data_mesh(batch_size: int) -> Mesh | None:
+    """A 1-D 'data' mesh over all local devices, or None for one device (or an indivisible
+    batch). On a CPU, `--xla_force_host_platform_device_count=K` in XLA_FLAGS gives K devices,
+    one per core: XLA keeps a single device's fused element-wise work on one thread."""
+    devices = jax.devices()
+    if len(devices) < 2 or batch_size % len(devices):
+        return None
+    return Mesh(np.array(devices), ("data",))
+
+
+def make_flownet_step(graphdef, tx, cfg: dict, grid: int, mesh: Mesh | None = None) -> Callable:
+    """The FlowNet train step. With a mesh, the batch is split over its 'data' axis (params
+    replicated) and gradients are averaged with pmean; `graph` is then one device's share
+    (batch_size / devices graphs), identical on every device since all clouds share one mesh."""
     fcfg = cfg["flownet"]
 
-    def loss_fn(params, graph, batch, key):
-        goal, flow = _augment(batch, key, grid, fcfg["augment"])
+    def loss_fn(params, graph, batch, keys):
+        goal, flow = _augment(batch, keys, grid, fcfg["augment"])
         pred = nnx.merge(graphdef, params)(graph, batch["obs"], goal)
         loss = flow_loss(pred, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"])
         return loss, {"loss": loss, "flow_error_mm": flow_error_mm(pred, flow, batch["mask"])}
 
+    grads_fn = jax.grad(loss_fn, has_aux=True)
+    if mesh is not None:
+
+        def local(params, graph, batch, keys):
+            grads, metrics = jax.grad(loss_fn, has_aux=True)(params, graph, batch, keys)
+            return jax.lax.pmean(grads, "data"), jax.lax.pmean(metrics, "data")
+
+        grads_fn = jax.shard_map(
+            local, mesh=mesh, in_specs=(P(), P(), P("data"), P("data")), out_specs=(P(), P())
+        )
+
     @jax.jit
     def step(params, opt_state, graph, batch, key):
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, graph, batch, key)
+        keys = jax.random.split(key, batch["obs"].shape[0])
+        grads, metrics = grads_fn(params, graph, batch, keys)
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, metrics
 
@@ -80,7 +109,8 @@ def make_flownet_eval(graphdef, cfg: dict, grid: int) -> Callable:
 
     @jax.jit
     def evaluate(params, graph, batch, key):
-        goal, flow = _augment(batch, key, grid, fcfg["augment"])
+        keys = jax.random.split(key, batch["obs"].shape[0])
+        goal, flow = _augment(batch, keys, grid, fcfg["augment"])
         pred = nnx.merge(graphdef, params)(graph, batch["obs"], goal)
         return {
             "loss": flow_loss(pred, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"]),
@@ -332,8 +362,14 @@ def train_stage(
     graphdef, params = nnx.split(model)
     tx = _optimizer(scfg)
     opt_state = tx.init(params)
+    mesh = data_mesh(bs) if stage == "flownet" else None
+    # Every cloud shares one mesh, so the graph of one device's share of the batch is fixed.
+    local_bs = bs // (mesh.size if mesh is not None else 1)
+    step_graph = _graph_arrays(
+        {"graph": batch_graph(np.zeros((local_bs, train.num_vertices, 3), np.float32), train.edges)}
+    )
     if stage == "flownet":
-        step_fn = make_flownet_step(graphdef, tx, cfg, grid)
+        step_fn = make_flownet_step(graphdef, tx, cfg, grid, mesh)
         eval_fn = make_flownet_eval(graphdef, cfg, grid)
     else:
         flow_fn = None
@@ -384,9 +420,7 @@ def train_stage(
     while step < total:
         for batch in train.batches(bs, shuffle=True, seed=cfg["seed"] + epoch, start=batch_pos):
             key = jax.random.fold_in(run_key, step)
-            params, opt_state, metrics = step_fn(
-                params, opt_state, _graph_arrays(batch), _jaxify(batch), key
-            )
+            params, opt_state, metrics = step_fn(params, opt_state, step_graph, _jaxify(batch), key)
             step += 1
             batch_pos += 1
             if step % scfg["log_every"] == 0 or step == total:
