@@ -7,7 +7,6 @@ measured on the same machine at the same time. Prints one JSON object per config
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
 import os
 import statistics
@@ -62,7 +61,7 @@ def folds_per_second(cfg: ClothConfig, workers: int, folds_per_worker: int = 2) 
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers) as pool:
         # Warm the pool (imports, model compile) before timing.
-        pool.map(_fold_worker, [(dataclasses.replace(cfg), 0)] * workers)
+        pool.map(_fold_worker, [(cfg, 0)] * workers)
         t0 = time.perf_counter()
         done = sum(pool.map(_fold_worker, [(cfg, folds_per_worker)] * workers))
         return done / (time.perf_counter() - t0)

@@ -120,10 +120,6 @@ def make_flownet_eval(graphdef, cfg: dict, grid: int) -> Callable:
     return evaluate
 
 
-def _picknet_inputs(flow_fn, batch, graph):
-    return flow_fn(graph, batch["obs"], batch["goal"])
-
-
 def make_picknet_step(graphdef, tx, cfg: dict, flow_fn: Callable | None) -> Callable:
     """flow_fn(graph, obs, goal) -> flow (frozen FlowNet), or None to train on ground truth."""
     pcfg = cfg["picknet"]
