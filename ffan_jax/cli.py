@@ -58,6 +58,24 @@ def _cmd_bench(args) -> None:
                 ),
                 flush=True,
             )
+    elif args.what == "ransac":
+        from ffan_jax.align.bench import bench_ransac
+
+        for row in bench_ransac(
+            n=args.points,
+            hypotheses=[int(m) for m in args.hypotheses.split(",")],
+            eps=args.eps,
+            repeats=args.repeats if args.repeats != 3 else 30,
+            open3d=not args.no_reference,
+        ):
+            _print_row(row, args.json)
+    elif args.what == "policy":
+        from ffan_jax.eval.bench import bench_policy
+
+        _print_row(
+            bench_policy(ckpt=args.ckpt, repeats=args.repeats if args.repeats != 3 else 20),
+            args.json,
+        )
     elif args.what == "data":
         from ffan_jax.data.bench import bench_data
 
@@ -71,6 +89,61 @@ def _cmd_bench(args) -> None:
         )
     else:  # argparse restricts choices
         raise AssertionError(args.what)
+
+
+def _print_row(row: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(row), flush=True)
+    else:
+        print(
+            " ".join(
+                f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                for k, v in row.items()
+                if not isinstance(v, list)
+            ),
+            flush=True,
+        )
+
+
+def _cmd_eval(args) -> None:
+    from tqdm import tqdm
+
+    from ffan_jax.data.goals import GOAL_SETS, load_goal_set
+    from ffan_jax.eval.closed_loop import METHODS, evaluate, format_table, write_results
+
+    sets = list(GOAL_SETS) if args.set == "all" else args.set.split(",")
+    methods = list(METHODS) if args.method == "all" else args.method.split(",")
+    for s in sets:
+        if s not in GOAL_SETS:
+            raise ValueError(f"unknown goal set {s!r}; choose from {list(GOAL_SETS)} or all")
+    for m in methods:
+        if m not in METHODS:
+            raise ValueError(f"unknown method {m!r}; choose from {list(METHODS)} or all")
+    if not os.path.isdir(args.ckpt):
+        raise FileNotFoundError(f"checkpoint directory {args.ckpt} not found")
+    overrides = {} if args.iterations is None else {"iterations": args.iterations}
+    summaries = []
+    for s in sets:
+        gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
+        g = len(gs.names) if args.limit is None else min(args.limit, len(gs.names))
+        total = int(gs.num_steps[:g].sum())
+        for m in methods:
+            with tqdm(total=total, desc=f"eval {s} {m}", unit="action", file=sys.stderr) as bar:
+                res = evaluate(
+                    s,
+                    args.ckpt,
+                    m,
+                    goals_dir=args.goals_dir,
+                    workers=args.workers,
+                    limit=args.limit,
+                    seed=args.seed,
+                    progress=bar.update,
+                    policy_overrides=overrides,
+                )
+            paths = write_results(res, os.path.join(args.out, f"{s}-{m}"))
+            summaries.append(res.summary)
+            tqdm.write(f"wrote {paths['csv']}, {paths['summary']}, {paths['figure']}", sys.stderr)
+    print(format_table(summaries))
 
 
 def _cmd_render_fold(args) -> None:
@@ -203,7 +276,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="benchmarks that print ratios against their references")
-    b.add_argument("what", choices=["sim", "data", "train"])
+    b.add_argument("what", choices=["sim", "data", "train", "ransac", "policy"])
+    b.add_argument("--points", type=int, default=1600, help="ransac: N")
+    b.add_argument("--hypotheses", default="1000,4096,10000", help="ransac: M values")
+    b.add_argument("--eps", type=float, default=0.01, help="ransac: inlier threshold (m)")
+    b.add_argument("--ckpt", default=None, help="policy: checkpoint (default random weights)")
     b.add_argument("--sides", default="25,40", help="train: cloth sides")
     b.add_argument("--query-block", type=int, default=125, help="train: attention query block")
     b.add_argument(
@@ -215,7 +292,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="one JSON object per line")
     b.add_argument("--grids", default="25,47", help="sim: comma-separated grid sizes")
     b.add_argument("--episodes", type=int, default=8, help="data: episodes per timed run")
-    b.add_argument("--repeats", type=int, default=3, help="sim: timed folds; train: processes")
+    b.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="sim: timed folds; train: processes; ransac/policy: timed calls (30/20)",
+    )
     b.add_argument("--workers", type=int, default=None, help="processes for folds/s (all cores)")
     b.add_argument("--self-collision", choices=["on", "off", "both"], default="on")
     b.add_argument("--no-reference", action="store_true", help="skip the reference/peer")
@@ -266,6 +348,18 @@ def build_parser() -> argparse.ArgumentParser:
     pt = sub.add_parser("plot-train", help="draw a run's loss curves to PNG")
     pt.add_argument("run_dir")
     pt.set_defaults(func=_cmd_plot_train)
+
+    e = sub.add_parser("eval", help="closed-loop evaluation of a checkpoint on goal sets")
+    e.add_argument("--set", default="hard", help="aligned, easy, medium, hard, multistep, or all")
+    e.add_argument("--method", default="ffan", help="ffan, ffan-gt, ffan-noalign, or all")
+    e.add_argument("--ckpt", default="checkpoints/ffan", help="holds flownet/ and picknet/")
+    e.add_argument("--out", default="results/eval", help="writes OUT/SET-METHOD/")
+    e.add_argument("--goals-dir", default="datasets/goals")
+    e.add_argument("--workers", type=int, default=None, help="simulator processes (all cores)")
+    e.add_argument("--limit", type=int, default=None, help="only the first N goals")
+    e.add_argument("--iterations", type=int, default=None, help="K of the iterative flow (3)")
+    e.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
+    e.set_defaults(func=_cmd_eval)
 
     g = sub.add_parser("goals", help="evaluation goal sets: build them, or draw one")
     g.add_argument("action", choices=["build", "show"])

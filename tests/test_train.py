@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from ffan_jax.data.generate import ActionConfig, DataConfig, generate
 from ffan_jax.data.loader import load_split
 from ffan_jax.train.config import apply_overrides, load_config
 from ffan_jax.train.losses import pick_loss_permutation_min
@@ -17,21 +16,9 @@ from ffan_jax.train.trainer import _graph_arrays, load_trained, train_stage
 
 
 @pytest.fixture(scope="module")
-def cfg(tmp_path_factory):
-    d = str(tmp_path_factory.mktemp("tds"))
-    generate(
-        DataConfig(
-            seed=7,
-            grid=10,
-            episodes={"train": 6, "val": 2, "test": 0},
-            episodes_per_shard=2,
-            action=ActionConfig(min_actions=1, max_actions=2),
-        ),
-        d,
-        workers=1,
-    )
+def cfg(tiny_data):
     c = load_config("test")
-    c["data"]["dir"] = d
+    c["data"]["dir"] = tiny_data
     return c
 
 

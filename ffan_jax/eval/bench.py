@@ -1,0 +1,99 @@
+"""`ffan bench policy`: latency of one jitted FFAN policy call, and vmapped throughput.
+
+One call is the full policy: K FlowNet passes, RANSAC with M hypotheses, K passes again on the
+aligned goal, PickNet1 and PickNet2. The networks are the default experiment's architecture
+(randomly initialised unless a checkpoint is given: the cost does not depend on the weights).
+Scenes are the hard goal set's goals against the flat start cloth.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import jax
+import numpy as np
+from flax import nnx
+
+from ffan_jax.align.ransac import RansacConfig
+from ffan_jax.data.goals import load_goal_set
+from ffan_jax.eval.closed_loop import load_policy, single_graph
+from ffan_jax.models import create_model
+from ffan_jax.policy import PolicyConfig, make_policy
+from ffan_jax.sim.cloth import ClothConfig, ClothSim
+from ffan_jax.train.config import load_config
+
+__all__ = ["bench_policy"]
+
+
+def _random_policy(cfg: PolicyConfig, exp: str = "default"):
+    c = load_config(exp)
+    flownet = create_model("flownet", c["flownet"]["model"], seed=0)
+    pm = c["picknet"]["model"]
+    picknets = nnx.Dict(
+        {
+            "picknet1": create_model("picknet1", pm, seed=1),
+            "picknet2": create_model("picknet2", pm, seed=2),
+        }
+    )
+    fgd, fp = nnx.split(flownet)
+    pgd, pp = nnx.split(picknets)
+    return make_policy({"flownet": fgd, "picknet": pgd}, cfg), {"flownet": fp, "picknet": pp}
+
+
+def bench_policy(
+    ckpt: str | None = None,
+    iterations: int = 3,
+    hypotheses: int = 4096,
+    batch: int = 16,
+    repeats: int = 20,
+    goals_dir: str = "datasets/goals",
+) -> dict:
+    rc = RansacConfig(hypotheses=hypotheses, in_plane=True)
+    if ckpt:
+        policy, params, _ = load_policy(ckpt, "ffan", iterations=iterations, ransac=rc)
+    else:
+        policy, params = _random_policy(PolicyConfig(iterations=iterations, ransac=rc))
+    gs = load_goal_set(f"{goals_dir}/hard.npz")
+    n = gs.start.shape[1]
+    graph = single_graph(ClothSim(ClothConfig(grid=gs.grid)).edges, n)
+    obs = gs.start.astype(np.float32)
+    goal = gs.final_goals.astype(np.float32)
+    one = jax.jit(policy)
+    many = jax.jit(jax.vmap(policy, in_axes=(None, 0, 0, None, 0)))
+    idx = np.arange(batch) % len(obs)
+
+    def time_it(fn, make_args):
+        jax.block_until_ready(fn(*make_args(0)))
+        ts = []
+        for i in range(repeats):
+            args = make_args(i + 1)
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            ts.append(time.perf_counter() - t0)
+        return ts
+
+    t1 = time_it(
+        one, lambda i: (params, obs[i % len(obs)], goal[i % len(obs)], graph, jax.random.key(i))
+    )
+    tb = time_it(
+        many,
+        lambda i: (params, obs[idx], goal[idx], graph, jax.random.split(jax.random.key(i), batch)),
+    )
+    ms1 = 1e3 * statistics.median(t1)
+    msb = 1e3 * statistics.median(tb)
+    return {
+        "grid": gs.grid,
+        "nodes": n,
+        "iterations": iterations,
+        "hypotheses": hypotheses,
+        "call_ms_median": ms1,
+        "call_ms_all": [round(1e3 * x, 2) for x in t1],
+        "target_ms": 100.0,
+        "batch": batch,
+        "batch_ms_median": msb,
+        "scenes_per_second": batch / (msb / 1e3),
+        "scenes_per_second_single": 1e3 / ms1,
+        "weights": ckpt or "random (default architecture)",
+        "device": jax.devices()[0].platform,
+    }

@@ -1,0 +1,364 @@
+"""Closed-loop evaluation: run a policy against a goal set in the simulator and score it.
+
+For every goal: reset to its start state, then for each sub-goal observe the cloth, ask the
+policy for one action and execute it. The final cloth is scored against the final goal by both
+metrics of `ffan_jax.eval.metrics` (particle distance and the alignment-invariant distance).
+
+Goals advance in lockstep: at each step one vmapped, jitted policy call serves every goal still
+running, and the simulator work of that step is spread over a pool of worker processes (one
+`ClothSim` each), so all local cores are used.
+
+An action that cannot be executed is recorded, never hidden: `noop` (the policy dropped both
+arms), `invalid` (the simulator rejected it, with the reason) or `diverged` (the physics blew
+up; the cloth keeps its state from before the action).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ffan_jax.data.goals import GOAL_SETS, GoalSet, load_goal_set
+from ffan_jax.data.loader import batch_graph
+from ffan_jax.eval.metrics import aligned_distance, particle_distance
+
+__all__ = ["METHODS", "EvalResult", "evaluate", "load_policy", "write_results"]
+
+# ffan: estimated correspondence; ffan-gt: RANSAC on ground-truth correspondence;
+# ffan-noalign: no alignment step (the paper's aligned-goal setting, Table I).
+METHODS = ("ffan", "ffan-gt", "ffan-noalign")
+
+
+# ---------------------------------------------------------------------------- policy loading
+def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
+    """Load a trained FFAN from CKPT/{flownet,picknet} and build its policy.
+
+    Returns (policy, params, info): policy(params, obs, goal, graph, key) -> Action (not yet
+    jitted), and info with the policy config and the checkpoint steps. overrides go to
+    PolicyConfig (e.g. iterations=1).
+    """
+    from flax import nnx
+
+    from ffan_jax.align.ransac import RansacConfig
+    from ffan_jax.policy import PolicyConfig, make_policy
+    from ffan_jax.train.trainer import load_trained
+
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
+    if not os.path.isdir(ckpt_dir):
+        raise FileNotFoundError(f"checkpoint directory {ckpt_dir} not found")
+    flownet, fcfg = load_trained(os.path.join(ckpt_dir, "flownet"), "flownet")
+    picknets, pcfg = load_trained(os.path.join(ckpt_dir, "picknet"), "picknet")
+    if pcfg.get("flownet", {}).get("model") != fcfg["flownet"]["model"]:
+        raise ValueError(
+            f"{ckpt_dir}: the PickNet was trained with a different FlowNet config "
+            f"({pcfg.get('flownet', {}).get('model')} vs {fcfg['flownet']['model']})"
+        )
+    ransac = overrides.pop("ransac", RansacConfig(in_plane=True))
+    cfg = PolicyConfig(
+        align=method != "ffan-noalign",
+        correspondence="gt" if method == "ffan-gt" else "estimated",
+        gaussian_sigma=pcfg["picknet"]["gaussian_sigma"],
+        ransac=ransac,
+        **overrides,
+    )
+    fgd, fparams = nnx.split(flownet)
+    pgd, pparams = nnx.split(picknets)
+    policy = make_policy({"flownet": fgd, "picknet": pgd}, cfg)
+    info = {
+        "ckpt": ckpt_dir,
+        "method": method,
+        "policy": dataclasses.asdict(cfg),
+        "flownet_config": fcfg["flownet"]["model"],
+        "picknet_config": pcfg["picknet"]["model"],
+        "grid": fcfg["data"]["grid"],
+    }
+    return policy, {"flownet": fparams, "picknet": pparams}, info
+
+
+def single_graph(edges: np.ndarray, n: int):
+    """The jraph graph of one cloud of n nodes on the mesh `edges`, with no node features."""
+    g = batch_graph(np.zeros((1, n, 3), np.float32), edges)
+    return g._replace(
+        nodes=None, senders=jnp.asarray(g.senders), receivers=jnp.asarray(g.receivers)
+    )
+
+
+# ---------------------------------------------------------------------------- simulator workers
+_SIM = None
+
+
+def _sim_worker_init(grid: int) -> None:
+    global _SIM
+    from ffan_jax.sim.cloth import ClothConfig, ClothSim
+
+    _SIM = ClothSim(ClothConfig(grid=grid))
+
+
+def _sim_step(task):
+    """(state or start positions, pick, place) -> (state, positions, status, reason)."""
+    from ffan_jax.sim.cloth import SimulationDiverged
+
+    state, start, pick, place = task
+    sim = _SIM
+    if state is None:
+        sim.reset(start)
+    else:
+        sim.set_state(state)
+    if pick is None:
+        return sim.get_state(), sim.positions(), "noop", ""
+    before = sim.get_state()
+    w = sim.cfg.workspace
+    place = place.copy()
+    place[:, :2] = np.clip(place[:, :2], -w, w)  # a place off the table lands at its edge
+    try:
+        sim.pick_and_place(pick, place)
+        status, reason = "ok", ""
+    except SimulationDiverged as e:
+        sim.set_state(before)
+        status, reason = "diverged", str(e)
+    except ValueError as e:
+        sim.set_state(before)
+        status, reason = "invalid", str(e)
+    return sim.get_state(), sim.positions(), status, reason
+
+
+class _InlinePool:
+    """The pool interface on the calling process (workers=1)."""
+
+    def __init__(self, grid):
+        _sim_worker_init(grid)
+
+    def map(self, fn, tasks):
+        return [fn(t) for t in tasks]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+# ---------------------------------------------------------------------------- evaluation
+@dataclasses.dataclass
+class EvalResult:
+    set_name: str
+    rows: list[dict]  # one per goal
+    summary: dict
+    achieved: np.ndarray  # (G, N, 3) final cloth
+    goals: GoalSet
+
+
+def _stats(x) -> dict:
+    x = np.asarray(x, np.float64)
+    return {
+        "mean": float(x.mean()),
+        "std": float(x.std()),
+        "median": float(np.median(x)),
+        "min": float(x.min()),
+        "max": float(x.max()),
+    }
+
+
+def evaluate(
+    set_name: str,
+    ckpt_dir: str,
+    method: str = "ffan",
+    *,
+    goals_dir: str = "datasets/goals",
+    workers: int | None = None,
+    limit: int | None = None,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+    policy_overrides: dict | None = None,
+) -> EvalResult:
+    """Run `method` from the checkpoint at `ckpt_dir` on one goal set (see module docstring).
+
+    progress(n) is called with the number of goal-steps finished after each step.
+    """
+    if set_name not in GOAL_SETS:
+        raise ValueError(f"unknown goal set {set_name!r}; choose from {list(GOAL_SETS)}")
+    gs = load_goal_set(os.path.join(goals_dir, f"{set_name}.npz"))
+    policy, params, info = load_policy(ckpt_dir, method, **(policy_overrides or {}))
+    if info["grid"] != gs.grid:
+        raise ValueError(
+            f"checkpoint {ckpt_dir} was trained on a {info['grid']}x{info['grid']} cloth but "
+            f"goal set {set_name} is {gs.grid}x{gs.grid}"
+        )
+    g_count = len(gs.names) if limit is None else min(limit, len(gs.names))
+    if g_count < 1:
+        raise ValueError("no goals to evaluate (limit < 1)")
+    n = gs.start.shape[1]
+    from ffan_jax.sim.cloth import ClothConfig, ClothSim
+
+    edges = ClothSim(ClothConfig(grid=gs.grid)).edges
+    graph = single_graph(edges, n)
+    batched = jax.jit(jax.vmap(policy, in_axes=(None, 0, 0, None, 0)))
+
+    workers = workers or os.cpu_count() or 1
+    workers = max(1, min(workers, g_count))
+    states = [None] * g_count
+    positions = gs.start[:g_count].astype(np.float64)
+    steps_taken = np.zeros(g_count, np.int32)
+    log = [[] for _ in range(g_count)]
+    policy_seconds = 0.0
+    sim_seconds = 0.0
+    key = jax.random.key(seed)
+    if workers == 1:
+        pool_cm = _InlinePool(gs.grid)
+    else:
+        pool_cm = mp.get_context("spawn").Pool(workers, _sim_worker_init, (gs.grid,))
+    with pool_cm as pool:
+        for s in range(int(gs.num_steps[:g_count].max())):
+            live = np.flatnonzero(gs.num_steps[:g_count] > s)
+            obs = positions[live].astype(np.float32)
+            goal = gs.goals[live, s].astype(np.float32)
+            keys = jax.random.split(jax.random.fold_in(key, s), len(live))
+            t0 = time.perf_counter()
+            act = jax.device_get(batched(params, obs, goal, graph, keys))
+            policy_seconds += time.perf_counter() - t0
+            tasks = []
+            for j, g in enumerate(live):
+                arms = act.arms[j]
+                if arms.any():
+                    tasks.append((states[g], positions[g], act.pick[j], act.place[j]))
+                else:
+                    tasks.append((states[g], positions[g], None, None))
+            t0 = time.perf_counter()
+            out = pool.map(_sim_step, tasks)
+            sim_seconds += time.perf_counter() - t0
+            for j, g in enumerate(live):
+                states[g], positions[g], status, reason = out[j]
+                steps_taken[g] += 1
+                rot = act.rotation[j]
+                log[g].append(
+                    {
+                        "status": status,
+                        "reason": reason,
+                        "arms": int(act.arms[j].sum()),
+                        "rotation_deg": float(np.degrees(np.arctan2(rot[1, 0], rot[0, 0]))),
+                        "inliers": int(act.inliers[j]),
+                    }
+                )
+            if progress is not None:
+                progress(len(live))
+
+    finals = gs.final_goals[:g_count]
+    rows = []
+    for g in range(g_count):
+        pd = float(particle_distance(positions[g], finals[g]))
+        ad = float(aligned_distance(positions[g], finals[g], gs.grid))
+        statuses = [e["status"] for e in log[g]]
+        rows.append(
+            {
+                "goal": str(gs.names[g]),
+                "steps": int(steps_taken[g]),
+                "particle_mm": pd,
+                "aligned_mm": ad,
+                "goal_rotation_deg": float(gs.rotation_deg[g]),
+                "est_rotation_deg": log[g][0]["rotation_deg"],
+                "inliers": log[g][0]["inliers"],
+                "arms": ";".join(str(e["arms"]) for e in log[g]),
+                "status": ";".join(statuses),
+                "reason": " | ".join(e["reason"] for e in log[g] if e["reason"]),
+            }
+        )
+    summary = {
+        "set": set_name,
+        "method": method,
+        "goals": g_count,
+        "particle_mm": _stats([r["particle_mm"] for r in rows]),
+        "aligned_mm": _stats([r["aligned_mm"] for r in rows]),
+        "failed_actions": sum(s != "ok" for r in rows for s in r["status"].split(";")),
+        "policy_seconds": policy_seconds,
+        "sim_seconds": sim_seconds,
+        "workers": workers,
+        "seed": seed,
+        **info,
+    }
+    return EvalResult(set_name, rows, summary, positions, gs)
+
+
+# ---------------------------------------------------------------------------- outputs
+def write_results(res: EvalResult, out_dir: str, figure_goals: int = 6) -> dict:
+    """Write OUT/goals.csv, OUT/summary.json and OUT/goals.png; returns their paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    csv_path = os.path.join(out_dir, "goals.csv")
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(res.rows[0]))
+        w.writeheader()
+        w.writerows(res.rows)
+    json_path = os.path.join(out_dir, "summary.json")
+    with open(json_path, "w") as f:
+        json.dump(res.summary, f, indent=1, sort_keys=True)
+    png_path = os.path.join(out_dir, "goals.png")
+    plot_goal_grid(res, png_path, figure_goals)
+    return {"csv": csv_path, "summary": json_path, "figure": png_path}
+
+
+def plot_goal_grid(res: EvalResult, path: str, count: int = 6) -> None:
+    """Goal (aligned onto the result by the metric's planar fit) against achieved, top-down."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ffan_jax.eval.metrics import _apply_planar, grid_symmetries, planar_kabsch
+
+    g_count = len(res.rows)
+    pick = np.linspace(0, g_count - 1, min(count, g_count)).round().astype(int)
+    fig, axes = plt.subplots(2, len(pick), figsize=(2.4 * len(pick), 5.0), squeeze=False)
+    perms = grid_symmetries(res.goals.grid)
+    for c, g in enumerate(pick):
+        a = res.achieved[g]
+        goal = res.goals.final_goals[g].astype(np.float64)
+        best = None
+        for perm in perms:  # the symmetry and planar motion the aligned metric uses
+            gp = goal[perm]
+            th, t = planar_kabsch(jnp.asarray(gp), jnp.asarray(a))
+            moved = np.asarray(_apply_planar(th, t, jnp.asarray(gp)))
+            err = np.linalg.norm(moved - a, axis=1).mean()
+            if best is None or err < best[0]:
+                best = (err, moved)
+        for r, (pts, title) in enumerate(((best[1], "goal (aligned)"), (a, "achieved"))):
+            ax = axes[r, c]
+            ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=3, cmap="viridis", vmin=0, vmax=0.02)
+            ax.set_aspect("equal")
+            ax.set_xlim(-0.25, 0.25)
+            ax.set_ylim(-0.25, 0.25)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(f"{res.rows[g]['goal'][:22]}\n{title}", fontsize=7)
+            else:
+                ax.set_title(f"{title}: {res.rows[g]['aligned_mm']:.1f} mm", fontsize=7)
+    fig.suptitle(f"{res.summary['method']} on {res.set_name} (colour: height 0-2 cm)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def format_table(summaries: list[dict]) -> str:
+    """A plain-text table of evaluation summaries."""
+    head = (
+        f"{'set':<10} {'method':<13} {'goals':>5} {'particle mm':>19} {'aligned mm':>19} "
+        f"{'failed':>6}"
+    )
+    lines = [head, "-" * len(head)]
+    for s in summaries:
+        pm, am = s["particle_mm"], s["aligned_mm"]
+        lines.append(
+            f"{s['set']:<10} {s['method']:<13} {s['goals']:>5} "
+            f"{pm['mean']:>8.2f} +- {pm['std']:>6.2f} {am['mean']:>8.2f} +- {am['std']:>6.2f} "
+            f"{s['failed_actions']:>6}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,152 @@
+"""The FFAN policy (paper sections III-B to III-D) as pure, jit- and vmap-safe functions.
+
+`iterative_flow` is Alg. 1: K FlowNet passes, each from the observation transported by the flow
+so far, summed. `make_policy` builds one function from (params, obs, goal, graph, key) to an
+`Action`:
+
+1. iterative flow from the observation to the goal;
+2. RANSAC on that flow (or on the ground-truth flow, for "FFAN with GT correspondence") gives
+   T with goal ~ T obs;
+3. the goal is moved by T^-1 onto the observation ("virtual alignment");
+4. iterative flow again, to the aligned goal;
+5. PickNet1 picks p1 (argmax), PickNet2 picks p2 given a Gaussian at p1;
+6. place_k = pick_k + flow at the pick node, in the observation's frame, where the cloth is.
+
+FFN's single-arm rules apply: an arm whose action is shorter than `min_action` is dropped, and
+arm 2 is dropped when the picks are closer than `min_pick_separation`.
+
+The alignment is in-plane by default (rotation about the vertical axis plus a translation):
+both clouds lie on the same table, and a full 3D fit on a nearly flat cloth is poorly
+conditioned in tilt (measured in `ffan bench ransac`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jraph
+from flax import nnx
+
+from ffan_jax.align.ransac import RansacConfig, _ransac
+from ffan_jax.models.picknet import picknet1_features, picknet2_features
+
+__all__ = ["Action", "PolicyConfig", "iterative_flow", "make_policy"]
+
+CORRESPONDENCES = ("estimated", "gt")
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    iterations: int = 3  # K of Alg. 1
+    align: bool = True  # False: the paper's aligned setting (no RANSAC)
+    correspondence: str = "estimated"  # "gt": RANSAC on the index-matched goal - obs
+    ransac: RansacConfig = RansacConfig(in_plane=True)
+    gaussian_sigma: float = 0.02  # m, PickNet2's channel at p1 (match the PickNet config)
+    min_action: float = 0.027  # m; FFN drops an arm whose action is under 10 px (2.7 mm/px)
+    min_pick_separation: float = 0.08  # m; FFN keeps only arm 1 when picks are under 30 px
+
+    def __post_init__(self):
+        if self.iterations < 1:
+            raise ValueError(f"iterations (K) must be >= 1, got {self.iterations}")
+        if self.correspondence not in CORRESPONDENCES:
+            raise ValueError(
+                f"unknown correspondence {self.correspondence!r}; choose from {CORRESPONDENCES}"
+            )
+
+
+class Action(NamedTuple):
+    pick: jax.Array  # (2, 3) pick points, NaN rows for an inactive arm
+    place: jax.Array  # (2, 3) place points = pick + flow, NaN rows for an inactive arm
+    pick_vertex: jax.Array  # (2,) int32 node ids, -1 for an inactive arm
+    arms: jax.Array  # (2,) bool
+    flow: jax.Array  # (N, 3) the flow to the aligned goal (step 4)
+    rotation: jax.Array  # (3, 3) goal ~ rotation @ obs + translation (identity if not aligned)
+    translation: jax.Array  # (3,)
+    inliers: jax.Array  # () int32 RANSAC inlier count (N if not aligned)
+
+
+def iterative_flow(
+    flow_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    obs: jax.Array,
+    goal: jax.Array,
+    iterations: int = 3,
+) -> jax.Array:
+    """Alg. 1: f_bar = sum_k f_k, f_k = flow_fn(obs + f_1 + ... + f_{k-1}, goal).
+
+    flow_fn(obs, goal) -> flow, all (..., N, 3); K = iterations >= 1 (static).
+    """
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+
+    def body(_, carry):
+        c_hat, f_bar = carry
+        f = flow_fn(c_hat, goal)
+        return c_hat + f, f_bar + f
+
+    _, f_bar = jax.lax.fori_loop(0, iterations, body, (obs, jnp.zeros_like(obs)))
+    return f_bar
+
+
+def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable:
+    """graphdefs: {"flownet", "picknet"} NNX graph definitions (from `nnx.split`).
+
+    Returns policy(params, obs, goal, graph, key) -> Action for one scene: params
+    {"flownet", "picknet"} NNX states; obs, goal (N, 3) with goal index-matched for "gt";
+    graph the cloth's jraph.GraphsTuple for one cloud (N nodes). Jit it, or vmap it over
+    (obs, goal, key) with params and graph shared.
+    """
+    fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
+
+    def policy(params, obs, goal, graph: jraph.GraphsTuple, key) -> Action:
+        flownet = nnx.merge(fgd, params["flownet"])
+        picknets = nnx.merge(pgd, params["picknet"])
+        obs = obs.astype(jnp.float32)
+        goal = goal.astype(jnp.float32)
+        n = obs.shape[0]
+
+        def flow_fn(o, g):
+            return flownet(graph, o[None], g[None])[0]  # (N, 3)
+
+        if cfg.align:
+            if cfg.correspondence == "gt":
+                corr = goal - obs
+            else:
+                corr = iterative_flow(flow_fn, obs, goal, cfg.iterations)
+            res = _ransac(obs, corr, key, None, cfg.ransac)
+            rot, trans, inl = res.rotation, res.translation, res.score
+            goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
+        else:
+            rot, trans, inl = jnp.eye(3), jnp.zeros(3), jnp.int32(n)
+            goal_aligned = goal
+        flow = iterative_flow(flow_fn, obs, goal_aligned, cfg.iterations)  # (N, 3)
+
+        l1 = picknets["picknet1"].logits(graph, picknet1_features(obs[None], flow[None]))[0]
+        v1 = jnp.argmax(l1)
+        p1 = obs[v1]
+        f2 = picknet2_features(obs[None], flow[None], p1[None], cfg.gaussian_sigma)
+        l2 = picknets["picknet2"].logits(graph, f2)[0]
+        v2 = jnp.argmax(l2)
+
+        verts = jnp.stack([v1, v2]).astype(jnp.int32)  # (2,)
+        pick = obs[verts]  # (2, 3)
+        place = pick + flow[verts]
+        long_enough = jnp.linalg.norm(flow[verts, :2], axis=-1) >= cfg.min_action  # (2,)
+        apart = (jnp.linalg.norm(pick[0, :2] - pick[1, :2]) >= cfg.min_pick_separation) & (v1 != v2)
+        arms = long_enough & jnp.array([True, True]).at[1].set(apart)
+        nan = jnp.full((2, 3), jnp.nan)
+        return Action(
+            pick=jnp.where(arms[:, None], pick, nan),
+            place=jnp.where(arms[:, None], place, nan),
+            pick_vertex=jnp.where(arms, verts, -1),
+            arms=arms,
+            flow=flow,
+            rotation=rot,
+            translation=trans,
+            inliers=inl,
+        )
+
+    return policy

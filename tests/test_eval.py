@@ -1,0 +1,97 @@
+"""Closed-loop evaluation end to end with a test checkpoint, and its error paths."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from ffan_jax.eval.closed_loop import evaluate, format_table, write_results
+
+
+def test_end_to_end_one_goal(tiny_ckpt, tiny_goals, tmp_path):
+    for method in ("ffan", "ffan-gt", "ffan-noalign"):
+        res = evaluate("hard", tiny_ckpt, method, goals_dir=tiny_goals, workers=1, limit=1)
+        assert len(res.rows) == 1
+        row = res.rows[0]
+        assert np.isfinite(row["particle_mm"]) and np.isfinite(row["aligned_mm"])
+        assert row["aligned_mm"] <= row["particle_mm"] + 1e-3  # the aligned metric is a min
+        assert row["status"] in ("ok", "noop", "invalid", "diverged")
+    paths = write_results(res, str(tmp_path / "out"))
+    summary = json.load(open(paths["summary"]))
+    assert summary["goals"] == 1 and summary["method"] == "ffan-noalign"
+    assert summary["ckpt"] == tiny_ckpt and "policy" in summary
+    assert open(paths["csv"]).readline().startswith("goal,")
+    assert open(paths["figure"], "rb").read(4) == b"\x89PNG"
+    assert "hard" in format_table([summary])
+
+
+def test_multistep_and_pool(tiny_ckpt, tiny_goals):
+    res = evaluate("multistep", tiny_ckpt, "ffan", goals_dir=tiny_goals, workers=2)
+    assert res.rows[0]["steps"] == res.goals.num_steps[0] >= 2
+
+
+def test_cli_eval(tiny_ckpt, tiny_goals, tmp_path, capsys):
+    from ffan_jax.cli import main
+
+    out = str(tmp_path / "cli")
+    rc = main(
+        [
+            "eval",
+            "--set",
+            "aligned",
+            "--method",
+            "ffan",
+            "--ckpt",
+            tiny_ckpt,
+            "--goals-dir",
+            tiny_goals,
+            "--out",
+            out,
+            "--workers",
+            "1",
+            "--limit",
+            "1",
+        ]
+    )
+    assert rc == 0
+    assert "aligned" in capsys.readouterr().out
+    assert os.path.exists(os.path.join(out, "aligned-ffan", "summary.json"))
+    # User errors: one line, exit 2.
+    assert (
+        main(
+            [
+                "eval",
+                "--set",
+                "aligned",
+                "--ckpt",
+                str(tmp_path / "none"),
+                "--goals-dir",
+                tiny_goals,
+                "--out",
+                out,
+            ]
+        )
+        == 2
+    )
+    assert "not found" in capsys.readouterr().err
+
+
+def test_bad_checkpoints_and_sets(tiny_ckpt, tiny_goals, tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        evaluate("hard", str(tmp_path / "missing"), goals_dir=tiny_goals)
+    with pytest.raises(ValueError, match="unknown goal set"):
+        evaluate("impossible", tiny_ckpt, goals_dir=tiny_goals)
+    with pytest.raises(ValueError, match="unknown method"):
+        evaluate("hard", tiny_ckpt, "magic", goals_dir=tiny_goals)
+    with pytest.raises(FileNotFoundError, match="goal set"):
+        evaluate("easy", tiny_ckpt, goals_dir=tiny_goals)
+    # A checkpoint for another cloth size is refused, naming both sizes.
+    with pytest.raises(ValueError, match="10x10 cloth but goal set hard is 25x25"):
+        evaluate("hard", tiny_ckpt, goals_dir="datasets/goals", workers=1, limit=1)
+    # A checkpoint without its PickNet stage.
+    half = str(tmp_path / "half")
+    shutil.copytree(os.path.join(tiny_ckpt, "flownet"), os.path.join(half, "flownet"))
+    with pytest.raises(FileNotFoundError, match="picknet"):
+        evaluate("hard", half, goals_dir=tiny_goals)

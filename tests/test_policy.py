@@ -1,0 +1,119 @@
+"""Iterative flow and the FFAN policy: K=1 equals one FlowNet call, jit/vmap safety, alignment."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from ffan_jax.align import RansacConfig
+from ffan_jax.eval.closed_loop import single_graph
+from ffan_jax.models import create_model
+from ffan_jax.policy import PolicyConfig, iterative_flow, make_policy
+from ffan_jax.sim import ClothConfig, ClothSim
+from ffan_jax.train.config import load_config
+
+GRID = 10
+
+
+@pytest.fixture(scope="module")
+def scene():
+    sim = ClothSim(ClothConfig(grid=GRID))
+    obs = sim.positions().astype(np.float32)
+    v = [0, GRID - 1]
+    sim.pick_and_place(obs[v], obs[v] + np.array([[0.1, 0.0, 0.0], [0.1, 0.0, 0.0]]))
+    goal = sim.positions().astype(np.float32)
+    graph = single_graph(sim.edges, GRID * GRID)
+    sim.close()
+    return obs, goal, graph
+
+
+@pytest.fixture(scope="module")
+def nets():
+    c = load_config("test")
+    flownet = create_model("flownet", c["flownet"]["model"], seed=0)
+    pm = c["picknet"]["model"]
+    picknets = nnx.Dict(
+        {
+            "picknet1": create_model("picknet1", pm, seed=1),
+            "picknet2": create_model("picknet2", pm, seed=2),
+        }
+    )
+    fgd, fp = nnx.split(flownet)
+    pgd, pp = nnx.split(picknets)
+    return {"flownet": fgd, "picknet": pgd}, {"flownet": fp, "picknet": pp}, flownet
+
+
+def _rot_z(deg):
+    a = np.deg2rad(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], np.float32)
+
+
+def test_iterative_flow_k1_is_one_call_and_k2_composes(scene, nets):
+    obs, goal, graph = scene
+    flownet = nets[2]
+
+    def fn(o, g):
+        return flownet(graph, o[None], g[None])[0]
+
+    one = fn(jnp.asarray(obs), jnp.asarray(goal))
+    np.testing.assert_allclose(
+        np.asarray(iterative_flow(fn, obs, goal, 1)), np.asarray(one), atol=1e-6
+    )
+    two = one + fn(jnp.asarray(obs) + one, jnp.asarray(goal))
+    got = jax.jit(lambda o, g: iterative_flow(fn, o, g, 2))(obs, goal)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(two), atol=1e-5)
+    # Batched clouds (B, N, 3) work too: vmap over scenes.
+    batched = jax.vmap(lambda o, g: iterative_flow(fn, o, g, 2))(
+        jnp.stack([obs, obs]), jnp.stack([goal, goal])
+    )
+    np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(two), atol=1e-5)
+    with pytest.raises(ValueError, match="iterations"):
+        iterative_flow(fn, obs, goal, 0)
+
+
+def test_policy_jit_and_vmap_safe(scene, nets):
+    obs, goal, graph = scene
+    gds, params, _ = nets
+    policy = make_policy(gds, PolicyConfig(ransac=RansacConfig(hypotheses=256, in_plane=True)))
+    one = jax.jit(policy)
+    goals = np.stack([goal, (goal - goal.mean(0)) @ _rot_z(90).T + goal.mean(0), goal])
+    keys = jax.random.split(jax.random.key(0), 3)
+    batch = jax.jit(jax.vmap(policy, in_axes=(None, 0, 0, None, 0)))(
+        params, np.stack([obs] * 3), goals, graph, keys
+    )
+    for i in range(3):
+        a = one(params, obs, goals[i], graph, keys[i])
+        np.testing.assert_array_equal(np.asarray(a.pick_vertex), np.asarray(batch.pick_vertex[i]))
+        np.testing.assert_allclose(np.asarray(a.flow), np.asarray(batch.flow[i]), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(a.rotation), np.asarray(batch.rotation[i]), atol=1e-5)
+        arms = np.asarray(a.arms)
+        assert np.all(np.isfinite(np.asarray(a.place)[arms]))
+        assert np.all(np.isnan(np.asarray(a.place)[~arms]))
+        np.testing.assert_array_equal(np.asarray(a.pick_vertex) >= 0, arms)
+        # place = pick + flow at the pick node, in the observation's frame.
+        v = np.asarray(a.pick_vertex)[arms]
+        np.testing.assert_allclose(
+            np.asarray(a.place)[arms], obs[v] + np.asarray(a.flow)[v], atol=1e-6
+        )
+
+
+def test_gt_correspondence_recovers_goal_rotation(scene, nets):
+    obs, goal, graph = scene
+    gds, params, _ = nets
+    cfg = PolicyConfig(correspondence="gt", ransac=RansacConfig(hypotheses=512, in_plane=True))
+    policy = jax.jit(make_policy(gds, cfg))
+    c = goal.mean(0)
+    for deg in (30.0, 200.0):
+        rotated = (goal - c) @ _rot_z(deg).T + c + np.array([0.02, -0.01, 0], np.float32)
+        a = policy(params, obs, rotated, graph, jax.random.key(1))
+        est = np.degrees(np.arctan2(a.rotation[1, 0], a.rotation[0, 0])) % 360
+        assert abs(est - deg) < 1.0, (est, deg)
+    # Aligned setting: no RANSAC, identity transform.
+    noalign = jax.jit(make_policy(gds, PolicyConfig(align=False)))
+    a = noalign(params, obs, goal, graph, jax.random.key(1))
+    np.testing.assert_array_equal(np.asarray(a.rotation), np.eye(3))
+    with pytest.raises(ValueError, match="correspondence"):
+        PolicyConfig(correspondence="magic")
+    with pytest.raises(ValueError, match="iterations"):
+        PolicyConfig(iterations=0)
