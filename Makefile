@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-slow lint bench-sim bench-data bench-train bench-peer render-fold data goals train eval-hard clean
+.PHONY: setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train train-bundled eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -63,10 +63,35 @@ bench-train: setup bench-peer
 render-fold: setup
 	$(BIN)/ffan render-fold --out fold.png
 
-# The FFAN policy and the bundled checkpoint arrive with issues 4-5.
+# The bundled checkpoint's run (experiments/bundled.py: shortened training on the default
+# data), copied to checkpoints/ffan. Resumable like `make train`.
+train-bundled: setup
+	@test -f datasets/folds/config.json || $(MAKE) data
+	$(BIN)/ffan train --config bundled --resume --host-devices 2
+	$(BIN)/ffan plot-train runs/bundled
+	$(BIN)/ffan bundle runs/bundled --out checkpoints/ffan
+
+# The main job: FFAN (estimated and ground-truth correspondence) on the hard goal set with the
+# bundled checkpoint. Writes results/eval/hard-*/ (per-goal CSV, summary JSON, picture grid).
 eval-hard: setup
-	@echo "make eval-hard: not available yet: needs the FFAN policy and a bundled checkpoint (issues 4-5)" >&2
-	@exit 2
+	$(BIN)/ffan eval --set hard --method ffan,ffan-gt --ckpt checkpoints/ffan --out results/eval
+
+# Every goal set and every method.
+eval: setup
+	$(BIN)/ffan eval --set all --method all --ckpt checkpoints/ffan --out results/eval
+
+bench-ransac: setup
+	$(BIN)/ffan bench ransac --json
+
+# Open3D, the RANSAC benchmark's optional reference, in its own environment.
+bench-o3d: .venv-o3d/.installed
+.venv-o3d/.installed:
+	$(PY) -m venv .venv-o3d
+	.venv-o3d/bin/pip install --quiet open3d
+	touch $@
+
+bench-policy: setup
+	$(BIN)/ffan bench policy --json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

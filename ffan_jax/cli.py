@@ -146,6 +146,12 @@ def _cmd_eval(args) -> None:
     print(format_table(summaries))
 
 
+def _cmd_bundle(args) -> None:
+    from ffan_jax.train.bundle import bundle_run
+
+    print(json.dumps({"out": args.out, "steps": bundle_run(args.run_dir, args.out)}))
+
+
 def _cmd_render_fold(args) -> None:
     from ffan_jax.sim.cloth import ClothConfig
     from ffan_jax.sim.render import render_fold
@@ -344,6 +350,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="CPU devices for data-parallel FlowNet steps (e.g. the core count)",
     )
     t.set_defaults(func=_cmd_train)
+
+    bu = sub.add_parser("bundle", help="copy a run's final checkpoints to a small bundle")
+    bu.add_argument("run_dir", help="holds flownet/ and picknet/")
+    bu.add_argument("--out", default="checkpoints/ffan")
+    bu.set_defaults(func=_cmd_bundle)
 
     pt = sub.add_parser("plot-train", help="draw a run's loss curves to PNG")
     pt.add_argument("run_dir")

@@ -29,12 +29,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import jraph
+import numpy as np
 from flax import nnx
 
 from ffan_jax.align.ransac import RansacConfig, _ransac
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 
-__all__ = ["Action", "PolicyConfig", "iterative_flow", "make_policy"]
+__all__ = ["Action", "PolicyConfig", "check_scene", "iterative_flow", "make_policy"]
 
 CORRESPONDENCES = ("estimated", "gt")
 
@@ -91,6 +92,24 @@ def iterative_flow(
     return f_bar
 
 
+def check_scene(obs, goal) -> None:
+    """Raise ValueError/TypeError on clouds the policy cannot use.
+
+    Shapes and dtypes are checked always (at trace time under jit); NaN/inf only when the
+    arrays are concrete, since a traced value cannot be inspected.
+    """
+    o, g = jnp.shape(obs), jnp.shape(goal)
+    if len(o) != 2 or o[-1] != 3 or o != g:
+        raise ValueError(f"obs and goal must both be (N, 3), got {o} and {g}")
+    if o[0] < 3:
+        raise ValueError(f"clouds need at least 3 points, got N={o[0]}")
+    for name, x in (("obs", obs), ("goal", goal)):
+        if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
+            raise TypeError(f"{name} must be floating point, got {jnp.result_type(x)}")
+        if not isinstance(x, jax.core.Tracer) and not np.isfinite(np.asarray(x)).all():
+            raise ValueError(f"{name} contains NaN or inf")
+
+
 def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable:
     """graphdefs: {"flownet", "picknet"} NNX graph definitions (from `nnx.split`).
 
@@ -102,6 +121,7 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
 
     def policy(params, obs, goal, graph: jraph.GraphsTuple, key) -> Action:
+        check_scene(obs, goal)
         flownet = nnx.merge(fgd, params["flownet"])
         picknets = nnx.merge(pgd, params["picknet"])
         obs = obs.astype(jnp.float32)

@@ -117,3 +117,22 @@ def test_gt_correspondence_recovers_goal_rotation(scene, nets):
         PolicyConfig(correspondence="magic")
     with pytest.raises(ValueError, match="iterations"):
         PolicyConfig(iterations=0)
+
+
+def test_bad_scenes_are_rejected(scene, nets):
+    obs, goal, graph = scene
+    gds, params, _ = nets
+    policy = make_policy(gds, PolicyConfig(ransac=RansacConfig(hypotheses=64)))
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match="both be \\(N, 3\\)"):
+        policy(params, obs, goal[:-1], graph, key)
+    with pytest.raises(ValueError, match="both be \\(N, 3\\)"):
+        jax.jit(policy)(params, obs[None], goal[None], graph, key)
+    with pytest.raises(ValueError, match="at least 3 points"):
+        policy(params, obs[:0], goal[:0], graph, key)
+    bad = goal.copy()
+    bad[4, 1] = np.nan
+    with pytest.raises(ValueError, match="goal contains NaN"):
+        policy(params, obs, bad, graph, key)
+    with pytest.raises(TypeError, match="floating point"):
+        policy(params, obs.astype(np.int32), goal.astype(np.int32), graph, key)

@@ -1,5 +1,8 @@
 """`ffan bench policy`: latency of one jitted FFAN policy call, and vmapped throughput.
 
+Batches are timed two ways: `vmap` over the 16 scenes (one wide computation) and `lax.map`
+(one scene at a time inside one jitted call), which keeps each scene's attention in cache.
+
 One call is the full policy: K FlowNet passes, RANSAC with M hypotheses, K passes again on the
 aligned goal, PickNet1 and PickNet2. The networks are the default experiment's architecture
 (randomly initialised unless a checkpoint is given: the cost does not depend on the weights).
@@ -61,6 +64,11 @@ def bench_policy(
     goal = gs.final_goals.astype(np.float32)
     one = jax.jit(policy)
     many = jax.jit(jax.vmap(policy, in_axes=(None, 0, 0, None, 0)))
+    mapped = jax.jit(
+        lambda params, o, g, graph, keys: jax.lax.map(
+            lambda a: policy(params, a[0], a[1], graph, a[2]), (o, g, keys)
+        )
+    )
     idx = np.arange(batch) % len(obs)
 
     def time_it(fn, make_args):
@@ -80,8 +88,13 @@ def bench_policy(
         many,
         lambda i: (params, obs[idx], goal[idx], graph, jax.random.split(jax.random.key(i), batch)),
     )
+    tm = time_it(
+        mapped,
+        lambda i: (params, obs[idx], goal[idx], graph, jax.random.split(jax.random.key(i), batch)),
+    )
     ms1 = 1e3 * statistics.median(t1)
     msb = 1e3 * statistics.median(tb)
+    msm = 1e3 * statistics.median(tm)
     return {
         "grid": gs.grid,
         "nodes": n,
@@ -93,6 +106,8 @@ def bench_policy(
         "batch": batch,
         "batch_ms_median": msb,
         "scenes_per_second": batch / (msb / 1e3),
+        "map_batch_ms_median": msm,
+        "map_scenes_per_second": batch / (msm / 1e3),
         "scenes_per_second_single": 1e3 / ms1,
         "weights": ckpt or "random (default architecture)",
         "device": jax.devices()[0].platform,

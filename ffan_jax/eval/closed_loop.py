@@ -4,9 +4,9 @@ For every goal: reset to its start state, then for each sub-goal observe the clo
 policy for one action and execute it. The final cloth is scored against the final goal by both
 metrics of `ffan_jax.eval.metrics` (particle distance and the alignment-invariant distance).
 
-Goals advance in lockstep: at each step one vmapped, jitted policy call serves every goal still
-running, and the simulator work of that step is spread over a pool of worker processes (one
-`ClothSim` each), so all local cores are used.
+Goals advance in lockstep: at each step one jitted policy call (`lax.map` over scenes) serves
+every goal still running, and the simulator work of that step is spread over a pool of worker
+processes (one `ClothSim` each), so all local cores are used.
 
 An action that cannot be executed is recorded, never hidden: `noop` (the policy dropped both
 arms), `invalid` (the simulator rejected it, with the reason) or `diverged` (the physics blew
@@ -202,7 +202,13 @@ def evaluate(
 
     edges = ClothSim(ClothConfig(grid=gs.grid)).edges
     graph = single_graph(edges, n)
-    batched = jax.jit(jax.vmap(policy, in_axes=(None, 0, 0, None, 0)))
+    # lax.map, not vmap, over the goals of a step: on a CPU one scene's attention fits in cache
+    # and a vmapped batch does not (measured 1.6x slower per scene in `ffan bench policy`).
+    batched = jax.jit(
+        lambda params, obs, goal, graph, keys: jax.lax.map(
+            lambda a: policy(params, a[0], a[1], graph, a[2]), (obs, goal, keys)
+        )
+    )
 
     workers = workers or os.cpu_count() or 1
     workers = max(1, min(workers, g_count))

@@ -11,6 +11,7 @@ def plot_run(run_dir: str, out: str | None = None) -> str:
     if not os.path.exists(path):
         raise FileNotFoundError(f"no metrics.jsonl in {run_dir}")
     rows = [json.loads(line) for line in open(path) if line.strip()]
+    rows = [r for r in rows if r.get("kind") in ("train", "val")]  # "data" rows are not curves
     if not rows:
         raise ValueError(f"{path} is empty")
     import matplotlib

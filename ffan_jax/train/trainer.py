@@ -388,6 +388,12 @@ def train_stage(
         step, epoch, batch_pos = pos["step"], pos["epoch"], pos["batch"]
     run_key = jax.random.PRNGKey(cfg["seed"])
     log = _Logger(run_dir)
+    # What this run trained on: a run started on a partly generated dataset says so.
+    log.write(
+        step,
+        "data",
+        {"train_samples": len(train), "val_samples": len(val), "train_shards": len(train.shards)},
+    )
     total = scfg["steps"] if stop_after is None else min(scfg["steps"], step + stop_after)
     bar = None
     if progress:
