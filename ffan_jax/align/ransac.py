@@ -8,8 +8,9 @@ planar form) and its inliers recounted, `refit_iters` times.
 How it stays fast on a CPU (facts.md section 3):
 - Hypotheses are fitted in closed form (a triangle frame, or a 2D cross-covariance angle), not
   by a batched 3x3 SVD, which XLA sends to LAPACK one matrix at a time.
-- The residual, the compare and the count are one fused XLA loop per chunk of hypotheses
-  (`lax.map` over chunks of 256), so no (M, N) array is written at once; counts are int32. An
+- The residual and the compare are one fused XLA loop per chunk of hypotheses (`lax.map` over
+  chunks of 256), so no (M, N) array is written at once. XLA still writes each chunk's compare
+  block before reducing it, so that block is int8, counted in groups of 16 and then in int32. An
   expanded form as a (M, 16) x (16, N) matmul was measured 1.6x slower: the matmul's output
   must round-trip through memory before the compare.
 
@@ -187,8 +188,12 @@ def score_hypotheses(
     pad = -m % chunk
     rot = jnp.pad(rot, ((0, pad), (0, 0), (0, 0)))
     t = jnp.pad(t, ((0, pad), (0, 0)))
-    # Invalid points are moved out of reach, so the count needs no mask.
+    # Invalid points are moved out of reach, so the count needs no mask; N is padded to a
+    # multiple of 16 with such points for the two-stage count below.
     q = jnp.where(valid[:, None], q, 1e6)
+    n_pad = -p.shape[0] % 16
+    p = jnp.pad(p, ((0, n_pad), (0, 0)))
+    q = jnp.pad(q, ((0, n_pad), (0, 0)), constant_values=1e6)
     pt, qt = p.T, q.T  # (3, N): contiguous rows per coordinate
     dz = (pt[2] - qt[2])[None]  # (1, N), the in-plane z residual before translation
     eps2 = jnp.float32(eps) ** 2
@@ -204,8 +209,11 @@ def score_hypotheses(
             acc = acc + d * d
         if in_plane:
             acc = acc + (dz + tb[:, 2:3]) ** 2
-        # A float count is exact here (N < 2^24) and measured ~10% faster than an int32 sum.
-        return jnp.sum(jnp.where(acc < eps2, 1.0, 0.0), -1).astype(jnp.int32)  # (C,)
+        # XLA writes the compare block before reducing it; as int8, counted in groups of 16
+        # (at most 16, so int8 holds it) and then in int32, that block is 4x smaller than an
+        # int32 one: measured 1.5x faster than a plain int32 or float count.
+        hit = (acc < eps2).astype(jnp.int8).reshape(acc.shape[0], -1, 16)  # (C, N / 16, 16)
+        return jnp.sum(jnp.sum(hit, -1, dtype=jnp.int8).astype(jnp.int32), -1)  # (C,)
 
     counts = jax.lax.map(block, (rot.reshape(-1, chunk, 3, 3), t.reshape(-1, chunk, 3)))
     return counts.reshape(-1)[:m]
