@@ -18,7 +18,14 @@ def get_config() -> dict:
             "warmup_steps": 200,
             "steps": 30000,
             "pick_weight": 10.0,
-            "augment": {"rotate": True, "max_angle_deg": 180.0, "max_translation": 0.02},
+            # Goals rotated uniformly in +-180 deg, except a fraction left aligned: the policy
+            # re-estimates flow on aligned pairs after RANSAC, so the model must do both.
+            "augment": {
+                "rotate": True,
+                "max_angle_deg": 180.0,
+                "max_translation": 0.02,
+                "aligned_fraction": 0.3,
+            },
             "eval_every": 1000,
             "ckpt_every": 1000,
             "log_every": 50,

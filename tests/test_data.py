@@ -8,6 +8,7 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -213,3 +214,22 @@ def test_corrupt_and_mismatched_files_give_clear_errors(small_dataset, tmp_path)
         generate(DataConfig(seed=8, grid=10), str(d), workers=1)
     with pytest.raises(FileNotFoundError, match="config.json"):
         load_split(str(tmp_path / "nothing"), "train")
+
+
+def test_aligned_fraction_skips_rotation(small_dataset):
+    ds = load_split(small_dataset, "train")
+    obs, goal, pv = (jnp.asarray(ds.arrays[k][0]) for k in ("obs", "goal", "pick_vertex"))
+    keys = jax.random.split(jax.random.key(0), 64)
+
+    def angle(frac):
+        g, _, _ = jax.vmap(
+            lambda k: augment_goal(k, obs, goal, pv, grid=10, relabel=False, aligned_fraction=frac)
+        )(keys)
+        d = g[:, :, :2] - g[:, :, :2].mean(1, keepdims=True)  # rotation shows in centred xy
+        d0 = goal[:, :2] - goal[:, :2].mean(0)
+        return np.asarray(jnp.max(jnp.abs(d - d0[None]), axis=(1, 2)))
+
+    assert np.all(angle(0.0) > 1e-4)
+    assert np.all(angle(1.0) < 1e-5)
+    frac = np.mean(angle(0.5) < 1e-5)
+    assert 0.25 < frac < 0.75

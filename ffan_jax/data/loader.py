@@ -137,14 +137,19 @@ def augment_goal(
     max_angle_deg: float = 180.0,
     max_translation: float = 0.02,
     relabel: bool = True,
+    aligned_fraction: float = 0.0,
 ):
     """Rotate/translate one goal (N, 3) and relabel it; returns (goal, flow, place).
 
-    place (2, 3) = relabelled goal at the pick vertices (NaN rows for inactive arms), i.e.
+    With probability `aligned_fraction` the goal is only translated, not rotated, so that a
+    model trained on rotated goals still sees the aligned pairs the policy's second pass gives
+    it. place (2, 3) = relabelled goal at the pick vertices (NaN rows for inactive arms), i.e.
     pick + flow at the pick node. vmap over a batch.
     """
     k1, k2 = jax.random.split(key)
     theta = jnp.deg2rad(jax.random.uniform(k1, (), minval=-max_angle_deg, maxval=max_angle_deg))
+    keep = jax.random.uniform(jax.random.fold_in(key, 2)) >= aligned_fraction
+    theta = jnp.where(keep, theta, 0.0)
     t = jax.random.uniform(k2, (2,), minval=-max_translation, maxval=max_translation)
     g = _rotate_about_centroid(goal, theta, t)
     if relabel:

@@ -55,7 +55,14 @@ def _augment(batch, keys, grid: int, aug: dict):
         return batch["goal"], batch["flow"]
     goal, flow, _ = jax.vmap(
         lambda k, o, g, pv: augment_goal(
-            k, o, g, pv, grid, aug["max_angle_deg"], aug["max_translation"]
+            k,
+            o,
+            g,
+            pv,
+            grid,
+            aug["max_angle_deg"],
+            aug["max_translation"],
+            aligned_fraction=aug.get("aligned_fraction", 0.0),
         )
     )(keys, batch["obs"], batch["goal"], batch["pick_vertex"])
     return goal, flow
