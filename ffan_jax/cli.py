@@ -121,7 +121,11 @@ def _cmd_eval(args) -> None:
             raise ValueError(f"unknown method {m!r}; choose from {list(METHODS)} or all")
     if not os.path.isdir(args.ckpt):
         raise FileNotFoundError(f"checkpoint directory {args.ckpt} not found")
-    overrides = {} if args.iterations is None else {"iterations": args.iterations}
+    from ffan_jax.align.ransac import RansacConfig
+
+    overrides = {"ransac": RansacConfig(hypotheses=args.hypotheses, eps=args.eps, in_plane=True)}
+    if args.iterations is not None:
+        overrides["iterations"] = args.iterations
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -370,6 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--limit", type=int, default=None, help="only the first N goals")
     e.add_argument("--iterations", type=int, default=None, help="K of the iterative flow (3)")
     e.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
+    e.add_argument("--eps", type=float, default=0.01, help="RANSAC inlier threshold (m)")
+    e.add_argument("--hypotheses", type=int, default=4096, help="RANSAC hypotheses M")
     e.set_defaults(func=_cmd_eval)
 
     g = sub.add_parser("goals", help="evaluation goal sets: build them, or draw one")

@@ -95,3 +95,18 @@ def test_bad_checkpoints_and_sets(tiny_ckpt, tiny_goals, tmp_path):
     shutil.copytree(os.path.join(tiny_ckpt, "flownet"), os.path.join(half, "flownet"))
     with pytest.raises(FileNotFoundError, match="picknet"):
         evaluate("hard", half, goals_dir=tiny_goals)
+
+
+def test_bundle_keeps_only_the_final_step_and_evaluates_the_same(tiny_ckpt, tiny_goals, tmp_path):
+    from ffan_jax.train.bundle import bundle_run
+
+    out = str(tmp_path / "bundle")
+    steps = bundle_run(tiny_ckpt, out)
+    for stage, step in steps.items():
+        assert os.listdir(os.path.join(out, stage, "checkpoints")) == [str(step)]
+        assert os.path.exists(os.path.join(out, stage, "config.json"))
+    a = evaluate("aligned", tiny_ckpt, "ffan-noalign", goals_dir=tiny_goals, workers=1, limit=1)
+    b = evaluate("aligned", out, "ffan-noalign", goals_dir=tiny_goals, workers=1, limit=1)
+    np.testing.assert_array_equal(a.achieved, b.achieved)
+    with pytest.raises(FileNotFoundError, match="no trained flownet"):
+        bundle_run(str(tmp_path / "nothing"), str(tmp_path / "b2"))
