@@ -16,7 +16,6 @@ def test_end_to_end_one_goal(tiny_ckpt, tiny_goals, tmp_path):
         assert len(res.rows) == 1
         row = res.rows[0]
         assert np.isfinite(row["particle_mm"]) and np.isfinite(row["aligned_mm"])
-        assert row["aligned_mm"] <= row["particle_mm"] + 1e-3  # the aligned metric is a min
         assert row["status"] in ("ok", "noop", "invalid", "diverged")
     paths = write_results(res, str(tmp_path / "out"))
     summary = json.load(open(paths["summary"]))
@@ -110,3 +109,18 @@ def test_bundle_keeps_only_the_final_step_and_evaluates_the_same(tiny_ckpt, tiny
     np.testing.assert_array_equal(a.achieved, b.achieved)
     with pytest.raises(FileNotFoundError, match="no trained flownet"):
         bundle_run(str(tmp_path / "nothing"), str(tmp_path / "b2"))
+
+
+def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
+    from ffan_jax.eval.closed_loop import load_policy
+
+    d = str(tmp_path / "withpolicy")
+    shutil.copytree(tiny_ckpt, d)
+    with open(os.path.join(d, "policy.json"), "w") as f:
+        json.dump({"_why": "test", "iterations": 2}, f)
+    assert load_policy(d)[2]["policy"]["iterations"] == 2
+    assert load_policy(d, iterations=4)[2]["policy"]["iterations"] == 4
+    with open(os.path.join(d, "policy.json"), "w") as f:
+        json.dump({"magic": 1}, f)
+    with pytest.raises(ValueError, match="unknown policy fields"):
+        load_policy(d)

@@ -63,6 +63,17 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             f"{ckpt_dir}: the PickNet was trained with a different FlowNet config "
             f"({pcfg.get('flownet', {}).get('model')} vs {fcfg['flownet']['model']})"
         )
+    # A checkpoint may carry the policy settings validated for it (e.g. K, chosen on the
+    # validation flow error as the paper does); explicit overrides win.
+    bundled = {}
+    policy_json = os.path.join(ckpt_dir, "policy.json")
+    if os.path.exists(policy_json):
+        with open(policy_json) as f:
+            bundled = {k: v for k, v in json.load(f).items() if not k.startswith("_")}
+        unknown = set(bundled) - {"iterations", "min_action", "min_pick_separation"}
+        if unknown:
+            raise ValueError(f"{policy_json}: unknown policy fields {sorted(unknown)}")
+    overrides = {**bundled, **overrides}
     ransac = overrides.pop("ransac", RansacConfig(in_plane=True))
     cfg = PolicyConfig(
         align=method != "ffan-noalign",
@@ -263,6 +274,10 @@ def evaluate(
     for g in range(g_count):
         pd = float(particle_distance(positions[g], finals[g]))
         ad = float(aligned_distance(positions[g], finals[g], gs.grid))
+        # The same metrics with no action at all: what the policy must beat.
+        start = gs.start[g].astype(np.float64)
+        pd0 = float(particle_distance(start, finals[g]))
+        ad0 = float(aligned_distance(start, finals[g], gs.grid))
         statuses = [e["status"] for e in log[g]]
         rows.append(
             {
@@ -270,6 +285,8 @@ def evaluate(
                 "steps": int(steps_taken[g]),
                 "particle_mm": pd,
                 "aligned_mm": ad,
+                "no_action_particle_mm": pd0,
+                "no_action_aligned_mm": ad0,
                 "goal_rotation_deg": float(gs.rotation_deg[g]),
                 "est_rotation_deg": log[g][0]["rotation_deg"],
                 "inliers": log[g][0]["inliers"],
@@ -284,6 +301,8 @@ def evaluate(
         "goals": g_count,
         "particle_mm": _stats([r["particle_mm"] for r in rows]),
         "aligned_mm": _stats([r["aligned_mm"] for r in rows]),
+        "no_action_particle_mm": _stats([r["no_action_particle_mm"] for r in rows]),
+        "no_action_aligned_mm": _stats([r["no_action_aligned_mm"] for r in rows]),
         "failed_actions": sum(s != "ok" for r in rows for s in r["status"].split(";")),
         "policy_seconds": policy_seconds,
         "sim_seconds": sim_seconds,
@@ -360,11 +379,36 @@ def format_table(summaries: list[dict]) -> str:
         f"{'failed':>6}"
     )
     lines = [head, "-" * len(head)]
-    for s in summaries:
-        pm, am = s["particle_mm"], s["aligned_mm"]
-        lines.append(
-            f"{s['set']:<10} {s['method']:<13} {s['goals']:>5} "
+
+    def row(name, method, goals, pm, am, failed):
+        return (
+            f"{name:<10} {method:<13} {goals:>5} "
             f"{pm['mean']:>8.2f} +- {pm['std']:>6.2f} {am['mean']:>8.2f} +- {am['std']:>6.2f} "
-            f"{s['failed_actions']:>6}"
+            f"{failed:>6}"
+        )
+
+    seen = set()
+    for s in summaries:
+        if s["set"] not in seen and "no_action_particle_mm" in s:  # the reference, once per set
+            seen.add(s["set"])
+            lines.append(
+                row(
+                    s["set"],
+                    "(no action)",
+                    s["goals"],
+                    s["no_action_particle_mm"],
+                    s["no_action_aligned_mm"],
+                    "",
+                )
+            )
+        lines.append(
+            row(
+                s["set"],
+                s["method"],
+                s["goals"],
+                s["particle_mm"],
+                s["aligned_mm"],
+                s["failed_actions"],
+            )
         )
     return "\n".join(lines)
