@@ -1,16 +1,15 @@
 """A small real experiment: the default models on a 240-episode dataset (about 1k samples),
 sized to generate and train in under an hour on the 2-core machine."""
 
-import importlib.util
 import os
+
+from ffan_jax.train.config import load_config
 
 
 def _default_config() -> dict:
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "default.py")
-    spec = importlib.util.spec_from_file_location("ffan_experiment_default", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config()
+    cfg = load_config(os.path.join(os.path.dirname(os.path.abspath(__file__)), "default.py"))
+    cfg.pop("config_path")  # the loader records this file's own path instead
+    return cfg
 
 
 def get_config() -> dict:
