@@ -59,7 +59,9 @@ def bench_policy(
         policy, params = _random_policy(PolicyConfig(iterations=iterations, ransac=rc))
     gs = load_goal_set(f"{goals_dir}/hard.npz")
     n = gs.start.shape[1]
-    graph = single_graph(ClothSim(ClothConfig(grid=gs.grid)).edges, n)
+    sim = ClothSim(ClothConfig(grid=gs.grid))
+    graph = single_graph(sim.edges, n)
+    sim.close()
     obs = gs.start.astype(np.float32)
     goal = gs.final_goals.astype(np.float32)
     one = jax.jit(policy)

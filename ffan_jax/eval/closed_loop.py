@@ -211,7 +211,9 @@ def evaluate(
     n = gs.start.shape[1]
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
-    edges = ClothSim(ClothConfig(grid=gs.grid)).edges
+    mesh_sim = ClothSim(ClothConfig(grid=gs.grid))  # only for the mesh the networks run on
+    edges = mesh_sim.edges
+    mesh_sim.close()
     graph = single_graph(edges, n)
     # lax.map, not vmap, over the goals of a step: on a CPU one scene's attention fits in cache
     # and a vmapped batch does not (measured 1.6x slower per scene in `ffan bench policy`).
