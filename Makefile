@@ -41,10 +41,10 @@ data: setup
 
 # FlowNet then PickNet on the default dataset, generating it first when it is missing.
 # Rerun to resume: the data step skips finished shards and training continues from its
-# latest checkpoint.
+# latest checkpoint. --host-devices 2: FlowNet steps data-parallel over one CPU device per core.
 train: setup
 	@test -f datasets/folds/config.json && $(BIN)/ffan data validate --out datasets/folds >/dev/null || $(MAKE) data
-	$(BIN)/ffan train --config default --resume
+	$(BIN)/ffan train --config default --resume --host-devices 2
 	$(BIN)/ffan plot-train runs/default
 
 goals: setup
