@@ -32,7 +32,7 @@ import jraph
 import numpy as np
 from flax import nnx
 
-from ffan_jax.align.ransac import RansacConfig, _ransac
+from ffan_jax.align.ransac import RansacConfig, ransac_align
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 
 __all__ = ["Action", "PolicyConfig", "check_scene", "iterative_flow", "make_policy"]
@@ -136,7 +136,7 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
                 corr = goal - obs
             else:
                 corr = iterative_flow(flow_fn, obs, goal, cfg.iterations)
-            res = _ransac(obs, corr, key, None, cfg.ransac)
+            res = ransac_align(obs, corr, key, cfg.ransac)
             rot, trans, inl = res.rotation, res.translation, res.score
             goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         else:
