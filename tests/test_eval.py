@@ -124,3 +124,22 @@ def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
         json.dump({"magic": 1}, f)
     with pytest.raises(ValueError, match="unknown policy fields"):
         load_policy(d)
+
+
+def test_flow_validation_tool_runs_for_each_k(tiny_ckpt, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "eval_flownet_val", "experiments/tools/eval_flownet_val.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.main(os.path.join(tiny_ckpt, "flownet"), [1, 2])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [(r["val_goals_rotated"], r["iterations"]) for r in rows] == [
+        (False, 1),
+        (False, 2),
+        (True, 1),
+        (True, 2),
+    ]
+    assert all(np.isfinite(r["flow_error_mm"]) and r["samples"] > 0 for r in rows)
