@@ -11,8 +11,8 @@ How it stays fast on a CPU (facts.md section 3):
 - The residual and the compare are one fused XLA loop per chunk of hypotheses (`lax.map` over
   chunks of 256), so no (M, N) array is written at once. XLA still writes each chunk's compare
   block before reducing it, so that block is int8, counted in groups of 16 and then in int32. An
-  expanded form as a (M, 16) x (16, N) matmul was measured 1.6x slower: the matmul's output
-  must round-trip through memory before the compare.
+  expanded form as a (M, 16) x (16, N) matmul was slower in development probes (3.4 against
+  2.1-2.5 ms, docs/alignment.md): the matmul's output round-trips through memory first.
 
 Degenerate samples (a source or target triangle of area under `min_area`, which covers
 coincident and collinear points) score -1 and never win; if every sample is degenerate, or
@@ -115,7 +115,7 @@ def _fit_three(src, dst, in_plane: bool, min_area: float):
     """Closed-form fits of (M, 3, 3) point triples src -> dst: (R (M, 3, 3), t (M, 3), ok (M,)).
 
     Written on (M,) components throughout, so that XLA fuses the whole fit into a few loops;
-    as (M, 3) array ops it was 6x slower, dominated by per-op dispatch.
+    as (M, 3) array ops it was about 4x slower in a development probe (per-op dispatch).
     """
     s = [[src[:, k, i] for i in range(3)] for k in range(3)]  # s[k][i]: point k, coordinate i
     d = [[dst[:, k, i] for i in range(3)] for k in range(3)]

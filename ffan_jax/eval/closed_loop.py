@@ -216,7 +216,7 @@ def evaluate(
     mesh_sim.close()
     graph = single_graph(edges, n)
     # lax.map, not vmap, over the goals of a step: on a CPU one scene's attention fits in cache
-    # and a vmapped batch does not (measured 1.6x slower per scene in `ffan bench policy`).
+    # and a vmapped batch does not (`ffan bench policy`: 16 scenes in 734 ms vmapped, 591 mapped).
     batched = jax.jit(
         lambda params, obs, goal, graph, keys: jax.lax.map(
             lambda a: policy(params, a[0], a[1], graph, a[2]), (obs, goal, keys)
