@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train train-bundled eval eval-hard clean
+.PHONY: paper train-ffn setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train train-bundled eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -79,6 +79,21 @@ eval-hard: setup
 # Every goal set and every method.
 eval: setup
 	$(BIN)/ffan eval --set all --method all --ckpt checkpoints/ffan --out results/eval
+
+# The FabricFlowNet baseline (experiments/ffn.py: the bundled FFAN's data), copied to
+# checkpoints/ffn. Resumable.
+train-ffn: setup
+	@test -f datasets/folds/config.json || $(MAKE) data
+	$(BIN)/ffan train --config ffn --resume --host-devices 2
+	$(BIN)/ffan plot-train runs/ffn
+	$(BIN)/ffan bundle runs/ffn --out checkpoints/ffn
+
+# The paper's experiments (experiments/paper.py) with the bundled checkpoints: results/paper/
+# gets each table (.md) and plot (.png). Fig. 6 needs the default dataset's validation split,
+# generated here when missing (deterministic, resumable).
+paper: setup
+	@ls datasets/folds/val-*.npz >/dev/null 2>&1 || $(BIN)/ffan data generate --out datasets/folds --splits val
+	$(BIN)/ffan paper all --out results/paper
 
 bench-ransac: setup
 	$(BIN)/ffan bench ransac --json

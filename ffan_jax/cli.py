@@ -119,8 +119,10 @@ def _cmd_eval(args) -> None:
     for m in methods:
         if m not in METHODS:
             raise ValueError(f"unknown method {m!r}; choose from {list(METHODS)} or all")
-    if not os.path.isdir(args.ckpt):
-        raise FileNotFoundError(f"checkpoint directory {args.ckpt} not found")
+    ckpts = {m: args.ffn_ckpt if m == "ffn" else args.ckpt for m in methods}
+    for c in set(ckpts.values()):
+        if not os.path.isdir(c):
+            raise FileNotFoundError(f"checkpoint directory {c} not found")
     from ffan_jax.align.ransac import RansacConfig
 
     overrides = {"ransac": RansacConfig(hypotheses=args.hypotheses, eps=args.eps, in_plane=True)}
@@ -135,7 +137,7 @@ def _cmd_eval(args) -> None:
             with tqdm(total=total, desc=f"eval {s} {m}", unit="action", file=sys.stderr) as bar:
                 res = evaluate(
                     s,
-                    args.ckpt,
+                    ckpts[m],
                     m,
                     goals_dir=args.goals_dir,
                     workers=args.workers,
@@ -148,6 +150,29 @@ def _cmd_eval(args) -> None:
             summaries.append(res.summary)
             tqdm.write(f"wrote {paths['csv']}, {paths['summary']}, {paths['figure']}", sys.stderr)
     print(format_table(summaries))
+
+
+def _cmd_paper(args) -> None:
+    from ffan_jax.eval.paper import EXPERIMENTS, run_experiment
+    from ffan_jax.train.config import load_config
+
+    cfg = load_config(args.config)
+    for key in ("ckpt", "ffn_ckpt", "goals_dir"):
+        if getattr(args, key) is not None:
+            cfg[key] = getattr(args, key)
+    names = list(EXPERIMENTS) if args.name == "all" else args.name.split(",")
+    for n in names:
+        if n not in EXPERIMENTS:
+            raise ValueError(f"unknown experiment {n!r}; choose from {list(EXPERIMENTS)} or all")
+    for n in names:
+        out = run_experiment(
+            n, cfg, args.out, workers=args.workers, limit=args.limit, fresh=args.fresh
+        )
+        print(out["text"] + "\n", flush=True)
+        print(
+            f"wrote {out['table']}" + (f", {out['figure']}" if out["figure"] else ""),
+            file=sys.stderr,
+        )
 
 
 def _cmd_bundle(args) -> None:
@@ -247,11 +272,13 @@ def _cmd_train(args) -> None:
             + f" --xla_force_host_platform_device_count={args.host_devices}"
         )
     from ffan_jax.train.config import apply_overrides, load_config
-    from ffan_jax.train.trainer import train_stage
+    from ffan_jax.train.trainer import FLOW_STAGE, STAGES, train_stage
 
     cfg = apply_overrides(load_config(args.config), args.set)
     run = args.run_dir or os.path.join("runs", cfg["name"])
-    stages = ["flownet", "picknet"] if args.stage == "all" else [args.stage]
+    stages = [s for s in STAGES if s in cfg] if args.stage == "all" else [args.stage]
+    if args.stage not in ("all", *cfg):
+        raise ValueError(f"config {cfg['name']} has no {args.stage} stage")
     if not os.path.exists(os.path.join(cfg["data"]["dir"], "config.json")):
         raise FileNotFoundError(
             f"no dataset at {cfg['data']['dir']}; run `make data` (or "
@@ -264,16 +291,17 @@ def _cmd_train(args) -> None:
             os.path.join(run, stage),
             stage,
             resume=args.resume,
-            flownet_dir=os.path.join(run, "flownet"),
+            flownet_dir=os.path.join(run, FLOW_STAGE.get(stage, "flownet")),
         )
     print(json.dumps(out))
 
 
 def _cmd_plot_train(args) -> None:
     from ffan_jax.train.plot import plot_run
+    from ffan_jax.train.trainer import STAGES
 
     outs = []
-    for d in [args.run_dir, *(os.path.join(args.run_dir, s) for s in ("flownet", "picknet"))]:
+    for d in [args.run_dir, *(os.path.join(args.run_dir, s) for s in STAGES)]:
         if os.path.exists(os.path.join(d, "metrics.jsonl")):
             outs.append(plot_run(d))
     if not outs:
@@ -344,7 +372,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="override one config field, e.g. flownet.lr=3e-4 (repeatable)",
     )
-    t.add_argument("--stage", choices=["flownet", "picknet", "all"], default="all")
+    t.add_argument(
+        "--stage",
+        choices=["flownet", "picknet", "ffn_flownet", "ffn_picknet", "all"],
+        default="all",
+        help="all: every stage the config has, flow stages first",
+    )
     t.add_argument("--run-dir", default=None, help="default runs/NAME")
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     t.add_argument(
@@ -366,8 +399,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="closed-loop evaluation of a checkpoint on goal sets")
     e.add_argument("--set", default="hard", help="aligned, easy, medium, hard, multistep, or all")
-    e.add_argument("--method", default="ffan", help="ffan, ffan-gt, ffan-noalign, or all")
-    e.add_argument("--ckpt", default="checkpoints/ffan", help="holds flownet/ and picknet/")
+    e.add_argument(
+        "--method", default="ffan", help="ffan, ffan-gt, ffan-noalign, ffn (comma list), or all"
+    )
+    e.add_argument("--ckpt", default="checkpoints/ffan", help="FFAN: holds flownet/, picknet/")
+    e.add_argument(
+        "--ffn-ckpt", default="checkpoints/ffn", help="FFN: holds ffn_flownet/, ffn_picknet/"
+    )
     e.add_argument("--out", default="results/eval", help="writes OUT/SET-METHOD/")
     e.add_argument("--goals-dir", default="datasets/goals")
     e.add_argument("--workers", type=int, default=None, help="simulator processes (all cores)")
@@ -377,6 +415,20 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--eps", type=float, default=0.01, help="RANSAC inlier threshold (m)")
     e.add_argument("--hypotheses", type=int, default=4096, help="RANSAC hypotheses M")
     e.set_defaults(func=_cmd_eval)
+
+    pp = sub.add_parser("paper", help="the paper's experiments (experiments/paper.py)")
+    pp.add_argument(
+        "name", help="table1, fig5, table2, fig6, multistep, qualitative (comma list), or all"
+    )
+    pp.add_argument("--config", default="paper", help="experiments/NAME.py or a path")
+    pp.add_argument("--out", default="results/paper")
+    pp.add_argument("--ckpt", default=None, help="FFAN checkpoint (default from the config)")
+    pp.add_argument("--ffn-ckpt", default=None, help="FFN checkpoint (default from the config)")
+    pp.add_argument("--goals-dir", default=None)
+    pp.add_argument("--workers", type=int, default=None, help="simulator processes (all cores)")
+    pp.add_argument("--limit", type=int, default=None, help="only the first N goals of each set")
+    pp.add_argument("--fresh", action="store_true", help="rerun cached evaluations")
+    pp.set_defaults(func=_cmd_paper)
 
     g = sub.add_parser("goals", help="evaluation goal sets: build them, or draw one")
     g.add_argument("action", choices=["build", "show"])

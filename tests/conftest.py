@@ -1,5 +1,6 @@
 import os
 
+import numpy as np
 import pytest
 
 from ffan_jax.sim import ClothConfig, ClothSim
@@ -69,3 +70,25 @@ def tiny_goals(tmp_path_factory):
     _assemble("multistep", {first: ms[first]}, sim, None).save(os.path.join(d, "multistep.npz"))
     sim.close()
     return d
+
+
+@pytest.fixture(scope="session")
+def tiny_ffn_ckpt(tiny_data, tmp_path_factory):
+    """A briefly trained FFN FlowNet + PickNet on `tiny_data` (32 px), as a bundled checkpoint."""
+    from ffan_jax.train.config import apply_overrides, load_config
+    from ffan_jax.train.trainer import train_stage
+
+    cfg = apply_overrides(load_config("test"), ["ffn_flownet.steps=6", "ffn_picknet.steps=4"])
+    cfg["data"]["dir"] = tiny_data
+    root = str(tmp_path_factory.mktemp("ffn"))
+    out = train_stage(cfg, os.path.join(root, "ffn_flownet"), "ffn_flownet", progress=False)
+    assert np.isfinite(out["flow_error_mm"])
+    out = train_stage(
+        cfg,
+        os.path.join(root, "ffn_picknet"),
+        "ffn_picknet",
+        flownet_dir=os.path.join(root, "ffn_flownet"),
+        progress=False,
+    )
+    assert np.isfinite(out["loss"]) and 0 <= out["pick1_accuracy"] <= 1
+    return root

@@ -107,8 +107,24 @@ def test_bundle_keeps_only_the_final_step_and_evaluates_the_same(tiny_ckpt, tiny
     a = evaluate("aligned", tiny_ckpt, "ffan-noalign", goals_dir=tiny_goals, workers=1, limit=1)
     b = evaluate("aligned", out, "ffan-noalign", goals_dir=tiny_goals, workers=1, limit=1)
     np.testing.assert_array_equal(a.achieved, b.achieved)
-    with pytest.raises(FileNotFoundError, match="no trained flownet"):
+    # Parameters only: no optimizer state in the bundle.
+    step = steps["flownet"]
+    assert sorted(os.listdir(os.path.join(out, "flownet", "checkpoints", str(step)))) == [
+        "_CHECKPOINT_METADATA",
+        "params",
+    ] or "state" not in os.listdir(os.path.join(out, "flownet", "checkpoints", str(step)))
+    with pytest.raises(FileNotFoundError, match="no trained run"):
         bundle_run(str(tmp_path / "nothing"), str(tmp_path / "b2"))
+
+
+def test_ffn_bundle_evaluates_the_same(tiny_ffn_ckpt, tiny_goals, tmp_path):
+    from ffan_jax.train.bundle import bundle_run
+
+    out = str(tmp_path / "ffn-bundle")
+    assert set(bundle_run(tiny_ffn_ckpt, out)) == {"ffn_flownet", "ffn_picknet"}
+    a = evaluate("aligned", tiny_ffn_ckpt, "ffn", goals_dir=tiny_goals, workers=1, limit=1)
+    b = evaluate("aligned", out, "ffn", goals_dir=tiny_goals, workers=1, limit=1)
+    np.testing.assert_array_equal(a.achieved, b.achieved)
 
 
 def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
@@ -134,7 +150,7 @@ def test_flow_validation_tool_runs_for_each_k(tiny_ckpt, capsys):
     )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    mod.main(os.path.join(tiny_ckpt, "flownet"), [1, 2])
+    mod.main(os.path.join(tiny_ckpt, "flownet"), [1, 2])  # the tool prints rows
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [(r["val_goals_rotated"], r["iterations"]) for r in rows] == [
         (False, 1),

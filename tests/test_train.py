@@ -28,10 +28,16 @@ def _params(run_dir, stage):
 
 
 def test_every_experiment_config_composes():
+    from ffan_jax.train.trainer import FLOW_STAGE
+
     for name in os.listdir("experiments"):
-        if name.endswith(".py"):
+        if name.endswith(".py") and name != "paper.py":  # paper.py lists evaluations
             c = load_config(os.path.join("experiments", name))
-            assert {"seed", "data", "flownet", "picknet"} <= set(c), name
+            assert {"seed", "data"} <= set(c), name
+            # A training config has at least one FlowNet + PickNet pair.
+            assert any({f, p} <= set(c) for p, f in FLOW_STAGE.items()), name
+    paper = load_config("paper")
+    assert {"ckpt", "ffn_ckpt", "experiments"} <= set(paper)
     c = apply_overrides(load_config("test"), ["flownet.lr=0.5", "picknet.flow_input=gt"])
     assert c["flownet"]["lr"] == 0.5 and c["picknet"]["flow_input"] == "gt"
     with pytest.raises(ValueError, match="unknown config field"):

@@ -75,8 +75,9 @@ class FoldDataset:
             yield batch
 
 
-def load_split(data_dir: str, split: str) -> FoldDataset:
-    """Load every shard of a split; errors name the bad file."""
+def load_split(data_dir: str, split: str, max_shards: int | None = None) -> FoldDataset:
+    """Load every shard of a split (or the first `max_shards`, in name order); errors name the
+    bad file."""
     cfg_path = os.path.join(data_dir, "config.json")
     if not os.path.exists(cfg_path):
         raise FileNotFoundError(
@@ -87,6 +88,10 @@ def load_split(data_dir: str, split: str) -> FoldDataset:
     paths = sorted(glob.glob(os.path.join(data_dir, f"{split}-*.npz")))
     if not paths:
         raise FileNotFoundError(f"no {split} shards in {data_dir}")
+    if max_shards is not None:
+        if max_shards < 1:
+            raise ValueError(f"max_shards must be >= 1, got {max_shards}")
+        paths = paths[:max_shards]
     parts, edges = [], None
     for p in paths:
         arrays, _ = read_shard(p, keys=(*SAMPLE_KEYS, "edges"))

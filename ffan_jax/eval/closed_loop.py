@@ -34,8 +34,9 @@ from ffan_jax.eval.metrics import aligned_distance, particle_distance
 __all__ = ["METHODS", "EvalResult", "evaluate", "load_policy", "write_results"]
 
 # ffan: estimated correspondence; ffan-gt: RANSAC on ground-truth correspondence;
-# ffan-noalign: no alignment step (the paper's aligned-goal setting, Table I).
-METHODS = ("ffan", "ffan-gt", "ffan-noalign")
+# ffan-noalign: no alignment step (the paper's aligned-goal setting, Table I);
+# ffn: the FabricFlowNet baseline on depth images (its own checkpoint).
+METHODS = ("ffan", "ffan-gt", "ffan-noalign", "ffn")
 
 
 # ---------------------------------------------------------------------------- policy loading
@@ -56,6 +57,8 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
         raise ValueError(f"unknown method {method!r}; choose from {list(METHODS)}")
     if not os.path.isdir(ckpt_dir):
         raise FileNotFoundError(f"checkpoint directory {ckpt_dir} not found")
+    if method == "ffn":
+        return _load_ffn_policy(ckpt_dir, **overrides)
     flownet, fcfg = load_trained(os.path.join(ckpt_dir, "flownet"), "flownet")
     picknets, pcfg = load_trained(os.path.join(ckpt_dir, "picknet"), "picknet")
     if pcfg.get("flownet", {}).get("model") != fcfg["flownet"]["model"]:
@@ -91,6 +94,43 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
         "policy": dataclasses.asdict(cfg),
         "flownet_config": fcfg["flownet"]["model"],
         "picknet_config": pcfg["picknet"]["model"],
+        "grid": fcfg["data"]["grid"],
+    }
+    return policy, {"flownet": fparams, "picknet": pparams}, info
+
+
+def _load_ffn_policy(ckpt_dir: str, **overrides):
+    """The FFN baseline from CKPT/{ffn_flownet,ffn_picknet}; FFAN-only overrides are ignored."""
+    from flax import nnx
+
+    from ffan_jax.ffn_policy import FFNPolicyConfig, make_ffn_policy
+    from ffan_jax.train.ffn import camera_for
+    from ffan_jax.train.trainer import load_trained
+
+    if not os.path.isdir(os.path.join(ckpt_dir, "ffn_flownet")):
+        raise FileNotFoundError(
+            f"{ckpt_dir} holds no FFN checkpoint (missing ffn_flownet/); FFN checkpoints come "
+            "from `ffan train --config ffn` (`make train-ffn`)"
+        )
+    flownet, fcfg = load_trained(os.path.join(ckpt_dir, "ffn_flownet"), "ffn_flownet")
+    picknets, pcfg = load_trained(os.path.join(ckpt_dir, "ffn_picknet"), "ffn_picknet")
+    if pcfg.get("ffn_flownet", {}).get("model") != fcfg["ffn_flownet"]["model"]:
+        raise ValueError(f"{ckpt_dir}: the FFN PickNet was trained with a different FlowNet config")
+    keep = {k: overrides[k] for k in ("min_action", "min_pick_separation") if k in overrides}
+    cfg = FFNPolicyConfig(
+        camera=camera_for(fcfg),
+        gaussian_sigma_px=pcfg["ffn_picknet"]["gaussian_sigma_px"],
+        **keep,
+    )
+    fgd, fparams = nnx.split(flownet)
+    pgd, pparams = nnx.split(picknets)
+    policy = make_ffn_policy({"flownet": fgd, "picknet": pgd}, cfg)
+    info = {
+        "ckpt": ckpt_dir,
+        "method": "ffn",
+        "policy": dataclasses.asdict(cfg),
+        "flownet_config": fcfg["ffn_flownet"]["model"],
+        "picknet_config": pcfg["ffn_picknet"]["model"],
         "grid": fcfg["data"]["grid"],
     }
     return policy, {"flownet": fparams, "picknet": pparams}, info

@@ -4,19 +4,44 @@ from __future__ import annotations
 
 from flax import nnx
 
+from ffan_jax.models.ffn import FFNFlowNet, FFNPickNet
 from ffan_jax.models.flownet import FlowNet3D
 from ffan_jax.models.gat import GATEncoder, GATLayer
 from ffan_jax.models.picknet import PickNet3D
 
-__all__ = ["FlowNet3D", "GATEncoder", "GATLayer", "PickNet3D", "create_model"]
+__all__ = [
+    "FFNFlowNet",
+    "FFNPickNet",
+    "FlowNet3D",
+    "GATEncoder",
+    "GATLayer",
+    "PickNet3D",
+    "create_model",
+]
 
-MODELS = ("flownet", "picknet1", "picknet2")
+MODELS = ("flownet", "picknet1", "picknet2", "ffn_flownet", "ffn_picknet1", "ffn_picknet2")
 
 
 def create_model(name: str, cfg: dict, *, seed: int = 0):
     """Build a model from its config section; raises ValueError on unknown names or fields."""
     rngs = nnx.Rngs(seed)
     cfg = dict(cfg)
+    if name.startswith("ffn_"):  # the FabricFlowNet baseline (image models)
+        unknown = set(cfg) - {"image_size", "width"}
+        if unknown:
+            raise ValueError(f"unknown model config fields {sorted(unknown)} for {name!r}")
+        size = int(cfg.get("image_size", 64))
+        if size % 32:
+            raise ValueError(f"{name}: image_size must be a multiple of 32, got {size}")
+        if name == "ffn_flownet":
+            return FFNFlowNet(rngs=rngs)
+        if name in ("ffn_picknet1", "ffn_picknet2"):
+            return FFNPickNet(
+                in_channels=2 if name == "ffn_picknet1" else 3,
+                width=int(cfg.get("width", 32)),
+                rngs=rngs,
+            )
+        raise ValueError(f"unknown model {name!r}; choose from {list(MODELS)}")
     allowed = {"width", "heads", "query_block"}
     unknown = set(cfg) - allowed
     if unknown:

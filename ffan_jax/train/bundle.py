@@ -1,8 +1,10 @@
 """`ffan bundle RUN --out DIR`: copy a trained run's final checkpoints into a small, committable
-checkpoint directory (DIR/{flownet,picknet}), with each stage's config, metrics and curves.
+checkpoint directory (DIR/{flownet,picknet} for FFAN, DIR/{ffn_flownet,ffn_picknet} for the
+FFN baseline), with each stage's config, metrics and curves.
 
-Only the latest step of each stage is kept; the copy loads with `load_trained` exactly as the
-run does, and `ffan eval --ckpt DIR` uses it.
+Only the latest step of each stage is kept, and only its parameters: the optimizer state (two
+thirds of a training checkpoint, under Adam) is left out, so a bundle evaluates but does not
+resume training. It loads with `load_trained` like the run, and `ffan eval --ckpt DIR` uses it.
 """
 
 from __future__ import annotations
@@ -11,7 +13,9 @@ import json
 import os
 import shutil
 
-from ffan_jax.train.trainer import STAGES, _manager
+from flax import nnx
+
+from ffan_jax.train.trainer import FLOW_STAGE, _manager, load_trained, save_params
 
 __all__ = ["bundle_run"]
 
@@ -21,7 +25,12 @@ KEEP = ("config.json", "metrics.jsonl", "curves.png")
 def bundle_run(run_dir: str, out_dir: str) -> dict:
     """Returns {stage: step} of the checkpoints copied."""
     steps = {}
-    for stage in STAGES:
+    pairs = [(f, p) for p, f in FLOW_STAGE.items() if os.path.isdir(os.path.join(run_dir, f))]
+    if not pairs:
+        raise FileNotFoundError(
+            f"no trained run at {run_dir} (needs {' or '.join(FLOW_STAGE.values())}/)"
+        )
+    for stage in (s for pair in pairs for s in pair):
         src = os.path.join(run_dir, stage)
         if not os.path.exists(os.path.join(src, "config.json")):
             raise FileNotFoundError(f"no trained {stage} stage at {src} (missing config.json)")
@@ -31,14 +40,12 @@ def bundle_run(run_dir: str, out_dir: str) -> dict:
         dst = os.path.join(out_dir, stage)
         if os.path.exists(dst):
             shutil.rmtree(dst)
-        os.makedirs(os.path.join(dst, "checkpoints"))
+        os.makedirs(dst)
         for name in KEEP:
             if os.path.exists(os.path.join(src, name)):
                 shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
-        shutil.copytree(
-            os.path.join(src, "checkpoints", str(step)),
-            os.path.join(dst, "checkpoints", str(step)),
-        )
+        model, _ = load_trained(src, stage, step)
+        save_params(dst, step, nnx.split(model)[1])
         steps[stage] = step
     with open(os.path.join(out_dir, "bundle.json"), "w") as f:
         json.dump({"run": run_dir, "steps": steps}, f, indent=1, sort_keys=True)

@@ -25,16 +25,31 @@ import optax
 import orbax.checkpoint as ocp
 from flax import nnx
 from jax.sharding import Mesh
-from jax.sharding import PartitionSpec as P
 
 from ffan_jax.data.loader import augment_goal, batch_graph, load_split
 from ffan_jax.models import create_model
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
+from ffan_jax.train.ffn import (
+    camera_for,
+    cloth_spacing,
+    data_parallel_grads,
+    make_ffn_flownet_fns,
+    make_ffn_picknet_fns,
+)
 from ffan_jax.train.losses import flow_error_mm, flow_loss, pick_loss_permutation_min
 
-__all__ = ["load_trained", "make_flownet_step", "make_picknet_step", "train_stage"]
+__all__ = [
+    "load_trained",
+    "make_flownet_step",
+    "make_picknet_step",
+    "save_params",
+    "train_stage",
+]
 
-STAGES = ("flownet", "picknet")
+# FFAN's two stages, then the FabricFlowNet baseline's (`ffan_jax.train.ffn`).
+STAGES = ("flownet", "picknet", "ffn_flownet", "ffn_picknet")
+# The FlowNet stage each PickNet stage reads its flow from.
+FLOW_STAGE = {"picknet": "flownet", "ffn_picknet": "ffn_flownet"}
 
 
 # ---------------------------------------------------------------------------- steps
@@ -90,16 +105,7 @@ def make_flownet_step(graphdef, tx, cfg: dict, grid: int, mesh: Mesh | None = No
         loss = flow_loss(pred, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"])
         return loss, {"loss": loss, "flow_error_mm": flow_error_mm(pred, flow, batch["mask"])}
 
-    grads_fn = jax.grad(loss_fn, has_aux=True)
-    if mesh is not None:
-
-        def local(params, graph, batch, keys):
-            grads, metrics = jax.grad(loss_fn, has_aux=True)(params, graph, batch, keys)
-            return jax.lax.pmean(grads, "data"), jax.lax.pmean(metrics, "data")
-
-        grads_fn = jax.shard_map(
-            local, mesh=mesh, in_specs=(P(), P(), P("data"), P("data")), out_specs=(P(), P())
-        )
+    grads_fn = data_parallel_grads(loss_fn, mesh)
 
     @jax.jit
     def step(params, opt_state, graph, batch, key):
@@ -239,8 +245,8 @@ def _restore(mgr, step: int, params, opt_state):
 
 def _stage_config(cfg: dict, stage: str) -> dict:
     keep = {"seed", "data", stage}
-    if stage == "picknet":
-        keep.add("flownet")
+    if stage in FLOW_STAGE:
+        keep.add(FLOW_STAGE[stage])
     return {k: v for k, v in cfg.items() if k in keep}
 
 
@@ -266,7 +272,8 @@ def _check_run_config(run_dir: str, cfg: dict, stage: str, resume: bool) -> None
 def load_trained(run_dir: str, stage: str, step: int | None = None):
     """Rebuild a stage's model(s) from RUN/config.json and restore the latest (or given) step.
 
-    Returns (model, config): a FlowNet3D, or {"picknet1", "picknet2"} for the pick stage.
+    Returns (model, config): the FlowNet of a flow stage, or {"picknet1", "picknet2"} for a
+    pick stage.
     """
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
@@ -281,21 +288,47 @@ def load_trained(run_dir: str, stage: str, step: int | None = None):
     step = mgr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
-    tx = _optimizer(cfg[stage])
-    params, _, _ = _restore(mgr, step, params, tx.init(params))
+    if os.path.isdir(os.path.join(str(mgr.directory), str(step), "params")):
+        params = _restore_params(mgr, step, params)  # a bundle: parameters only
+    else:
+        tx = _optimizer(cfg[stage])
+        params, _, _ = _restore(mgr, step, params, tx.init(params))
     return nnx.merge(graphdef, params), cfg
+
+
+def save_params(run_dir: str, step: int, params) -> None:
+    """Write parameters alone (no optimizer state) as RUN/checkpoints/STEP: what `ffan bundle`
+    ships, a third of a training checkpoint; `load_trained` reads either."""
+    mgr = _manager(run_dir, keep=1)
+    mgr.save(step, args=ocp.args.Composite(params=ocp.args.StandardSave(params)))
+    mgr.wait_until_finished()
+    mgr.close()
+
+
+def _restore_params(mgr, step: int, params):
+    try:
+        out = mgr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(params)))
+    except Exception as e:  # orbax raises many types for truncated or foreign files
+        raise ValueError(
+            f"checkpoint {mgr.directory}/{step} is unreadable or does not match "
+            f"the model: {type(e).__name__}: {str(e)[:300]}"
+        ) from e
+    return out["params"]
 
 
 def _build(stage: str, cfg: dict):
     seed = cfg["seed"]
     if stage == "flownet":
         return create_model("flownet", cfg["flownet"]["model"], seed=seed)
-    if stage == "picknet":
-        m = cfg["picknet"]["model"]
+    if stage == "ffn_flownet":
+        return create_model("ffn_flownet", cfg["ffn_flownet"]["model"], seed=seed)
+    if stage in ("picknet", "ffn_picknet"):
+        m = cfg[stage]["model"]
+        prefix = "ffn_" if stage == "ffn_picknet" else ""
         return nnx.Dict(
             {
-                "picknet1": create_model("picknet1", m, seed=seed + 1),
-                "picknet2": create_model("picknet2", m, seed=seed + 2),
+                "picknet1": create_model(f"{prefix}picknet1", m, seed=seed + 1),
+                "picknet2": create_model(f"{prefix}picknet2", m, seed=seed + 2),
             }
         )
     raise ValueError(f"unknown stage {stage!r}; choose from {list(STAGES)}")
@@ -350,14 +383,15 @@ def train_stage(
 ) -> dict:
     """Train one stage to cfg[stage]["steps"] (or stop early after `stop_after` steps).
 
-    PickNet with flow_input "predicted" needs the trained FlowNet at `flownet_dir`.
+    A PickNet stage with flow_input "predicted" needs its trained FlowNet stage at
+    `flownet_dir`.
     Returns the last validation metrics.
     """
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; choose from {list(STAGES)}")
     scfg = cfg[stage]
     _check_run_config(run_dir, cfg, stage, resume)
-    train = load_split(cfg["data"]["dir"], "train")
+    train = load_split(cfg["data"]["dir"], "train", cfg["data"].get("train_shards"))
     val = load_split(cfg["data"]["dir"], "val")
     grid = train.grid
     bs = scfg["batch_size"]
@@ -365,7 +399,7 @@ def train_stage(
     graphdef, params = nnx.split(model)
     tx = _optimizer(scfg)
     opt_state = tx.init(params)
-    mesh = data_mesh(bs) if stage == "flownet" else None
+    mesh = data_mesh(bs) if stage in ("flownet", "ffn_flownet") else None
     # Every cloud shares one mesh, so the graph of one device's share of the batch is fixed.
     local_bs = bs // (mesh.size if mesh is not None else 1)
     step_graph = _graph_arrays(
@@ -374,19 +408,30 @@ def train_stage(
     if stage == "flownet":
         step_fn = make_flownet_step(graphdef, tx, cfg, grid, mesh)
         eval_fn = make_flownet_eval(graphdef, cfg, grid)
+    elif stage == "ffn_flownet":
+        step_fn, eval_fn = make_ffn_flownet_fns(graphdef, tx, cfg, grid, cloth_spacing(grid), mesh)
     else:
         flow_fn = None
         if scfg["flow_input"] == "predicted":
             if flownet_dir is None:
                 raise ValueError(
-                    "PickNet on predicted flow needs the trained FlowNet (flownet_dir)"
+                    f"{stage} on predicted flow needs the trained {FLOW_STAGE[stage]} (flownet_dir)"
                 )
-            flownet, _ = load_trained(flownet_dir, "flownet")
+            flownet, _ = load_trained(flownet_dir, FLOW_STAGE[stage])
             fgd, fparams = nnx.split(flownet)
-            flow_fn = lambda g, o, gl: nnx.merge(fgd, fparams)(g, o, gl)  # noqa: E731
+            if stage == "picknet":
+                flow_fn = lambda g, o, gl: nnx.merge(fgd, fparams)(g, o, gl)  # noqa: E731
+            else:
+                h = camera_for(cfg).height
+                flow_fn = lambda do, dg: nnx.merge(fgd, fparams)(do, dg, h)  # noqa: E731
         elif scfg["flow_input"] != "gt":
             raise ValueError(f"flow_input must be 'predicted' or 'gt', got {scfg['flow_input']}")
-        step_fn, eval_fn = make_picknet_step(graphdef, tx, cfg, flow_fn)
+        if stage == "picknet":
+            step_fn, eval_fn = make_picknet_step(graphdef, tx, cfg, flow_fn)
+        else:
+            step_fn, eval_fn = make_ffn_picknet_fns(
+                graphdef, tx, cfg, grid, cloth_spacing(grid), flow_fn
+            )
 
     mgr = _manager(run_dir)
     step, epoch, batch_pos = 0, 0, 0

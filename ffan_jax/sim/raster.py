@@ -1,0 +1,164 @@
+"""Top-down depth images of the cloth mesh in JAX, for the FabricFlowNet baseline.
+
+FFN sees the cloth through a depth camera straight above it. MuJoCo's renderer
+(`ClothSim.render_depth`) is that camera, but it runs on OpenGL outside JAX. The FFN models are
+trained on images made from point clouds inside the jitted train step, after augmentation, and
+need dense ground-truth flow that agrees with the pixels. So this module rasterises the mesh
+triangles with the same pinhole model (`ffan_jax.sim.cloth.Camera.top_down`) and a z-buffer,
+and interpolates any per-vertex attribute (the flow) over the visible triangle.
+`tests/test_ffn.py` checks it against MuJoCo's depth camera.
+
+Conventions follow `Camera`: pixel (row, col) has its centre at (u, v) = (col + 0.5, row + 0.5);
+row 0 is the +y edge; depth is camera height minus z; background depth is 0.
+
+Each triangle only tests the pixels of a small window at its projected corner (the window side
+is static, from the mesh spacing and the image scale), so the cost grows with the number of
+triangles, not triangles x pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "ImageCamera",
+    "deproject",
+    "grid_triangles",
+    "project",
+    "rasterize",
+    "render_depth",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageCamera:
+    """The top camera's pinhole model at one image size (hashable: a static jit argument)."""
+
+    size: int = 64
+    height: float = 0.65  # m above the table
+    fovy_deg: float = 45.0
+    # MuJoCo draws the flex surface inflated by its contact radius (ClothConfig.radius), so its
+    # depth camera sees the cloth this much nearer than the mid-surface; images here match it.
+    radius: float = 0.002
+
+    def __post_init__(self):
+        if self.size < 8:
+            raise ValueError(f"image size must be >= 8 px, got {self.size}")
+
+    @property
+    def focal(self) -> float:
+        return 0.5 * self.size / math.tan(math.radians(self.fovy_deg) / 2)
+
+    @property
+    def pixel_size(self) -> float:
+        """Metres per pixel on the table plane."""
+        return self.height / self.focal
+
+
+def grid_triangles(grid: int) -> np.ndarray:
+    """(2 (g-1)^2, 3) int32 triangles of a g x g vertex grid (vertex k = i * g + j)."""
+    i, j = np.meshgrid(np.arange(grid - 1), np.arange(grid - 1), indexing="ij")
+    a = (i * grid + j).ravel()
+    b, c, d = a + 1, a + grid, a + grid + 1
+    return np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]).astype(np.int32)
+
+
+def project(cam: ImageCamera, points: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """World points (..., 3) -> pixel coords (..., 2) as (u=col, v=row), and depth (...)."""
+    depth = cam.height - points[..., 2]
+    f, c = cam.focal, cam.size / 2.0
+    u = f * points[..., 0] / depth + c
+    v = -f * points[..., 1] / depth + c
+    return jnp.stack([u, v], axis=-1), depth
+
+
+def deproject(cam: ImageCamera, uv: jax.Array, depth: jax.Array) -> jax.Array:
+    """Pixel coords (..., 2) and mid-surface depth (...) -> world points (..., 3). (An image's
+    depth is nearer by `cam.radius`: add it back first.)"""
+    f, c = cam.focal, cam.size / 2.0
+    x = (uv[..., 0] - c) * depth / f
+    y = -(uv[..., 1] - c) * depth / f
+    return jnp.stack([x, y, cam.height - depth], axis=-1)
+
+
+def _window(cam: ImageCamera, spacing: float) -> int:
+    """Side of the pixel window that covers any one projected triangle of the mesh."""
+    # A triangle's bounding box is at most one mesh spacing per axis on the table; 15% covers
+    # perspective for layers a few centimetres up and small stretch.
+    return int(math.ceil(1.15 * spacing / cam.pixel_size)) + 1
+
+
+def rasterize(
+    cam: ImageCamera,
+    points: jax.Array,
+    triangles: np.ndarray,
+    attributes: jax.Array | None = None,
+    *,
+    spacing: float,
+) -> tuple[jax.Array, jax.Array | None]:
+    """Z-buffer the mesh into a (size, size) depth image (0 = background), and interpolate
+    per-vertex attributes (N, C) barycentrically over the nearest triangle -> (size, size, C)
+    (0 off the cloth). points (N, 3); triangles (T, 3) static; spacing the mesh spacing (m).
+    """
+    s = cam.size
+    w = _window(cam, spacing)
+    uv, depth = project(cam, points)  # (N, 2), (N,)
+    tri = jnp.asarray(triangles)
+    a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]  # (T, 2)
+    lo = jnp.floor(jnp.minimum(jnp.minimum(a, b), c) - 0.5).astype(jnp.int32) + 1  # first centre
+    off = jnp.stack(jnp.meshgrid(jnp.arange(w), jnp.arange(w), indexing="ij"), -1).reshape(-1, 2)
+    pix = lo[:, None, :] + off[None]  # (T, W*W, 2) integer (col, row)
+    p = pix.astype(points.dtype) + 0.5  # pixel centres
+
+    def edge(p0, p1, q):  # twice the signed area of (p0, p1, q)
+        return (p1[..., 0] - p0[..., 0]) * (q[..., 1] - p0[..., 1]) - (p1[..., 1] - p0[..., 1]) * (
+            q[..., 0] - p0[..., 0]
+        )
+
+    area = edge(a, b, c)[:, None]  # (T, 1)
+    safe = jnp.where(jnp.abs(area) > 1e-12, area, 1.0)
+    wa = edge(b[:, None], c[:, None], p) / safe  # barycentric weight of vertex a
+    wb = edge(c[:, None], a[:, None], p) / safe
+    wc = 1.0 - wa - wb
+    inside = (
+        (jnp.abs(area) > 1e-12)
+        & (wa >= -1e-6)
+        & (wb >= -1e-6)
+        & (wc >= -1e-6)
+        & (pix[..., 0] >= 0)
+        & (pix[..., 0] < s)
+        & (pix[..., 1] >= 0)
+        & (pix[..., 1] < s)
+    )  # (T, W*W)
+    dt = depth[tri]  # (T, 3)
+    d = wa * dt[:, None, 0] + wb * dt[:, None, 1] + wc * dt[:, None, 2]  # (T, W*W)
+    flat = jnp.where(inside, pix[..., 1] * s + pix[..., 0], s * s).reshape(-1)  # dummy bin s*s
+    d = jnp.where(inside, d, jnp.inf).reshape(-1)
+    zbuf = jax.ops.segment_min(d, flat, num_segments=s * s + 1)[: s * s]
+    hit = jnp.isfinite(zbuf)
+    image = jnp.where(hit, zbuf - cam.radius, 0.0).reshape(s, s)
+    if attributes is None:
+        return image, None
+    # The winning candidates of each pixel (ties share equally).
+    win = (d <= jnp.concatenate([zbuf, jnp.array([-jnp.inf])])[flat] + 1e-7).astype(d.dtype)
+    at = attributes[tri]  # (T, 3, C)
+    val = (
+        wa[..., None] * at[:, None, 0]
+        + wb[..., None] * at[:, None, 1]
+        + wc[..., None] * at[:, None, 2]
+    ).reshape(-1, attributes.shape[-1])
+    num = jax.ops.segment_sum(val * win[:, None], flat, num_segments=s * s + 1)[: s * s]
+    cnt = jax.ops.segment_sum(win, flat, num_segments=s * s + 1)[: s * s]
+    attr = (num / jnp.maximum(cnt, 1.0)[:, None]).reshape(s, s, -1)
+    return image, attr
+
+
+def render_depth(cam: ImageCamera, points: jax.Array, grid: int, spacing: float) -> jax.Array:
+    """(size, size) depth image of a g x g cloth (points (g*g, 3)); background 0."""
+    image, _ = rasterize(cam, points, grid_triangles(grid), spacing=spacing)
+    return image

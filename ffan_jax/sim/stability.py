@@ -1,0 +1,128 @@
+"""Simulator stability sweep: many random pick-and-place actions from random folded states.
+
+Episodes start flat and take up to `actions_per_episode` actions, so every action after the
+first starts from a folded state. Actions alternate between two kinds:
+- "data": the fold-data sampler's (corner-biased picks, place towards the centre);
+- "uniform": one or two pick vertices drawn uniformly on the cloth and places drawn uniformly
+  in the workspace, so that long drags, crossings and drops onto other layers occur too.
+
+Every action ends in one of three statuses, never silently:
+- `ok`;
+- `diverged`, with `SimulationDiverged`'s reason (NaN, a vertex faster than `max_speed`, or
+  cloth through the table). The episode then restarts from flat;
+- `invalid`, with the primitive's `ValueError` (e.g. both arms on one vertex).
+
+`ffan sim-sweep` runs it over worker processes; the slow test suite runs 1,000 actions.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+
+import numpy as np
+
+__all__ = ["stability_sweep"]
+
+
+def _uniform_action(rng, pos, workspace):
+    n = len(pos)
+    arms = 2 if rng.random() < 0.7 else 1
+    verts = rng.choice(n, size=arms, replace=False)
+    pick = np.full((2, 3), np.nan)
+    place = np.full((2, 3), np.nan)
+    for k, v in enumerate(verts):
+        pick[k] = pos[v]
+        place[k] = (*rng.uniform(-workspace, workspace, 2), 0.0)
+    return pick, place
+
+
+def _run_chunk(args):
+    grid, seed, count, per_episode = args
+    from ffan_jax.data.generate import ActionConfig, sample_action
+    from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged
+
+    sim = ClothSim(ClothConfig(grid=grid))
+    rng = np.random.default_rng(seed)
+    acfg = ActionConfig()
+    rows = []
+    since_reset = per_episode
+    for i in range(count):
+        if since_reset >= per_episode:
+            sim.reset()
+            since_reset = 0
+        pos = sim.positions()
+        kind = "data" if i % 2 == 0 else "uniform"
+        if kind == "data":
+            _, pick, place = sample_action(rng, pos, grid, acfg)
+        else:
+            pick, place = _uniform_action(rng, pos, 0.3)
+        before = sim.get_state()
+        from_step = since_reset
+        t0 = time.perf_counter()
+        status, reason = "ok", ""
+        try:
+            sim.pick_and_place(pick, place)
+        except SimulationDiverged as e:
+            status, reason = "diverged", str(e)
+            sim.set_state(before)
+            since_reset = per_episode  # restart from flat
+        except ValueError as e:
+            status, reason = "invalid", str(e)
+        after = sim.positions()
+        rows.append(
+            {
+                "kind": kind,
+                "from_step": from_step,
+                "status": status,
+                "reason": reason,
+                "seconds": time.perf_counter() - t0,
+                "finite": bool(np.isfinite(after).all()),
+                "min_z": float(after[:, 2].min()),
+                "max_z": float(after[:, 2].max()),
+            }
+        )
+        since_reset += 1
+    sim.close()
+    return rows
+
+
+def stability_sweep(
+    actions: int = 1000,
+    *,
+    grid: int = 25,
+    seed: int = 0,
+    workers: int = 1,
+    actions_per_episode: int = 5,
+) -> dict:
+    """Run the sweep; returns a summary with per-action rows under "rows"."""
+    if actions < 1:
+        raise ValueError(f"actions must be >= 1, got {actions}")
+    workers = max(1, min(workers, actions))
+    sizes = [actions // workers + (w < actions % workers) for w in range(workers)]
+    tasks = [(grid, seed * 1000 + w, n, actions_per_episode) for w, n in enumerate(sizes)]
+    t0 = time.perf_counter()
+    if workers == 1:
+        parts = [_run_chunk(tasks[0])]
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            parts = pool.map(_run_chunk, tasks)
+    rows = [r for p in parts for r in p]
+    statuses = [r["status"] for r in rows]
+    return {
+        "actions": len(rows),
+        "grid": grid,
+        "seed": seed,
+        "ok": statuses.count("ok"),
+        "diverged": statuses.count("diverged"),
+        "invalid": statuses.count("invalid"),
+        "non_finite_states": sum(not r["finite"] for r in rows),
+        "from_folded_state": sum(r["from_step"] > 0 for r in rows),
+        "min_z": min(r["min_z"] for r in rows),
+        "max_z": max(r["max_z"] for r in rows),
+        "median_action_seconds": float(np.median([r["seconds"] for r in rows])),
+        "wall_seconds": time.perf_counter() - t0,
+        "diverged_reasons": sorted({r["reason"] for r in rows if r["status"] == "diverged"}),
+        "invalid_reasons": sorted({r["reason"] for r in rows if r["status"] == "invalid"}),
+        "rows": rows,
+    }

@@ -1,0 +1,240 @@
+"""Training of the FabricFlowNet baseline on the same fold dataset as FFAN.
+
+Each batch of point-cloud samples (obs, goal, pick vertices) becomes FFN's inputs inside the
+jitted step: both clouds are rendered to top-down depth images (`ffan_jax.sim.raster`), and the
+ground-truth pixel flow is each observed vertex's projected displacement (particle identity,
+as FFN), interpolated over the visible triangle at every cloth pixel.
+
+- FlowNet loss: masked end-point error (pixels) over the observation's cloth pixels. The
+  validation figure `flow_error_mm` is the same error in mm on the table plane.
+- Augmentation (FFN): one random rotation (+-5 deg) and translation (+-5 px at FFN's 2.7 mm/px)
+  of the whole scene, obs and goal together, about the image centre.
+- PickNet: FFN's permutation-min BCE against Gaussian labels on the (S/4)^2 cell grid (the same
+  `pick_loss_permutation_min` as 3DPickNet, on cell centres), trained on FlowNet's predicted
+  flow by default.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+from jax.sharding import Mesh
+
+from ffan_jax.models.ffn import flow_channels
+from ffan_jax.sim.raster import ImageCamera, grid_triangles, project, rasterize
+from ffan_jax.train.losses import pick_loss_permutation_min
+
+__all__ = [
+    "cell_centres",
+    "ffn_images",
+    "gaussian_image",
+    "make_ffn_flownet_fns",
+    "make_ffn_picknet_fns",
+    "masked_epe",
+    "pick_cells",
+]
+
+CELL = 4  # pixels per pick cell side (S/4 cells per side)
+
+
+def ffn_images(cam: ImageCamera, grid: int, spacing: float, obs, goal):
+    """One sample: obs, goal (N, 3) -> obs depth (S, S), goal depth (S, S), pixel flow (S, S, 2).
+
+    The flow is zero off the observed cloth."""
+    tri = grid_triangles(grid)
+    uv_o, _ = project(cam, obs)
+    uv_g, _ = project(cam, goal)
+    d_obs, flow = rasterize(cam, obs, tri, uv_g - uv_o, spacing=spacing)
+    d_goal, _ = rasterize(cam, goal, tri, spacing=spacing)
+    return d_obs, d_goal, flow
+
+
+def masked_epe(pred, flow, obs_depth, mask):
+    """Mean end-point error (px) over cloth pixels, averaged over valid samples.
+
+    pred, flow (B, S, S, 2); obs_depth (B, S, S); mask (B,)."""
+    m = (obs_depth > 0).astype(pred.dtype)
+    per = jnp.sum(m * jnp.linalg.norm(pred - flow, axis=-1), (1, 2)) / jnp.maximum(
+        jnp.sum(m, (1, 2)), 1.0
+    )
+    return jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def cell_centres(size: int) -> jax.Array:
+    """((S/4)^2, 3) pick-cell centres in pixels (u, v, 0), row-major like the logits."""
+    c = CELL * jnp.arange(size // CELL) + CELL / 2
+    v, u = jnp.meshgrid(c, c, indexing="ij")
+    return jnp.stack([u.ravel(), v.ravel(), jnp.zeros(u.size)], -1)
+
+
+def pick_cells(cam: ImageCamera, obs, pick_vertex):
+    """Ground-truth pick cells: obs (B, N, 3), pick_vertex (B, 2) -> (B, 2) cell ids (-1 off)."""
+    b = jnp.arange(obs.shape[0])[:, None]
+    uv, _ = project(cam, obs[b, jnp.clip(pick_vertex, 0)])  # (B, 2, 2)
+    n = cam.size // CELL
+    ij = jnp.clip(jnp.floor(uv / CELL).astype(jnp.int32), 0, n - 1)
+    return jnp.where(pick_vertex >= 0, ij[..., 1] * n + ij[..., 0], -1)
+
+
+def gaussian_image(size: int, uv, sigma_px: float):
+    """(B, 2) pixel coords -> (B, S, S, 1) Gaussian at each, sigma in pixels."""
+    c = jnp.arange(size) + 0.5
+    d2 = (c[None, None, :] - uv[:, 0, None, None]) ** 2 + (
+        c[None, :, None] - uv[:, 1, None, None]
+    ) ** 2
+    return jnp.exp(-d2 / (2 * sigma_px**2))[..., None]
+
+
+def _scene_augment(key, obs, goal, max_angle_deg: float, max_translation: float):
+    """The same random rotation about z (through the origin) and translation for both clouds."""
+    k1, k2 = jax.random.split(key)
+    th = jnp.deg2rad(jax.random.uniform(k1, (), minval=-max_angle_deg, maxval=max_angle_deg))
+    t = jax.random.uniform(k2, (2,), minval=-max_translation, maxval=max_translation)
+    c, s = jnp.cos(th), jnp.sin(th)
+    rot = jnp.array([[c, -s], [s, c]])
+
+    def move(x):
+        return jnp.concatenate([x[:, :2] @ rot.T + t, x[:, 2:]], -1)
+
+    return move(obs), move(goal)
+
+
+def _batch_images(cam, grid, spacing, obs, goal, keys, aug: dict | None):
+    if aug is not None and keys is not None:
+        obs, goal = jax.vmap(
+            lambda k, o, g: _scene_augment(k, o, g, aug["max_angle_deg"], aug["max_translation"])
+        )(keys, obs, goal)
+    d_obs, d_goal, flow = jax.vmap(lambda o, g: ffn_images(cam, grid, spacing, o, g))(obs, goal)
+    return obs, d_obs, d_goal, flow
+
+
+def data_parallel_grads(loss_fn: Callable, mesh: Mesh | None) -> Callable:
+    """grad(loss_fn)(params, graph, batch, keys) -> (grads, metrics), with the batch split over
+    the mesh's 'data' axis and gradients averaged when a mesh is given (params replicated)."""
+    from jax.sharding import PartitionSpec as P
+
+    grads_fn = jax.grad(loss_fn, has_aux=True)
+    if mesh is None:
+        return grads_fn
+
+    def local(params, graph, batch, keys):
+        grads, metrics = grads_fn(params, graph, batch, keys)
+        return jax.lax.pmean(grads, "data"), jax.lax.pmean(metrics, "data")
+
+    return jax.shard_map(
+        local, mesh=mesh, in_specs=(P(), P(), P("data"), P("data")), out_specs=(P(), P())
+    )
+
+
+def camera_for(cfg: dict) -> ImageCamera:
+    return ImageCamera(size=int(cfg["ffn_flownet"]["model"]["image_size"]))
+
+
+def make_ffn_flownet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, mesh=None):
+    """(step, evaluate) for the FFN FlowNet stage; the same signatures as FFAN's steps."""
+    scfg = cfg["ffn_flownet"]
+    cam = camera_for(cfg)
+
+    def loss_fn(params, graph, batch, keys, aug=scfg["augment"]):
+        del graph
+        _, d_obs, d_goal, flow = _batch_images(
+            cam, grid, spacing, batch["obs"], batch["goal"], keys, aug
+        )
+        pred = nnx.merge(graphdef, params)(d_obs, d_goal, cam.height)
+        epe = masked_epe(pred, flow, d_obs, batch["mask"])
+        return epe, {"loss": epe, "flow_error_mm": 1000.0 * cam.pixel_size * epe}
+
+    grads_fn = data_parallel_grads(loss_fn, mesh)
+
+    @jax.jit
+    def step(params, opt_state, graph, batch, key):
+        keys = jax.random.split(key, batch["obs"].shape[0])
+        grads, metrics = grads_fn(params, graph, batch, keys)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    @jax.jit
+    def evaluate(params, graph, batch, key):
+        del key  # validation on the unaugmented pairs
+        return loss_fn(params, graph, batch, None, aug=None)[1]
+
+    return step, evaluate
+
+
+def make_ffn_picknet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, flow_fn):
+    """(step, evaluate) for the FFN PickNet stage. flow_fn(obs_depth, goal_depth) -> pixel flow
+    (frozen FlowNet), or None to train on the ground-truth flow."""
+    pcfg = cfg["ffn_picknet"]
+    cam = camera_for(cfg)
+    cells = cell_centres(cam.size)
+    sig = pcfg["gaussian_sigma_px"]
+
+    def forward(params, batch):
+        nets = nnx.merge(graphdef, params)
+        obs, d_obs, d_goal, flow = _batch_images(
+            cam, grid, spacing, batch["obs"], batch["goal"], None, None
+        )
+        if flow_fn is not None:
+            flow = jax.lax.stop_gradient(flow_fn(d_obs, d_goal))
+        x = flow_channels(flow * (d_obs > 0)[..., None], cam.size)  # (B, S, S, 2), cloth only
+        pv = pick_cells(cam, obs, batch["pick_vertex"])  # (B, 2)
+        b = jnp.arange(obs.shape[0])
+        uv_pick, _ = project(cam, obs[b[:, None], jnp.clip(batch["pick_vertex"], 0)])  # (B, 2, 2)
+        l1 = nets["picknet1"].logits(x)
+        l2a = nets["picknet2"].logits(
+            jnp.concatenate([x, gaussian_image(cam.size, uv_pick[:, 0], sig)], -1)
+        )
+        l2b = nets["picknet2"].logits(
+            jnp.concatenate([x, gaussian_image(cam.size, uv_pick[:, 1], sig)], -1)
+        )
+        return nets, x, l1, l2a, l2b, pv, uv_pick
+
+    def loss_fn(params, batch):
+        _, _, l1, l2a, l2b, pv, _ = forward(params, batch)
+        centres = jnp.broadcast_to(cells, (l1.shape[0], *cells.shape))
+        loss = pick_loss_permutation_min(
+            l1, l2a, l2b, centres, pv, batch["arms"], batch["mask"],
+            pcfg["label_sigma_px"], pcfg["pick_weight"],
+        )  # fmt: skip
+        return loss, {"loss": loss}
+
+    @jax.jit
+    def step(params, opt_state, graph, batch, key):
+        del graph, key
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, batch)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    @jax.jit
+    def evaluate(params, graph, batch, key):
+        del graph, key
+        loss, _ = loss_fn(params, batch)
+        nets, x, l1, _, _, _, uv_pick = forward(params, batch)
+        # Accuracy as for 3DPickNet: the chosen cell's centre within 2 cm of a true pick.
+        px = 1000.0 * cam.pixel_size  # mm per pixel
+        c1 = cells[jnp.argmax(l1, -1)][:, :2]  # (B, 2)
+        d = jnp.linalg.norm(uv_pick - c1[:, None], axis=-1) * px  # (B, 2) mm
+        d = jnp.where(batch["arms"], d, jnp.inf)
+        hit1 = jnp.min(d, -1) < 20.0
+        l2 = nets["picknet2"].logits(jnp.concatenate([x, gaussian_image(cam.size, c1, sig)], -1))
+        c2 = cells[jnp.argmax(l2, -1)][:, :2]
+        b = jnp.arange(c1.shape[0])
+        other = jnp.where(d[:, 0] <= d[:, 1], 1, 0)
+        d2 = jnp.linalg.norm(uv_pick[b, other] - c2, axis=-1) * px
+        both = batch["arms"][:, 1] & hit1
+        m = batch["mask"]
+        acc1 = jnp.sum(hit1 * m) / jnp.maximum(jnp.sum(m), 1)
+        acc2 = jnp.sum((d2 < 20.0) * both * m) / jnp.maximum(jnp.sum(both * m), 1)
+        return {"loss": loss, "pick1_accuracy": acc1, "pick2_accuracy": acc2}
+
+    return step, evaluate
+
+
+def cloth_spacing(grid: int) -> float:
+    from ffan_jax.sim.cloth import ClothConfig
+
+    return float(ClothConfig(grid=grid).spacing)

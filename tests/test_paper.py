@@ -1,0 +1,50 @@
+"""`ffan paper`: the paper's experiments run end to end on tiny checkpoints and goal sets."""
+
+import json
+import os
+
+import pytest
+
+from ffan_jax.eval.paper import run_experiment
+from ffan_jax.train.config import load_config
+
+
+@pytest.fixture()
+def paper_cfg(tiny_ckpt, tiny_ffn_ckpt, tiny_goals):
+    cfg = load_config("paper")
+    cfg.update(ckpt=tiny_ckpt, ffn_ckpt=tiny_ffn_ckpt, goals_dir=tiny_goals)
+    # The tiny goal dirs hold aligned, hard and multistep.
+    cfg["experiments"]["fig5"]["runs"] = [
+        (s, m, None) for s in ("aligned", "hard") for m in ("ffn", "ffan", "ffan-gt")
+    ]
+    cfg["experiments"]["table2"]["runs"] = [("hard", "ffan", k) for k in (1, 2)]
+    cfg["experiments"]["qualitative"]["runs"] = [("hard", "ffn", None), ("hard", "ffan", None)]
+    cfg["experiments"]["fig6"]["iterations"] = [1, 2]
+    return cfg
+
+
+def test_paper_experiments_write_tables_and_plots(paper_cfg, tmp_path):
+    out = str(tmp_path / "paper")
+    for name in ("table1", "fig5", "table2", "fig6", "multistep", "qualitative"):
+        res = run_experiment(name, paper_cfg, out, workers=1, limit=1, progress=False)
+        assert os.path.exists(res["table"])
+        assert "|" in res["text"]
+        if res["figure"] is not None:
+            assert os.path.getsize(res["figure"]) > 1000
+    text = open(os.path.join(out, "table1.md")).read()
+    assert "FFN" in text and "FFAN w/o alignment" in text and "4.26" in text
+    assert "K=1" in open(os.path.join(out, "table2.md")).read()
+    # Shared evaluations are cached: fig5's aligned FFN run is table1's.
+    s = json.load(open(os.path.join(out, "runs", "aligned-ffn", "summary.json")))
+    assert s["paper_run"] == {"ckpt": paper_cfg["ffn_ckpt"], "limit": 1, "k": None}
+    mtime = os.path.getmtime(os.path.join(out, "runs", "aligned-ffn", "summary.json"))
+    run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
+    assert os.path.getmtime(os.path.join(out, "runs", "aligned-ffn", "summary.json")) == mtime
+
+
+def test_paper_errors(paper_cfg, tmp_path):
+    with pytest.raises(ValueError, match="unknown experiment"):
+        run_experiment("table9", paper_cfg, str(tmp_path))
+    paper_cfg["ffn_ckpt"] = str(tmp_path / "missing")
+    with pytest.raises(FileNotFoundError, match="not found"):
+        run_experiment("table1", paper_cfg, str(tmp_path))
