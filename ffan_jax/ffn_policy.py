@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ffan_jax.models.ffn import flow_channels
-from ffan_jax.policy import Action, check_scene
+from ffan_jax.policy import Action, check_scene, make_action
 from ffan_jax.sim.raster import ImageCamera, deproject, grid_triangles, project, rasterize
 from ffan_jax.train.ffn import cell_centres, cloth_spacing, gaussian_image
 
@@ -92,16 +92,6 @@ def make_ffn_policy(graphdefs: dict, cfg: FFNPolicyConfig = FFNPolicyConfig()) -
         ij = jnp.clip(jnp.floor(uv_v).astype(jnp.int32), 0, s - 1)
         fv = flow[ij[:, 1], ij[:, 0]] * cam.pixel_size  # (N, 2) m
         flow3 = jnp.stack([fv[:, 0], -fv[:, 1], jnp.zeros(n)], -1)
-        nan = jnp.full((2, 3), jnp.nan)
-        return Action(
-            pick=jnp.where(arms[:, None], pick, nan),
-            place=jnp.where(arms[:, None], place, nan),
-            pick_vertex=jnp.where(arms, verts, -1),
-            arms=arms,
-            flow=flow3,
-            rotation=jnp.eye(3),
-            translation=jnp.zeros(3),
-            inliers=jnp.int32(n),
-        )
+        return make_action(pick, place, verts, arms, flow3, jnp.eye(3), jnp.zeros(3), jnp.int32(n))
 
     return policy

@@ -35,7 +35,14 @@ from flax import nnx
 from ffan_jax.align.ransac import RansacConfig, ransac_align
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 
-__all__ = ["Action", "PolicyConfig", "check_scene", "iterative_flow", "make_policy"]
+__all__ = [
+    "Action",
+    "PolicyConfig",
+    "check_scene",
+    "iterative_flow",
+    "make_action",
+    "make_policy",
+]
 
 CORRESPONDENCES = ("estimated", "gt")
 
@@ -157,16 +164,21 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
         long_enough = jnp.linalg.norm(flow[verts, :2], axis=-1) >= cfg.min_action  # (2,)
         apart = (jnp.linalg.norm(pick[0, :2] - pick[1, :2]) >= cfg.min_pick_separation) & (v1 != v2)
         arms = long_enough & jnp.array([True, True]).at[1].set(apart)
-        nan = jnp.full((2, 3), jnp.nan)
-        return Action(
-            pick=jnp.where(arms[:, None], pick, nan),
-            place=jnp.where(arms[:, None], place, nan),
-            pick_vertex=jnp.where(arms, verts, -1),
-            arms=arms,
-            flow=flow,
-            rotation=rot,
-            translation=trans,
-            inliers=inl,
-        )
+        return make_action(pick, place, verts, arms, flow, rot, trans, inl)
 
     return policy
+
+
+def make_action(pick, place, verts, arms, flow, rotation, translation, inliers) -> Action:
+    """An `Action` with the rows of inactive arms set to NaN (vertex -1)."""
+    nan = jnp.full((2, 3), jnp.nan)
+    return Action(
+        pick=jnp.where(arms[:, None], pick, nan),
+        place=jnp.where(arms[:, None], place, nan),
+        pick_vertex=jnp.where(arms, verts, -1),
+        arms=arms,
+        flow=flow,
+        rotation=rotation,
+        translation=translation,
+        inliers=inliers,
+    )

@@ -398,12 +398,7 @@ def plot_goal_grid(res: EvalResult, path: str, count: int = 6) -> None:
                 best = (err, moved)
         for r, (pts, title) in enumerate(((best[1], "goal (aligned)"), (a, "achieved"))):
             ax = axes[r, c]
-            ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=3, cmap="viridis", vmin=0, vmax=0.02)
-            ax.set_aspect("equal")
-            ax.set_xlim(-0.25, 0.25)
-            ax.set_ylim(-0.25, 0.25)
-            ax.set_xticks([])
-            ax.set_yticks([])
+            draw_cloth(ax, pts, 0.25, 3)
             if r == 0:
                 ax.set_title(f"{res.rows[g]['goal'][:22]}\n{title}", fontsize=7)
             else:
@@ -412,6 +407,16 @@ def plot_goal_grid(res: EvalResult, path: str, count: int = 6) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def draw_cloth(ax, pts: np.ndarray, half_width: float, size: float) -> None:
+    """Top-down scatter of a cloth (N, 3), coloured by height 0-2 cm, in a square frame."""
+    ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=size, cmap="viridis", vmin=0, vmax=0.02)
+    ax.set_aspect("equal")
+    ax.set_xlim(-half_width, half_width)
+    ax.set_ylim(-half_width, half_width)
+    ax.set_xticks([])
+    ax.set_yticks([])
 
 
 def format_table(summaries: list[dict]) -> str:

@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from ffan_jax.eval.closed_loop import evaluate, write_results
+from ffan_jax.eval.closed_loop import draw_cloth, evaluate, write_results
 
 __all__ = ["EXPERIMENTS", "run_experiment"]
 
@@ -246,12 +246,7 @@ def _qualitative(spec, runs: _Runs, cfg, png: str):
         clouds = [gs.start[g], gs.final_goals[g], a["achieved"][g], b["achieved"][g]]
         for c, ((name, run), pts) in enumerate(zip(cols, clouds, strict=True)):
             ax = axes[r, c]
-            ax.scatter(pts[:, 0], pts[:, 1], c=pts[:, 2], s=2, cmap="viridis", vmin=0, vmax=0.02)
-            ax.set_aspect("equal")
-            ax.set_xlim(-0.3, 0.3)
-            ax.set_ylim(-0.3, 0.3)
-            ax.set_xticks([])
-            ax.set_yticks([])
+            draw_cloth(ax, pts, 0.3, 2)
             title = name
             if run is not None:
                 title += f": {float(run['rows'][g]['aligned_mm']):.1f} mm"

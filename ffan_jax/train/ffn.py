@@ -34,6 +34,7 @@ __all__ = [
     "gaussian_image",
     "make_ffn_flownet_fns",
     "make_ffn_picknet_fns",
+    "make_sgd_step",
     "masked_epe",
     "pick_cells",
 ]
@@ -130,6 +131,20 @@ def data_parallel_grads(loss_fn: Callable, mesh: Mesh | None) -> Callable:
     )
 
 
+def make_sgd_step(grads_fn: Callable, tx) -> Callable:
+    """The jitted step(params, opt_state, graph, batch, key) -> (params, opt_state, metrics) of
+    grads_fn(params, graph, batch, keys), with one PRNG key per sample split from `key`."""
+
+    @jax.jit
+    def step(params, opt_state, graph, batch, key):
+        keys = jax.random.split(key, batch["obs"].shape[0])
+        grads, metrics = grads_fn(params, graph, batch, keys)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    return step
+
+
 def camera_for(cfg: dict) -> ImageCamera:
     return ImageCamera(size=int(cfg["ffn_flownet"]["model"]["image_size"]))
 
@@ -148,14 +163,7 @@ def make_ffn_flownet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, mes
         epe = masked_epe(pred, flow, d_obs, batch["mask"])
         return epe, {"loss": epe, "flow_error_mm": 1000.0 * cam.pixel_size * epe}
 
-    grads_fn = data_parallel_grads(loss_fn, mesh)
-
-    @jax.jit
-    def step(params, opt_state, graph, batch, key):
-        keys = jax.random.split(key, batch["obs"].shape[0])
-        grads, metrics = grads_fn(params, graph, batch, keys)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics
+    step = make_sgd_step(data_parallel_grads(loss_fn, mesh), tx)
 
     @jax.jit
     def evaluate(params, graph, batch, key):

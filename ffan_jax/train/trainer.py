@@ -35,6 +35,7 @@ from ffan_jax.train.ffn import (
     data_parallel_grads,
     make_ffn_flownet_fns,
     make_ffn_picknet_fns,
+    make_sgd_step,
 )
 from ffan_jax.train.losses import flow_error_mm, flow_loss, pick_loss_permutation_min
 
@@ -105,16 +106,7 @@ def make_flownet_step(graphdef, tx, cfg: dict, grid: int, mesh: Mesh | None = No
         loss = flow_loss(pred, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"])
         return loss, {"loss": loss, "flow_error_mm": flow_error_mm(pred, flow, batch["mask"])}
 
-    grads_fn = data_parallel_grads(loss_fn, mesh)
-
-    @jax.jit
-    def step(params, opt_state, graph, batch, key):
-        keys = jax.random.split(key, batch["obs"].shape[0])
-        grads, metrics = grads_fn(params, graph, batch, keys)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics
-
-    return step
+    return make_sgd_step(data_parallel_grads(loss_fn, mesh), tx)
 
 
 def make_flownet_eval(graphdef, cfg: dict, grid: int) -> Callable:
