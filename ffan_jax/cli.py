@@ -272,13 +272,20 @@ def _cmd_train(args) -> None:
             + f" --xla_force_host_platform_device_count={args.host_devices}"
         )
     from ffan_jax.train.config import apply_overrides, load_config
+    from ffan_jax.train.parallel import init_distributed, scale_for_devices
     from ffan_jax.train.trainer import FLOW_STAGE, STAGES, train_stage
 
+    if args.distributed or args.coordinator is not None:
+        init_distributed(args.coordinator, args.num_processes, args.process_id)
     cfg = apply_overrides(load_config(args.config), args.set)
     run = args.run_dir or os.path.join("runs", cfg["name"])
     stages = [s for s in STAGES if s in cfg] if args.stage == "all" else [args.stage]
     if args.stage not in ("all", *cfg):
         raise ValueError(f"config {cfg['name']} has no {args.stage} stage")
+    if args.scale_batch:
+        import jax
+
+        cfg = scale_for_devices(cfg, stages, jax.device_count())
     if not os.path.exists(os.path.join(cfg["data"]["dir"], "config.json")):
         raise FileNotFoundError(
             f"no dataset at {cfg['data']['dir']}; run `make data` (or "
@@ -386,6 +393,19 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="CPU devices for data-parallel FlowNet steps (e.g. the core count)",
     )
+    t.add_argument(
+        "--scale-batch",
+        action="store_true",
+        help="keep batch_size per device: global batch and lr x device count (docs/scaling.md)",
+    )
+    t.add_argument(
+        "--distributed",
+        action="store_true",
+        help="multi-host: jax.distributed.initialize from the cluster environment (e.g. SLURM)",
+    )
+    t.add_argument("--coordinator", default=None, help="multi-host: coordinator host:port")
+    t.add_argument("--num-processes", type=int, default=None, help="multi-host: process count")
+    t.add_argument("--process-id", type=int, default=None, help="multi-host: this process")
     t.set_defaults(func=_cmd_train)
 
     bu = sub.add_parser("bundle", help="copy a run's final checkpoints to a small bundle")

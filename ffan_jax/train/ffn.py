@@ -16,17 +16,14 @@ as FFN), interpolated over the visible triangle at every cloth pixel.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import jax
 import jax.numpy as jnp
-import optax
 from flax import nnx
-from jax.sharding import Mesh
 
 from ffan_jax.models.ffn import flow_channels
 from ffan_jax.sim.raster import ImageCamera, grid_triangles, project, rasterize
 from ffan_jax.train.losses import pick_loss_permutation_min
+from ffan_jax.train.parallel import data_parallel_grads, make_sgd_step
 
 __all__ = [
     "cell_centres",
@@ -34,7 +31,6 @@ __all__ = [
     "gaussian_image",
     "make_ffn_flownet_fns",
     "make_ffn_picknet_fns",
-    "make_sgd_step",
     "masked_epe",
     "pick_cells",
 ]
@@ -113,38 +109,6 @@ def _batch_images(cam, grid, spacing, obs, goal, keys, aug: dict | None):
     return obs, d_obs, d_goal, flow
 
 
-def data_parallel_grads(loss_fn: Callable, mesh: Mesh | None) -> Callable:
-    """grad(loss_fn)(params, graph, batch, keys) -> (grads, metrics), with the batch split over
-    the mesh's 'data' axis and gradients averaged when a mesh is given (params replicated)."""
-    from jax.sharding import PartitionSpec as P
-
-    grads_fn = jax.grad(loss_fn, has_aux=True)
-    if mesh is None:
-        return grads_fn
-
-    def local(params, graph, batch, keys):
-        grads, metrics = grads_fn(params, graph, batch, keys)
-        return jax.lax.pmean(grads, "data"), jax.lax.pmean(metrics, "data")
-
-    return jax.shard_map(
-        local, mesh=mesh, in_specs=(P(), P(), P("data"), P("data")), out_specs=(P(), P())
-    )
-
-
-def make_sgd_step(grads_fn: Callable, tx) -> Callable:
-    """The jitted step(params, opt_state, graph, batch, key) -> (params, opt_state, metrics) of
-    grads_fn(params, graph, batch, keys), with one PRNG key per sample split from `key`."""
-
-    @jax.jit
-    def step(params, opt_state, graph, batch, key):
-        keys = jax.random.split(key, batch["obs"].shape[0])
-        grads, metrics = grads_fn(params, graph, batch, keys)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics
-
-    return step
-
-
 def camera_for(cfg: dict) -> ImageCamera:
     return ImageCamera(size=int(cfg["ffn_flownet"]["model"]["image_size"]))
 
@@ -173,7 +137,7 @@ def make_ffn_flownet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, mes
     return step, evaluate
 
 
-def make_ffn_picknet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, flow_fn):
+def make_ffn_picknet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, flow_fn, mesh=None):
     """(step, evaluate) for the FFN PickNet stage. flow_fn(obs_depth, goal_depth) -> pixel flow
     (frozen FlowNet), or None to train on the ground-truth flow."""
     pcfg = cfg["ffn_picknet"]
@@ -210,12 +174,9 @@ def make_ffn_picknet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, flo
         )  # fmt: skip
         return loss, {"loss": loss}
 
-    @jax.jit
-    def step(params, opt_state, graph, batch, key):
-        del graph, key
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, batch)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics
+    step = make_sgd_step(
+        data_parallel_grads(lambda params, graph, batch, keys: loss_fn(params, batch), mesh), tx
+    )
 
     @jax.jit
     def evaluate(params, graph, batch, key):

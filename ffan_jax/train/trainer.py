@@ -32,12 +32,17 @@ from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.train.ffn import (
     camera_for,
     cloth_spacing,
-    data_parallel_grads,
     make_ffn_flownet_fns,
     make_ffn_picknet_fns,
-    make_sgd_step,
 )
 from ffan_jax.train.losses import flow_error_mm, flow_loss, pick_loss_permutation_min
+from ffan_jax.train.parallel import (
+    data_mesh,
+    data_parallel_grads,
+    make_sgd_step,
+    replicate,
+    shard_batch,
+)
 
 __all__ = [
     "load_trained",
@@ -84,16 +89,6 @@ def _augment(batch, keys, grid: int, aug: dict):
     return goal, flow
 
 
-def data_mesh(batch_size: int) -> Mesh | None:
-    """A 1-D 'data' mesh over all local devices, or None for one device (or an indivisible
-    batch). On a CPU, `--xla_force_host_platform_device_count=K` in XLA_FLAGS gives K devices,
-    one per core: XLA keeps a single device's fused element-wise work on one thread."""
-    devices = jax.devices()
-    if len(devices) < 2 or batch_size % len(devices):
-        return None
-    return Mesh(np.array(devices), ("data",))
-
-
 def make_flownet_step(graphdef, tx, cfg: dict, grid: int, mesh: Mesh | None = None) -> Callable:
     """The FlowNet train step. With a mesh, the batch is split over its 'data' axis (params
     replicated) and gradients are averaged with pmean; `graph` is then one device's share
@@ -125,7 +120,9 @@ def make_flownet_eval(graphdef, cfg: dict, grid: int) -> Callable:
     return evaluate
 
 
-def make_picknet_step(graphdef, tx, cfg: dict, flow_fn: Callable | None) -> Callable:
+def make_picknet_step(
+    graphdef, tx, cfg: dict, flow_fn: Callable | None, mesh: Mesh | None = None
+) -> Callable:
     """flow_fn(graph, obs, goal) -> flow (frozen FlowNet), or None to train on ground truth."""
     pcfg = cfg["picknet"]
 
@@ -161,12 +158,11 @@ def make_picknet_step(graphdef, tx, cfg: dict, flow_fn: Callable | None) -> Call
         )
         return loss, {"loss": loss}
 
-    @jax.jit
-    def step(params, opt_state, graph, batch, key):
-        del key  # PickNet trains on unaugmented samples
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, graph, batch)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, metrics
+    # PickNet trains on unaugmented samples: the per-sample keys go unused.
+    step = make_sgd_step(
+        data_parallel_grads(lambda params, graph, batch, keys: loss_fn(params, graph, batch), mesh),
+        tx,
+    )
 
     @jax.jit
     def evaluate(params, graph, batch, key):
@@ -350,6 +346,8 @@ class _Logger:
             pass
 
     def write(self, step: int, kind: str, metrics: dict) -> None:
+        if jax.process_index() != 0:  # one log per run, from the first process
+            return
         row = {
             "step": step,
             "kind": kind,
@@ -391,9 +389,9 @@ def train_stage(
     graphdef, params = nnx.split(model)
     tx = _optimizer(scfg)
     opt_state = tx.init(params)
-    mesh = data_mesh(bs) if stage in ("flownet", "ffn_flownet") else None
+    mesh = data_mesh(bs)
     # Every cloud shares one mesh, so the graph of one device's share of the batch is fixed.
-    local_bs = bs // (mesh.size if mesh is not None else 1)
+    local_bs = bs // mesh.size
     step_graph = _graph_arrays(
         {"graph": batch_graph(np.zeros((local_bs, train.num_vertices, 3), np.float32), train.edges)}
     )
@@ -419,10 +417,10 @@ def train_stage(
         elif scfg["flow_input"] != "gt":
             raise ValueError(f"flow_input must be 'predicted' or 'gt', got {scfg['flow_input']}")
         if stage == "picknet":
-            step_fn, eval_fn = make_picknet_step(graphdef, tx, cfg, flow_fn)
+            step_fn, eval_fn = make_picknet_step(graphdef, tx, cfg, flow_fn, mesh)
         else:
             step_fn, eval_fn = make_ffn_picknet_fns(
-                graphdef, tx, cfg, grid, cloth_spacing(grid), flow_fn
+                graphdef, tx, cfg, grid, cloth_spacing(grid), flow_fn, mesh
             )
 
     mgr = _manager(run_dir)
@@ -430,6 +428,7 @@ def train_stage(
     if resume and mgr.latest_step() is not None:
         params, opt_state, pos = _restore(mgr, mgr.latest_step(), params, opt_state)
         step, epoch, batch_pos = pos["step"], pos["epoch"], pos["batch"]
+    params, opt_state, step_graph = replicate((params, opt_state, step_graph), mesh)
     run_key = jax.random.PRNGKey(cfg["seed"])
     log = _Logger(run_dir)
     # What this run trained on: a run started on a partly generated dataset says so.
@@ -440,7 +439,7 @@ def train_stage(
     )
     total = scfg["steps"] if stop_after is None else min(scfg["steps"], step + stop_after)
     bar = None
-    if progress:
+    if progress and jax.process_index() == 0:
         from tqdm import tqdm
 
         bar = tqdm(total=scfg["steps"], initial=step, desc=f"train {stage}", unit="step")
@@ -466,7 +465,9 @@ def train_stage(
     while step < total:
         for batch in train.batches(bs, shuffle=True, seed=cfg["seed"] + epoch, start=batch_pos):
             key = jax.random.fold_in(run_key, step)
-            params, opt_state, metrics = step_fn(params, opt_state, step_graph, _jaxify(batch), key)
+            params, opt_state, metrics = step_fn(
+                params, opt_state, step_graph, shard_batch(_host(batch), mesh), key
+            )
             step += 1
             batch_pos += 1
             if step % scfg["log_every"] == 0 or step == total:
@@ -499,3 +500,7 @@ def train_stage(
 
 def _jaxify(batch: dict) -> dict:
     return {k: jnp.asarray(v) for k, v in batch.items() if k != "graph"}
+
+
+def _host(batch: dict) -> dict:
+    return {k: v for k, v in batch.items() if k != "graph"}

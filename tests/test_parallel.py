@@ -1,0 +1,86 @@
+"""Data-parallel training: a Mesh + NamedSharding over 1 or 4 (simulated CPU) devices gives the
+same loss trajectory and parameters for the same global batch."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from ffan_jax.train.config import apply_overrides, load_config
+from ffan_jax.train.parallel import data_mesh, scale_for_devices
+from ffan_jax.train.trainer import load_trained
+
+TRAIN = """
+import json, sys
+import jax
+from ffan_jax.train.config import apply_overrides, load_config
+from ffan_jax.train.trainer import train_stage
+data, run, LR = sys.argv[1], sys.argv[2], float(sys.argv[3])
+over = [f"{s}.{k}={v}" for s in ("flownet", "picknet")
+        for k, v in (("steps", 8), ("log_every", 1), ("eval_every", 100), ("ckpt_every", 100),
+                     ("batch_size", 4), ("lr", LR))]
+cfg = apply_overrides(load_config("test"), over)
+cfg["data"]["dir"] = data
+train_stage(cfg, run + "/flownet", "flownet", progress=False)
+train_stage(cfg, run + "/picknet", "picknet", flownet_dir=run + "/flownet", progress=False)
+print(json.dumps({"devices": jax.device_count()}))
+"""
+
+
+def _train(tiny_data, run, devices, lr=1e-4):
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    out = subprocess.run(
+        [sys.executable, "-c", TRAIN, tiny_data, run, str(lr)], env=env, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert json.loads(out.stdout.strip().splitlines()[-1])["devices"] == devices
+
+    def losses(stage):
+        rows = [json.loads(x) for x in open(os.path.join(run, stage, "metrics.jsonl"))]
+        return np.array([r["loss"] for r in rows if r["kind"] == "train"])
+
+    return losses("flownet"), losses("picknet")
+
+
+def test_four_devices_match_one(tiny_data, tmp_path):
+    one, four = str(tmp_path / "one"), str(tmp_path / "four")
+    f1, p1 = _train(tiny_data, one, 1)
+    f4, p4 = _train(tiny_data, four, 4)
+    assert len(f1) == len(f4) == 8 and len(p1) == len(p4) == 8
+    # Step 1's loss and step 2's (after one update) agree to float32 rounding: the sharded
+    # gradient is the whole batch's. Later steps drift by rounding that Adam amplifies (its
+    # first steps move every parameter by ~lr whatever the gradient's size, so a rounding-level
+    # gradient can flip a step's sign); the drift stays far below a wrong gradient's effect.
+    np.testing.assert_allclose(f4[:2], f1[:2], rtol=1e-6)
+    # (PickNet reads each run's own FlowNet, which already carries that drift.)
+    np.testing.assert_allclose(p4[:2], p1[:2], rtol=1e-4)
+    np.testing.assert_allclose(f4, f1, rtol=3e-3)
+    np.testing.assert_allclose(p4, p1, rtol=3e-3)
+    for stage in ("flownet", "picknet"):
+        a = jax.tree.leaves(nnx.state(load_trained(os.path.join(one, stage), stage)[0], nnx.Param))
+        b = jax.tree.leaves(nnx.state(load_trained(os.path.join(four, stage), stage)[0], nnx.Param))
+        diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(a, b))
+        # 8 Adam steps at lr 1e-4 move a parameter by up to 8e-4.
+        assert diff < 2e-4, (stage, diff)
+
+
+def test_batch_rule_and_errors():
+    cfg = load_config("test")
+    scaled = scale_for_devices(cfg, ["flownet"], 4)
+    assert scaled["flownet"]["batch_size"] == 4 * cfg["flownet"]["batch_size"]
+    assert scaled["flownet"]["lr"] == pytest.approx(4 * cfg["flownet"]["lr"])
+    assert scaled["picknet"] == cfg["picknet"]
+    assert data_mesh(4).size == jax.device_count()
+    if jax.device_count() > 1:
+        with pytest.raises(ValueError, match="does not split"):
+            data_mesh(jax.device_count() + 1)
+    from ffan_jax.train.parallel import init_distributed
+
+    with pytest.raises(ValueError, match="go together"):
+        init_distributed("localhost:1234", None, None)
+    apply_overrides(cfg, [])  # unchanged config still composes
