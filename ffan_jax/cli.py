@@ -316,8 +316,27 @@ def _cmd_plot_train(args) -> None:
     print(json.dumps({"plots": outs}))
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line, like every other user error."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _cmd_sim_sweep(args) -> None:
+    from ffan_jax.sim.stability import stability_sweep
+
+    workers = args.workers or os.cpu_count() or 1
+    res = stability_sweep(args.actions, grid=args.grid, seed=args.seed, workers=workers)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=1)
+    print(json.dumps({k: v for k, v in res.items() if k != "rows"}, indent=1))
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ffan", description="FabricFlowAlignNet in JAX.")
+    p = _Parser(prog="ffan", description="FabricFlowAlignNet in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="benchmarks that print ratios against their references")
@@ -450,6 +469,14 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--fresh", action="store_true", help="rerun cached evaluations")
     pp.set_defaults(func=_cmd_paper)
 
+    sw = sub.add_parser("sim-sweep", help="simulator stability: random actions, folded states")
+    sw.add_argument("--actions", type=int, default=1000)
+    sw.add_argument("--grid", type=int, default=25)
+    sw.add_argument("--seed", type=int, default=0)
+    sw.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    sw.add_argument("--out", default="results/stability.json", help="summary and per-action rows")
+    sw.set_defaults(func=_cmd_sim_sweep)
+
     g = sub.add_parser("goals", help="evaluation goal sets: build them, or draw one")
     g.add_argument("action", choices=["build", "show"])
     g.add_argument("--dir", default="datasets/goals")
@@ -465,8 +492,11 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, FileNotFoundError, PermissionError) as e:
-        print(f"ffan {args.command}: error: {e}", file=sys.stderr)
+    except (ValueError, TypeError, OSError, FloatingPointError) as e:
+        if os.environ.get("FFAN_DEBUG"):  # the full traceback, for bug reports
+            raise
+        reason = " ".join(str(e).split()) or type(e).__name__
+        print(f"ffan {args.command}: error: {reason}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"ffan {args.command}: interrupted", file=sys.stderr)
