@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: paper train-ffn setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train train-bundled eval eval-hard clean
+.PHONY: paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train train-bundled eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -94,6 +94,17 @@ train-ffn: setup
 paper: setup
 	@ls datasets/folds/val-*.npz >/dev/null 2>&1 || $(BIN)/ffan data generate --out datasets/folds --splits val
 	$(BIN)/ffan paper all --out results/paper
+
+# Ablation behind the README's Results: FFAN's FlowNet trained on aligned goals only.
+ablation-aligned-flow: setup
+	@test -f datasets/folds/config.json || $(MAKE) data
+	$(BIN)/ffan train --config aligned_flow --resume --host-devices 2
+	$(BIN)/ffan bundle runs/aligned_flow --out runs/aligned_flow_bundle
+	$(BIN)/ffan eval --set aligned --method ffan-noalign --ckpt runs/aligned_flow_bundle --iterations 1 --out results/ablation
+
+# Simulator stability: 1,000 random actions from random folded states (results/stability.json).
+sim-sweep: setup
+	$(BIN)/ffan sim-sweep --actions 1000
 
 bench-ransac: setup
 	$(BIN)/ffan bench ransac --json

@@ -145,10 +145,31 @@ def _cmd_eval(args) -> None:
                     seed=args.seed,
                     progress=bar.update,
                     policy_overrides=overrides,
+                    shard_index=args.shard_index,
+                    num_shards=args.num_shards,
                 )
-            paths = write_results(res, os.path.join(args.out, f"{s}-{m}"))
+            out = os.path.join(args.out, f"{s}-{m}")
+            if args.num_shards > 1:  # join later with `ffan eval-merge OUT/SET-METHOD`
+                out = os.path.join(out, f"shard-{args.shard_index}-of-{args.num_shards}")
+            paths = write_results(res, out)
             summaries.append(res.summary)
             tqdm.write(f"wrote {paths['csv']}, {paths['summary']}, {paths['figure']}", sys.stderr)
+    print(format_table(summaries))
+
+
+def _cmd_eval_merge(args) -> None:
+    import glob
+
+    from ffan_jax.eval.closed_loop import format_table, merge_results
+
+    summaries = []
+    for d in args.dirs:
+        parts = sorted(glob.glob(os.path.join(d, "shard-*-of-*")))
+        if not parts:
+            raise FileNotFoundError(f"no shard-*-of-* parts under {d}")
+        paths = merge_results(parts, d, args.goals_dir)
+        with open(paths["summary"]) as f:
+            summaries.append(json.load(f))
     print(format_table(summaries))
 
 
@@ -453,7 +474,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
     e.add_argument("--eps", type=float, default=0.01, help="RANSAC inlier threshold (m)")
     e.add_argument("--hypotheses", type=int, default=4096, help="RANSAC hypotheses M")
+    e.add_argument("--shard-index", type=int, default=0, help="this machine's part of each set")
+    e.add_argument("--num-shards", type=int, default=1, help="parts each set is split into")
     e.set_defaults(func=_cmd_eval)
+
+    em = sub.add_parser("eval-merge", help="join `ffan eval --num-shards` parts of a set")
+    em.add_argument("dirs", nargs="+", help="OUT/SET-METHOD (its shard-*/ parts are joined)")
+    em.add_argument("--goals-dir", default="datasets/goals")
+    em.set_defaults(func=_cmd_eval_merge)
 
     pp = sub.add_parser("paper", help="the paper's experiments (experiments/paper.py)")
     pp.add_argument(

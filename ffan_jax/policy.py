@@ -113,8 +113,12 @@ def check_scene(obs, goal) -> None:
     for name, x in (("obs", obs), ("goal", goal)):
         if not jnp.issubdtype(jnp.result_type(x), jnp.floating):
             raise TypeError(f"{name} must be floating point, got {jnp.result_type(x)}")
-        if not isinstance(x, jax.core.Tracer) and not np.isfinite(np.asarray(x)).all():
-            raise ValueError(f"{name} contains NaN or inf")
+        if not isinstance(x, jax.core.Tracer):
+            arr = np.asarray(x)
+            if not np.isfinite(arr).all():
+                raise ValueError(f"{name} contains NaN or inf")
+            if np.abs(arr).max() > 1e4:
+                raise ValueError(f"{name} has coordinates beyond +-10000 m")
 
 
 def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable:

@@ -159,3 +159,27 @@ def test_flow_validation_tool_runs_for_each_k(tiny_ckpt, capsys):
         (True, 2),
     ]
     assert all(np.isfinite(r["flow_error_mm"]) and r["samples"] > 0 for r in rows)
+
+
+def test_sharded_evaluation_merges_to_the_whole(tiny_ckpt, tiny_goals, tmp_path):
+    from ffan_jax.cli import main
+
+    common = ["eval", "--set", "aligned", "--method", "ffan", "--ckpt", tiny_ckpt]
+    common += ["--goals-dir", tiny_goals, "--workers", "1"]
+    whole, split = str(tmp_path / "whole"), str(tmp_path / "split")
+    assert main([*common, "--out", whole]) == 0
+    for k in range(2):
+        assert main([*common, "--out", split, "--shard-index", str(k), "--num-shards", "2"]) == 0
+    assert (
+        main(["eval-merge", os.path.join(split, "aligned-ffan-noalign"), "--goals-dir", tiny_goals])
+        == 0
+    )
+    a = json.load(open(os.path.join(whole, "aligned-ffan-noalign", "summary.json")))
+    b = json.load(open(os.path.join(split, "aligned-ffan-noalign", "summary.json")))
+    assert a["goals"] == b["goals"] == 2
+    for k in ("particle_mm", "aligned_mm", "no_action_aligned_mm"):
+        assert a[k] == pytest.approx(b[k])
+    assert (
+        main(["eval", *common[1:], "--out", split, "--shard-index", "2", "--num-shards", "2"]) == 2
+    )
+    assert main(["eval-merge", str(tmp_path / "none")]) == 2

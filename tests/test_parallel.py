@@ -35,7 +35,10 @@ print(json.dumps({"devices": jax.device_count()}))
 def _train(tiny_data, run, devices, lr=1e-4):
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     out = subprocess.run(
-        [sys.executable, "-c", TRAIN, tiny_data, run, str(lr)], env=env, capture_output=True, text=True
+        [sys.executable, "-c", TRAIN, tiny_data, run, str(lr)],
+        env=env,
+        capture_output=True,
+        text=True,
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert json.loads(out.stdout.strip().splitlines()[-1])["devices"] == devices
@@ -64,7 +67,9 @@ def test_four_devices_match_one(tiny_data, tmp_path):
     for stage in ("flownet", "picknet"):
         a = jax.tree.leaves(nnx.state(load_trained(os.path.join(one, stage), stage)[0], nnx.Param))
         b = jax.tree.leaves(nnx.state(load_trained(os.path.join(four, stage), stage)[0], nnx.Param))
-        diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(a, b))
+        diff = max(
+            float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(a, b, strict=True)
+        )
         # 8 Adam steps at lr 1e-4 move a parameter by up to 8e-4.
         assert diff < 2e-4, (stage, diff)
 

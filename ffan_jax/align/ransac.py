@@ -303,4 +303,6 @@ def ransac_align(
     # A NumPy check: an eager jnp reduction here would cost two extra dispatches per call.
     if concrete and not (np.isfinite(np.asarray(p)).all() and np.isfinite(np.asarray(f)).all()):
         raise ValueError("points or flow contain NaN or inf (mask them out instead)")
+    if concrete and max(np.abs(np.asarray(p)).max(), np.abs(np.asarray(f)).max()) > 1e4:
+        raise ValueError("coordinates beyond +-10000: their squares overflow float32")
     return _ransac_jit(p, f, key, None if mask is None else jnp.asarray(mask), cfg)

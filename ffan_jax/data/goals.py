@@ -75,6 +75,21 @@ class GoalSet:
 _META_FIELDS = ("name", "grid", "names")
 
 
+def subset(gs: GoalSet, index) -> GoalSet:
+    """The goals `index` (int array) of a set, in that order."""
+    index = np.asarray(index, dtype=np.int64)
+    if index.size and (index.min() < 0 or index.max() >= len(gs.names)):
+        raise ValueError(f"goal index outside the set's {len(gs.names)} goals")
+    return dataclasses.replace(
+        gs,
+        **{
+            f.name: np.asarray(getattr(gs, f.name))[index]
+            for f in dataclasses.fields(gs)
+            if f.name not in ("name", "grid")
+        },
+    )
+
+
 def load_goal_set(path: str) -> GoalSet:
     """Load a goal set, raising a clear error naming the file if it is missing or corrupt."""
     if not os.path.exists(path):

@@ -27,11 +27,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ffan_jax.data.goals import GOAL_SETS, GoalSet, load_goal_set
+from ffan_jax.data.goals import GOAL_SETS, GoalSet, load_goal_set, subset
 from ffan_jax.data.loader import batch_graph
 from ffan_jax.eval.metrics import aligned_distance, particle_distance
 
-__all__ = ["METHODS", "EvalResult", "evaluate", "load_policy", "write_results"]
+__all__ = ["METHODS", "EvalResult", "evaluate", "load_policy", "merge_results", "write_results"]
 
 # ffan: estimated correspondence; ffan-gt: RANSAC on ground-truth correspondence;
 # ffan-noalign: no alignment step (the paper's aligned-goal setting, Table I);
@@ -231,23 +231,34 @@ def evaluate(
     seed: int = 0,
     progress: Callable[[int], None] | None = None,
     policy_overrides: dict | None = None,
+    shard_index: int = 0,
+    num_shards: int = 1,
 ) -> EvalResult:
     """Run `method` from the checkpoint at `ckpt_dir` on one goal set (see module docstring).
 
     progress(n) is called with the number of goal-steps finished after each step.
+    shard_index / num_shards: evaluate only goals g with g % num_shards == shard_index (of the
+    first `limit`), for splitting a set across machines; `merge_results` joins the parts.
     """
     if set_name not in GOAL_SETS:
         raise ValueError(f"unknown goal set {set_name!r}; choose from {list(GOAL_SETS)}")
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise ValueError(f"need 0 <= shard-index < num-shards, got {shard_index}/{num_shards}")
     gs = load_goal_set(os.path.join(goals_dir, f"{set_name}.npz"))
+    total = len(gs.names) if limit is None else min(limit, len(gs.names))
+    goal_ids = np.arange(total)[shard_index::num_shards]
+    all_steps = gs.num_steps[:total]  # the whole set's, so a shard draws the whole run's keys
+    gs = subset(gs, goal_ids)
+    limit = None
     policy, params, info = load_policy(ckpt_dir, method, **(policy_overrides or {}))
     if info["grid"] != gs.grid:
         raise ValueError(
             f"checkpoint {ckpt_dir} was trained on a {info['grid']}x{info['grid']} cloth but "
             f"goal set {set_name} is {gs.grid}x{gs.grid}"
         )
-    g_count = len(gs.names) if limit is None else min(limit, len(gs.names))
+    g_count = len(gs.names)
     if g_count < 1:
-        raise ValueError("no goals to evaluate (limit < 1)")
+        raise ValueError("no goals to evaluate (limit < 1, or more shards than goals)")
     n = gs.start.shape[1]
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
@@ -281,7 +292,10 @@ def evaluate(
             live = np.flatnonzero(gs.num_steps[:g_count] > s)
             obs = positions[live].astype(np.float32)
             goal = gs.goals[live, s].astype(np.float32)
-            keys = jax.random.split(jax.random.fold_in(key, s), len(live))
+            # A goal's key is the one it gets in an unsharded run: shards give the same result.
+            full_live = np.flatnonzero(all_steps > s)
+            keys = jax.random.split(jax.random.fold_in(key, s), len(full_live))
+            keys = keys[np.searchsorted(full_live, goal_ids[live])]
             t0 = time.perf_counter()
             act = jax.device_get(batched(params, obs, goal, graph, keys))
             policy_seconds += time.perf_counter() - t0
@@ -323,6 +337,7 @@ def evaluate(
         statuses = [e["status"] for e in log[g]]
         rows.append(
             {
+                "goal_index": int(goal_ids[g]),
                 "goal": str(gs.names[g]),
                 "steps": int(steps_taken[g]),
                 "particle_mm": pd,
@@ -340,12 +355,8 @@ def evaluate(
     summary = {
         "set": set_name,
         "method": method,
-        "goals": g_count,
-        "particle_mm": _stats([r["particle_mm"] for r in rows]),
-        "aligned_mm": _stats([r["aligned_mm"] for r in rows]),
-        "no_action_particle_mm": _stats([r["no_action_particle_mm"] for r in rows]),
-        "no_action_aligned_mm": _stats([r["no_action_aligned_mm"] for r in rows]),
-        "failed_actions": sum(s != "ok" for r in rows for s in r["status"].split(";")),
+        **_row_stats(rows),
+        "shard": [shard_index, num_shards],
         "policy_seconds": policy_seconds,
         "sim_seconds": sim_seconds,
         "workers": workers,
@@ -353,6 +364,17 @@ def evaluate(
         **info,
     }
     return EvalResult(set_name, rows, summary, positions, gs)
+
+
+def _row_stats(rows: list[dict]) -> dict:
+    return {
+        "goals": len(rows),
+        "particle_mm": _stats([float(r["particle_mm"]) for r in rows]),
+        "aligned_mm": _stats([float(r["aligned_mm"]) for r in rows]),
+        "no_action_particle_mm": _stats([float(r["no_action_particle_mm"]) for r in rows]),
+        "no_action_aligned_mm": _stats([float(r["no_action_aligned_mm"]) for r in rows]),
+        "failed_actions": sum(s != "ok" for r in rows for s in str(r["status"]).split(";")),
+    }
 
 
 # ---------------------------------------------------------------------------- outputs
@@ -369,7 +391,53 @@ def write_results(res: EvalResult, out_dir: str, figure_goals: int = 6) -> dict:
         json.dump(res.summary, f, indent=1, sort_keys=True)
     png_path = os.path.join(out_dir, "goals.png")
     plot_goal_grid(res, png_path, figure_goals)
+    np.savez_compressed(os.path.join(out_dir, "achieved.npz"), achieved=res.achieved)
     return {"csv": csv_path, "summary": json_path, "figure": png_path}
+
+
+def merge_results(parts: list[str], out_dir: str, goals_dir: str = "datasets/goals") -> dict:
+    """Join the OUT directories of one set and method evaluated in shards (`--shard-index`)
+    into one: rows in goal order, the summary recomputed over all of them, a new figure."""
+    import csv
+
+    if not parts:
+        raise ValueError("no shard directories to merge")
+    rows, achieved, summaries = [], [], []
+    for d in parts:
+        for name in ("goals.csv", "summary.json", "achieved.npz"):
+            if not os.path.exists(os.path.join(d, name)):
+                raise FileNotFoundError(f"{d} is not an evaluation output (missing {name})")
+        with open(os.path.join(d, "summary.json")) as f:
+            summaries.append(json.load(f))
+        with open(os.path.join(d, "goals.csv")) as f:
+            part = list(csv.DictReader(f))
+        ach = np.load(os.path.join(d, "achieved.npz"))["achieved"]
+        if len(ach) != len(part):
+            raise ValueError(f"{d}: goals.csv and achieved.npz disagree on the goal count")
+        rows += part
+        achieved += list(ach)
+    keys = {(s["set"], s["method"], s["ckpt"], s["shard"][1]) for s in summaries}
+    if len(keys) != 1:
+        raise ValueError(f"shards come from different evaluations: {sorted(keys)}")
+    idx = [int(r["goal_index"]) for r in rows]
+    if len(set(idx)) != len(idx):
+        raise ValueError("shards overlap: a goal appears twice")
+    order = np.argsort(idx)
+    rows = [rows[i] for i in order]
+    for r in rows:  # CSV strings back to numbers
+        for k in ("particle_mm", "aligned_mm", "no_action_particle_mm", "no_action_aligned_mm"):
+            r[k] = float(r[k])
+    summary = {
+        **summaries[0],
+        **_row_stats(rows),
+        "shard": [None, summaries[0]["shard"][1]],
+        "merged_from": list(parts),
+        "policy_seconds": sum(s["policy_seconds"] for s in summaries),
+        "sim_seconds": sum(s["sim_seconds"] for s in summaries),
+    }
+    gs = subset(load_goal_set(os.path.join(goals_dir, f"{summary['set']}.npz")), np.sort(idx))
+    res = EvalResult(summary["set"], rows, summary, np.stack([achieved[i] for i in order]), gs)
+    return write_results(res, out_dir)
 
 
 def plot_goal_grid(res: EvalResult, path: str, count: int = 6) -> None:

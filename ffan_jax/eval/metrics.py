@@ -47,6 +47,10 @@ def grid_symmetries(grid: int) -> np.ndarray:
     return np.stack([a * n + b for a, b in maps]).astype(np.int32)
 
 
+# Larger coordinates are input errors, and their squares overflow float32.
+MAX_COORD = 1e4
+
+
 def _check(achieved, goal) -> tuple[jax.Array, jax.Array]:
     a = jnp.asarray(achieved)
     g = jnp.asarray(goal)
@@ -57,6 +61,8 @@ def _check(achieved, goal) -> tuple[jax.Array, jax.Array]:
     if not isinstance(a, jax.core.Tracer) and not isinstance(g, jax.core.Tracer):
         if not (bool(jnp.all(jnp.isfinite(a))) and bool(jnp.all(jnp.isfinite(g)))):
             raise ValueError("achieved or goal contains NaN or inf")
+        if max(float(jnp.max(jnp.abs(a))), float(jnp.max(jnp.abs(g)))) > MAX_COORD:
+            raise ValueError(f"coordinates beyond +-{MAX_COORD:g} m: not a cloth on a table")
     return a.astype(jnp.float32), g.astype(jnp.float32)
 
 

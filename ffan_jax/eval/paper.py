@@ -68,7 +68,6 @@ class _Runs:
             bar.close()
         res.summary["paper_run"] = want
         write_results(res, d)
-        np.savez_compressed(os.path.join(d, "achieved.npz"), achieved=res.achieved)
         return _load_run(d)
 
 

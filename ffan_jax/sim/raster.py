@@ -105,12 +105,26 @@ def rasterize(
     per-vertex attributes (N, C) barycentrically over the nearest triangle -> (size, size, C)
     (0 off the cloth). points (N, 3); triangles (T, 3) static; spacing the mesh spacing (m).
     """
+    if jnp.ndim(points) != 2 or jnp.shape(points)[-1] != 3:
+        raise ValueError(f"points must be (N, 3), got {jnp.shape(points)}")
+    if not jnp.issubdtype(jnp.result_type(points), jnp.floating):
+        raise TypeError(f"points must be floating point, got {jnp.result_type(points)}")
+    triangles = np.asarray(triangles)
+    if triangles.size and (triangles.min() < 0 or triangles.max() >= jnp.shape(points)[0]):
+        raise ValueError(f"triangles index outside the {jnp.shape(points)[0]} points")
     s = cam.size
     w = _window(cam, spacing)
     uv, depth = project(cam, points)  # (N, 2), (N,)
     tri = jnp.asarray(triangles)
+    # A triangle with a non-finite vertex, or one at or above the camera, is not drawn.
+    drawable = jnp.all(jnp.isfinite(uv[tri]), axis=(1, 2)) & jnp.all(depth[tri] > 1e-6, axis=1)
+    uv = jnp.where(jnp.isfinite(uv), uv, 0.0)
+    depth = jnp.where(jnp.isfinite(depth), depth, 1.0)
     a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]  # (T, 2)
-    lo = jnp.floor(jnp.minimum(jnp.minimum(a, b), c) - 0.5).astype(jnp.int32) + 1  # first centre
+    lo_f = jnp.floor(jnp.minimum(jnp.minimum(a, b), c) - 0.5) + 1  # first pixel centre inside
+    # Corners far outside the image (huge coordinates) would overflow the int32 pixel ids.
+    near = jnp.all(jnp.abs(lo_f) < 4 * s, axis=1)[:, None]
+    lo = jnp.where(near, lo_f, 0.0).astype(jnp.int32)
     off = jnp.stack(jnp.meshgrid(jnp.arange(w), jnp.arange(w), indexing="ij"), -1).reshape(-1, 2)
     pix = lo[:, None, :] + off[None]  # (T, W*W, 2) integer (col, row)
     p = pix.astype(points.dtype) + 0.5  # pixel centres
@@ -126,7 +140,9 @@ def rasterize(
     wb = edge(c[:, None], a[:, None], p) / safe
     wc = 1.0 - wa - wb
     inside = (
-        (jnp.abs(area) > 1e-12)
+        drawable[:, None]
+        & near
+        & (jnp.abs(area) > 1e-12)
         & (wa >= -1e-6)
         & (wb >= -1e-6)
         & (wc >= -1e-6)
