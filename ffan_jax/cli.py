@@ -69,6 +69,11 @@ def _cmd_bench(args) -> None:
             open3d=not args.no_reference,
         ):
             _print_row(row, args.json)
+    elif args.what == "scaling":
+        from ffan_jax.eval.scaling import bench_scaling
+
+        res = bench_scaling(out=args.out)
+        print(json.dumps(res, indent=None if args.json else 1))
     elif args.what == "policy":
         from ffan_jax.eval.bench import bench_policy
 
@@ -361,7 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="benchmarks that print ratios against their references")
-    b.add_argument("what", choices=["sim", "data", "train", "ransac", "policy"])
+    b.add_argument("what", choices=["sim", "data", "train", "ransac", "policy", "scaling"])
+    b.add_argument("--out", default="results/scaling", help="scaling: JSON and plot go here")
     b.add_argument("--points", type=int, default=1600, help="ransac: N")
     b.add_argument("--hypotheses", default="1000,4096,10000", help="ransac: M values")
     b.add_argument("--eps", type=float, default=0.01, help="ransac: inlier threshold (m)")

@@ -89,3 +89,18 @@ def test_batch_rule_and_errors():
     with pytest.raises(ValueError, match="go together"):
         init_distributed("localhost:1234", None, None)
     apply_overrides(cfg, [])  # unchanged config still composes
+
+
+def test_scaling_bench_runs_and_plots(tmp_path):
+    import json
+
+    from ffan_jax.eval.scaling import bench_scaling
+
+    res = bench_scaling(
+        str(tmp_path), sizes=(8, 16), grids=(4,), points=(100,), hypotheses=(64,), repeats=1
+    )
+    assert [r["samples"] for r in res["epoch"]] == [8, 16]
+    assert all(r["epoch_seconds"] > 0 for r in res["epoch"])
+    assert res["policy"][0]["nodes"] == 16 and res["ransac"][0]["ransac_ms"] > 0
+    assert json.load(open(tmp_path / "scaling.json"))["devices"] == jax.device_count()
+    assert (tmp_path / "scaling.png").read_bytes()[:4] == b"\x89PNG"
