@@ -104,3 +104,45 @@ def test_scaling_bench_runs_and_plots(tmp_path):
     assert res["policy"][0]["nodes"] == 16 and res["ransac"][0]["ransac_ms"] > 0
     assert json.load(open(tmp_path / "scaling.json"))["devices"] == jax.device_count()
     assert (tmp_path / "scaling.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_match_one(tiny_data, tmp_path):
+    """Multi-host on one machine: 2 processes joined by jax.distributed (gloo on CPU)."""
+    cmd = [sys.executable, "-m", "ffan_jax.cli", "train", "--config", "test", "--stage", "flownet"]
+    for k, v in (("steps", 8), ("log_every", 1), ("eval_every", 4), ("ckpt_every", 4),
+                 ("batch_size", 4), ("lr", 1e-4)):  # fmt: skip
+        cmd += ["--set", f"flownet.{k}={v}"]
+    cmd += ["--set", f"data.dir={tiny_data}"]
+    one, two = str(tmp_path / "one"), str(tmp_path / "two")
+    subprocess.run([*cmd, "--run-dir", one], check=True, capture_output=True)
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [*cmd, "--run-dir", two, "--coordinator", f"localhost:{port}"]
+            + ["--num-processes", "2", "--process-id", str(i)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err[-2000:]
+
+    def losses(run):
+        rows = [json.loads(x) for x in open(os.path.join(run, "flownet", "metrics.jsonl"))]
+        return np.array([r["loss"] for r in rows if r["kind"] == "train"])
+
+    a, b = losses(one), losses(two)
+    assert len(a) == len(b) == 8  # one log, written by process 0 only
+    np.testing.assert_allclose(b[:2], a[:2], rtol=1e-6)
+    np.testing.assert_allclose(b, a, rtol=3e-3)

@@ -137,6 +137,9 @@ def init_distributed(
     given = [coordinator, num_processes, process_id]
     if any(v is not None for v in given) and not all(v is not None for v in given):
         raise ValueError("--coordinator, --num-processes and --process-id go together")
+    # CPU processes need a collectives backend for cross-process all-reduce (GPUs use NCCL,
+    # TPUs their interconnect); it must be chosen before the backend starts.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     if coordinator is None:
         jax.distributed.initialize()
     else:
