@@ -350,10 +350,17 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _cmd_sim_sweep(args) -> None:
+    from tqdm import tqdm
+
     from ffan_jax.sim.stability import stability_sweep
 
+    if args.actions < 1:
+        raise ValueError(f"--actions must be >= 1, got {args.actions}")
     workers = args.workers or os.cpu_count() or 1
-    res = stability_sweep(args.actions, grid=args.grid, seed=args.seed, workers=workers)
+    with tqdm(total=max(args.actions, 0), desc="sim-sweep", unit="action", file=sys.stderr) as bar:
+        res = stability_sweep(
+            args.actions, grid=args.grid, seed=args.seed, workers=workers, progress=bar.update
+        )
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:

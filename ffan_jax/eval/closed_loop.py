@@ -337,8 +337,8 @@ def evaluate(
         statuses = [e["status"] for e in log[g]]
         rows.append(
             {
-                "goal_index": int(goal_ids[g]),
                 "goal": str(gs.names[g]),
+                "goal_index": int(goal_ids[g]),
                 "steps": int(steps_taken[g]),
                 "particle_mm": pd,
                 "aligned_mm": ad,

@@ -87,6 +87,9 @@ def _run_chunk(args):
     return rows
 
 
+CHUNK = 20  # actions per task: each task starts flat with its own seed
+
+
 def stability_sweep(
     actions: int = 1000,
     *,
@@ -94,19 +97,31 @@ def stability_sweep(
     seed: int = 0,
     workers: int = 1,
     actions_per_episode: int = 5,
+    progress=None,
 ) -> dict:
-    """Run the sweep; returns a summary with per-action rows under "rows"."""
+    """Run the sweep; returns a summary with per-action rows under "rows".
+
+    The actions are cut into tasks of CHUNK, each with its own seed, so the result does not
+    depend on the number of workers. progress(n) is called as each task's n actions finish.
+    """
     if actions < 1:
         raise ValueError(f"actions must be >= 1, got {actions}")
-    workers = max(1, min(workers, actions))
-    sizes = [actions // workers + (w < actions % workers) for w in range(workers)]
-    tasks = [(grid, seed * 1000 + w, n, actions_per_episode) for w, n in enumerate(sizes)]
+    sizes = [min(CHUNK, actions - k) for k in range(0, actions, CHUNK)]
+    tasks = [(grid, seed * 100_000 + i, n, actions_per_episode) for i, n in enumerate(sizes)]
+    workers = max(1, min(workers, len(tasks)))
     t0 = time.perf_counter()
+    parts = []
     if workers == 1:
-        parts = [_run_chunk(tasks[0])]
+        for t in tasks:
+            parts.append(_run_chunk(t))
+            if progress is not None:
+                progress(len(parts[-1]))
     else:
         with mp.get_context("spawn").Pool(workers) as pool:
-            parts = pool.map(_run_chunk, tasks)
+            for part in pool.imap(_run_chunk, tasks):
+                parts.append(part)
+                if progress is not None:
+                    progress(len(part))
     rows = [r for p in parts for r in p]
     statuses = [r["status"] for r in rows]
     return {
