@@ -170,10 +170,7 @@ def test_sharded_evaluation_merges_to_the_whole(tiny_ckpt, tiny_goals, tmp_path)
     assert main([*common, "--out", whole]) == 0
     for k in range(2):
         assert main([*common, "--out", split, "--shard-index", str(k), "--num-shards", "2"]) == 0
-    assert (
-        main(["eval-merge", os.path.join(split, "aligned-ffan"), "--goals-dir", tiny_goals])
-        == 0
-    )
+    assert main(["eval-merge", os.path.join(split, "aligned-ffan"), "--goals-dir", tiny_goals]) == 0
     a = json.load(open(os.path.join(whole, "aligned-ffan", "summary.json")))
     b = json.load(open(os.path.join(split, "aligned-ffan", "summary.json")))
     assert a["goals"] == b["goals"] == 2
