@@ -70,8 +70,9 @@ def test_four_devices_match_one(tiny_data, tmp_path):
         diff = max(
             float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(a, b, strict=True)
         )
-        # 8 Adam steps at lr 1e-4 move a parameter by up to 8e-4.
-        assert diff < 2e-4, (stage, diff)
+        # 8 Adam steps at lr 1e-4 move a parameter by up to 8e-4. Measured: 5.4e-5 (FlowNet)
+        # and 2.0e-4 (PickNet, whose input flow comes from each run's own FlowNet).
+        assert diff < {"flownet": 2e-4, "picknet": 4e-4}[stage], (stage, diff)
 
 
 def test_batch_rule_and_errors():
