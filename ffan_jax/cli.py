@@ -357,7 +357,7 @@ def _cmd_sim_sweep(args) -> None:
     if args.actions < 1:
         raise ValueError(f"--actions must be >= 1, got {args.actions}")
     workers = args.workers or os.cpu_count() or 1
-    with tqdm(total=max(args.actions, 0), desc="sim-sweep", unit="action", file=sys.stderr) as bar:
+    with tqdm(total=args.actions, desc="sim-sweep", unit="action", file=sys.stderr) as bar:
         res = stability_sweep(
             args.actions, grid=args.grid, seed=args.seed, workers=workers, progress=bar.update
         )
@@ -444,7 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--host-devices",
         type=int,
         default=1,
-        help="CPU devices for data-parallel FlowNet steps (e.g. the core count)",
+        help="CPU devices for data-parallel steps of every stage (e.g. the core count)",
     )
     t.add_argument(
         "--scale-batch",

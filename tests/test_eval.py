@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from ffan_jax.eval.closed_loop import evaluate, format_table, write_results
+from ffan_jax.eval.closed_loop import evaluate, format_table, merge_results, write_results
 
 
 def test_end_to_end_one_goal(tiny_ckpt, tiny_goals, tmp_path):
@@ -180,3 +180,11 @@ def test_sharded_evaluation_merges_to_the_whole(tiny_ckpt, tiny_goals, tmp_path)
         main(["eval", *common[1:], "--out", split, "--shard-index", "2", "--num-shards", "2"]) == 2
     )
     assert main(["eval-merge", str(tmp_path / "none")]) == 2
+    # A missing part is refused, never merged into a partial result.
+    import shutil
+
+    shutil.rmtree(os.path.join(split, "aligned-ffan", "shard-1-of-2"))
+    with pytest.raises(ValueError, match="need shards 0..1"):
+        merge_results(
+            [os.path.join(split, "aligned-ffan", "shard-0-of-2")], str(tmp_path / "m"), tiny_goals
+        )

@@ -249,7 +249,6 @@ def evaluate(
     goal_ids = np.arange(total)[shard_index::num_shards]
     all_steps = gs.num_steps[:total]  # the whole set's, so a shard draws the whole run's keys
     gs = subset(gs, goal_ids)
-    limit = None
     policy, params, info = load_policy(ckpt_dir, method, **(policy_overrides or {}))
     if info["grid"] != gs.grid:
         raise ValueError(
@@ -419,6 +418,10 @@ def merge_results(parts: list[str], out_dir: str, goals_dir: str = "datasets/goa
     keys = {(s["set"], s["method"], s["ckpt"], s["shard"][1]) for s in summaries}
     if len(keys) != 1:
         raise ValueError(f"shards come from different evaluations: {sorted(keys)}")
+    n_shards = summaries[0]["shard"][1]
+    have = sorted(s["shard"][0] for s in summaries)
+    if have != list(range(n_shards)):
+        raise ValueError(f"need shards 0..{n_shards - 1} exactly once, got {have}")
     idx = [int(r["goal_index"]) for r in rows]
     if len(set(idx)) != len(idx):
         raise ValueError("shards overlap: a goal appears twice")
