@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train train-bundled eval eval-hard clean
+.PHONY: bench-ffn paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train train-bundled eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -115,6 +115,9 @@ bench-o3d: .venv-o3d/.installed
 	$(PY) -m venv .venv-o3d
 	.venv-o3d/bin/pip install --quiet open3d
 	touch $@
+
+bench-ffn: setup
+	$(BIN)/ffan bench ffn --json
 
 bench-policy: setup
 	$(BIN)/ffan bench policy --json

@@ -69,6 +69,11 @@ def _cmd_bench(args) -> None:
             open3d=not args.no_reference,
         ):
             _print_row(row, args.json)
+    elif args.what == "ffn":
+        from ffan_jax.train.ffn_bench import bench_ffn
+
+        for row in bench_ffn():
+            _print_row(row, args.json)
     elif args.what == "scaling":
         from ffan_jax.eval.scaling import bench_scaling
 
@@ -373,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="benchmarks that print ratios against their references")
-    b.add_argument("what", choices=["sim", "data", "train", "ransac", "policy", "scaling"])
+    b.add_argument("what", choices=["sim", "data", "train", "ransac", "policy", "scaling", "ffn"])
     b.add_argument("--out", default="results/scaling", help="scaling: JSON and plot go here")
     b.add_argument("--points", type=int, default=1600, help="ransac: N")
     b.add_argument("--hypotheses", default="1000,4096,10000", help="ransac: M values")
