@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: bench-ffn paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train train-bundled eval eval-hard clean
+.PHONY: bench-ffn paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-bundled eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -47,6 +47,11 @@ train: setup
 	$(BIN)/ffan train --config default --resume --host-devices 2
 	$(BIN)/ffan plot-train runs/default
 
+# The trained default run into the committed checkpoint, with policy.json's K chosen on the
+# validation flow error among 1-4 (the paper's method of choosing K = 3).
+bundle: setup
+	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4
+
 goals: setup
 	$(BIN)/ffan goals build
 
@@ -69,7 +74,7 @@ train-bundled: setup
 	@test -f datasets/folds/config.json || $(MAKE) data
 	$(BIN)/ffan train --config bundled --resume --host-devices 2
 	$(BIN)/ffan plot-train runs/bundled
-	$(BIN)/ffan bundle runs/bundled --out checkpoints/ffan
+	$(BIN)/ffan bundle runs/bundled --out checkpoints/ffan --choose-k 1,2,3,4
 
 # The main job: FFAN (estimated and ground-truth correspondence) on the hard goal set with the
 # bundled checkpoint. Writes results/eval/hard-*/ (per-goal CSV, summary JSON, picture grid).

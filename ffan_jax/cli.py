@@ -206,10 +206,27 @@ def _cmd_paper(args) -> None:
         )
 
 
+def _int_list(text: str, flag: str) -> list[int]:
+    """'1,2,3' -> [1, 2, 3]; positive integers only."""
+    try:
+        out = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise ValueError(f"{flag} wants comma-separated integers, got {text!r}") from None
+    if not out or min(out) < 1:
+        raise ValueError(f"{flag} wants positive integers, got {text!r}")
+    return out
+
+
 def _cmd_bundle(args) -> None:
     from ffan_jax.train.bundle import bundle_run
 
-    print(json.dumps({"out": args.out, "steps": bundle_run(args.run_dir, args.out)}))
+    ks = _int_list(args.choose_k, "--choose-k") if args.choose_k else None
+    steps = bundle_run(args.run_dir, args.out, choose_k=ks)
+    out = {"out": args.out, "steps": steps}
+    if ks:
+        with open(os.path.join(args.out, "policy.json")) as f:
+            out["policy"] = {k: v for k, v in json.load(f).items() if k != "_validation"}
+    print(json.dumps(out))
 
 
 def _cmd_render_fold(args) -> None:
@@ -469,6 +486,12 @@ def build_parser() -> argparse.ArgumentParser:
     bu = sub.add_parser("bundle", help="copy a run's final checkpoints to a small bundle")
     bu.add_argument("run_dir", help="holds flownet/ and picknet/")
     bu.add_argument("--out", default="checkpoints/ffan")
+    bu.add_argument(
+        "--choose-k",
+        default=None,
+        metavar="K,K,...",
+        help="write policy.json with the K (of these) with the lowest validation flow error",
+    )
     bu.set_defaults(func=_cmd_bundle)
 
     pt = sub.add_parser("plot-train", help="draw a run's loss curves to PNG")

@@ -117,6 +117,50 @@ def test_bundle_keeps_only_the_final_step_and_evaluates_the_same(tiny_ckpt, tiny
         bundle_run(str(tmp_path / "nothing"), str(tmp_path / "b2"))
 
 
+def test_choose_iterations_takes_the_lowest_mean_validation_error():
+    from ffan_jax.train.flow_eval import choose_iterations
+
+    def row(rot, k, err):
+        return {"val_goals_rotated": rot, "iterations": k, "flow_error_mm": err, "samples": 5}
+
+    rows = [row(False, 1, 40.0), row(True, 1, 70.0), row(False, 3, 45.0), row(True, 3, 60.0)]
+    policy = choose_iterations(rows)
+    assert policy["iterations"] == 3  # means 55.0 against 52.5
+    assert "K = 1: 55.0 mm" in policy["_why"] and policy["_validation"] == rows
+    assert choose_iterations(rows[:2])["iterations"] == 1
+    with pytest.raises(ValueError, match="aligned and one rotated"):
+        choose_iterations(rows[:3])
+
+
+def test_bundle_chooses_k_and_drops_a_stale_policy(tiny_ckpt, tiny_goals, tmp_path):
+    import json
+
+    from ffan_jax.train.bundle import bundle_run
+    from ffan_jax.train.flow_eval import validation_flow_error
+
+    out = str(tmp_path / "bundle")
+    bundle_run(tiny_ckpt, out, choose_k=[1, 2])
+    with open(os.path.join(out, "policy.json")) as f:
+        policy = json.load(f)
+    rows = validation_flow_error(os.path.join(tiny_ckpt, "flownet"), [1, 2])
+    mean = {k: np.mean([r["flow_error_mm"] for r in rows if r["iterations"] == k]) for k in (1, 2)}
+    assert policy["iterations"] == min(mean, key=mean.get)
+    # The evaluation picks the chosen K up from the bundle.
+    res = evaluate("aligned", out, "ffan-noalign", goals_dir=tiny_goals, workers=1, limit=1)
+    assert res.summary["policy"]["iterations"] == policy["iterations"]
+    # Re-bundling without choosing K removes the policy validated for the old checkpoint.
+    bundle_run(tiny_ckpt, out)
+    assert not os.path.exists(os.path.join(out, "policy.json"))
+    # A run that cannot be bundled leaves the existing bundle as it was.
+    bundle_run(tiny_ckpt, out, choose_k=[1])
+    half = tmp_path / "half"
+    (half / "flownet").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        bundle_run(str(half), out, choose_k=[1])
+    assert os.path.exists(os.path.join(out, "policy.json"))
+    assert os.listdir(os.path.join(out, "flownet", "checkpoints"))
+
+
 def test_ffn_bundle_evaluates_the_same(tiny_ffn_ckpt, tiny_goals, tmp_path):
     from ffan_jax.train.bundle import bundle_run
 

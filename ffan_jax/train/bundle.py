@@ -22,14 +22,19 @@ __all__ = ["bundle_run"]
 KEEP = ("config.json", "metrics.jsonl", "curves.png")
 
 
-def bundle_run(run_dir: str, out_dir: str) -> dict:
-    """Returns {stage: step} of the checkpoints copied."""
+def bundle_run(run_dir: str, out_dir: str, choose_k: list[int] | None = None) -> dict:
+    """Returns {stage: step} of the checkpoints copied.
+
+    choose_k (FFAN runs): also write DIR/policy.json with the K of Alg. 1 among these that gives
+    the lowest validation flow error (`choose_iterations`), measured on the run's validation split.
+    """
     steps = {}
     pairs = [(f, p) for p, f in FLOW_STAGE.items() if os.path.isdir(os.path.join(run_dir, f))]
     if not pairs:
         raise FileNotFoundError(
             f"no trained run at {run_dir} (needs {' or '.join(FLOW_STAGE.values())}/)"
         )
+    found = {}  # every stage is checked first
     for stage in (s for pair in pairs for s in pair):
         src = os.path.join(run_dir, stage)
         if not os.path.exists(os.path.join(src, "config.json")):
@@ -37,6 +42,16 @@ def bundle_run(run_dir: str, out_dir: str) -> dict:
         step = _manager(src).latest_step()
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {src}/checkpoints")
+        found[stage] = (src, step)
+    policy = None
+    if choose_k:  # measured on the run, before anything in out_dir is replaced
+        if "flownet" not in found:
+            raise ValueError("choosing K needs an FFAN run (flownet/ and picknet/)")
+        from ffan_jax.train.flow_eval import choose_iterations, validation_flow_error
+
+        rows = validation_flow_error(found["flownet"][0], choose_k)
+        policy = choose_iterations(rows)
+    for stage, (src, step) in found.items():
         dst = os.path.join(out_dir, stage)
         if os.path.exists(dst):
             shutil.rmtree(dst)
@@ -49,4 +64,10 @@ def bundle_run(run_dir: str, out_dir: str) -> dict:
         steps[stage] = step
     with open(os.path.join(out_dir, "bundle.json"), "w") as f:
         json.dump({"run": run_dir, "steps": steps}, f, indent=1, sort_keys=True)
+    policy_path = os.path.join(out_dir, "policy.json")
+    if policy is not None:
+        with open(policy_path, "w") as f:
+            json.dump(policy, f, indent=1)
+    elif os.path.exists(policy_path):
+        os.remove(policy_path)  # it was validated for the checkpoint this bundle replaced
     return steps

@@ -16,7 +16,7 @@ from ffan_jax.policy import iterative_flow
 from ffan_jax.train.losses import flow_error_mm
 from ffan_jax.train.trainer import _augment, _graph_arrays, _jaxify, load_trained
 
-__all__ = ["validation_flow_error"]
+__all__ = ["choose_iterations", "validation_flow_error"]
 
 
 def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> list[dict]:
@@ -53,3 +53,32 @@ def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> l
                 }
             )
     return rows
+
+
+def choose_iterations(rows: list[dict]) -> dict:
+    """The policy settings for a checkpoint from `validation_flow_error` rows: the K with the
+    lowest mean validation flow error over aligned and rotated goals (the policy runs both: the
+    first pass on the rotated pair, the second on the aligned one), as the paper chose K = 3.
+
+    Returns the contents of a bundle's policy.json: {"iterations": K, "_why": ..., "_validation":
+    rows}; keys with a leading underscore are notes that the policy loader skips."""
+    ks = sorted({r["iterations"] for r in rows})
+    if not ks:
+        raise ValueError("no validation rows to choose K from")
+    err = {
+        k: [r["flow_error_mm"] for r in rows if r["iterations"] == k and r["samples"] > 0]
+        for k in ks
+    }
+    if any(len(v) != 2 for v in err.values()):
+        raise ValueError("need one aligned and one rotated validation row for every K")
+    mean = {k: sum(v) / 2 for k, v in err.items()}
+    best = min(ks, key=lambda k: (mean[k], k))
+    table = ", ".join(f"K = {k}: {mean[k]:.1f} mm" for k in ks)
+    return {
+        "iterations": best,
+        "_why": (
+            "K chosen on the validation flow error (mean of aligned and rotated +-180 deg goals), "
+            f"as the paper chose K = 3: {table}"
+        ),
+        "_validation": rows,
+    }
