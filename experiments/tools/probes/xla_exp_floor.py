@@ -36,6 +36,6 @@ def median_ms(f, x):
 
 
 x = jnp.asarray(np.random.default_rng(0).standard_normal((32, 1600, 1600)) * 5 - 5, jnp.float32)
-print("x * 2     %.1f ms" % median_ms(jax.jit(lambda x: x * 2), x))
-print("jnp.exp   %.1f ms" % median_ms(jax.jit(jnp.exp), x))
-print("poly exp  %.1f ms" % median_ms(jax.jit(poly_exp), x))
+print(f"x * 2     {median_ms(jax.jit(lambda x: x * 2), x):.1f} ms")
+print(f"jnp.exp   {median_ms(jax.jit(jnp.exp), x):.1f} ms")
+print(f"poly exp  {median_ms(jax.jit(poly_exp), x):.1f} ms")
