@@ -12,7 +12,9 @@ def get_config() -> dict:
             "episodes": {"train": 2500, "val": 125, "test": 125},
         },
         "flownet": {
-            "model": {"width": 64, "heads": 4, "query_block": 125},
+            # transformer: "cross" (one cross-attention, the benchmark peer's architecture) or
+            # "dcp" (DCP's Transformer: self-attention on each cloud, then cross-attention).
+            "model": {"width": 64, "heads": 4, "query_block": 125, "transformer": "cross"},
             "batch_size": 8,
             "lr": 1e-3,
             "warmup_steps": 200,

@@ -352,15 +352,23 @@ def _cmd_train(args) -> None:
 
 
 def _cmd_plot_train(args) -> None:
-    from ffan_jax.train.plot import plot_run
+    from ffan_jax.train.plot import compare_runs, plot_run
     from ffan_jax.train.trainer import STAGES
 
+    if args.compare:
+        if not args.out:
+            raise ValueError("--compare needs --out PNG")
+        print(json.dumps({"plots": [compare_runs(args.run_dir, args.out, args.compare)]}))
+        return
+    if len(args.run_dir) > 1:
+        raise ValueError("several run directories need --compare KEY")
+    run_dir = args.run_dir[0]
     outs = []
-    for d in [args.run_dir, *(os.path.join(args.run_dir, s) for s in STAGES)]:
+    for d in [run_dir, *(os.path.join(run_dir, s) for s in STAGES)]:
         if os.path.exists(os.path.join(d, "metrics.jsonl")):
             outs.append(plot_run(d))
     if not outs:
-        raise FileNotFoundError(f"no metrics.jsonl under {args.run_dir}")
+        raise FileNotFoundError(f"no metrics.jsonl under {run_dir}")
     print(json.dumps({"plots": outs}))
 
 
@@ -495,7 +503,13 @@ def build_parser() -> argparse.ArgumentParser:
     bu.set_defaults(func=_cmd_bundle)
 
     pt = sub.add_parser("plot-train", help="draw a run's loss curves to PNG")
-    pt.add_argument("run_dir")
+    pt.add_argument("run_dir", nargs="+", help="a run, or with --compare several stage dirs")
+    pt.add_argument(
+        "--compare",
+        metavar="KEY",
+        help="one plot of each stage dir's validation KEY (e.g. flow_error_mm); needs --out",
+    )
+    pt.add_argument("--out", help="--compare: the PNG to write")
     pt.set_defaults(func=_cmd_plot_train)
 
     e = sub.add_parser("eval", help="closed-loop evaluation of a checkpoint on goal sets")

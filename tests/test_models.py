@@ -48,13 +48,35 @@ def test_factory_rejects_unknown():
         create_model("flownet", {"depth": 3})
     with pytest.raises(ValueError, match="divisible"):
         create_model("flownet", {"width": 10, "heads": 4})
+    with pytest.raises(ValueError, match="unknown transformer"):
+        create_model("flownet", {"transformer": "perceiver"})
+    with pytest.raises(ValueError, match="FlowNet field"):
+        create_model("picknet1", {"transformer": "dcp"})
 
 
-def test_flownet_permutation_equivariance(mesh):
+def test_dcp_transformer_shapes_and_context(mesh):
+    """DCP's T: (B, N, F) out, and, unlike the plain cross-attention, an observation node's
+    output depends on the other observation nodes (its self-attention), not only on the goal."""
+    from flax import nnx
+
+    from ffan_jax.models.attention import CrossAttention, DCPTransformer
+
+    rng = np.random.default_rng(0)
+    o, g = (jnp.asarray(rng.standard_normal((2, 9, 8)), jnp.float32) for _ in range(2))
+    dcp = DCPTransformer(8, 2, rngs=nnx.Rngs(0))
+    cross = CrossAttention(8, 2, rngs=nnx.Rngs(0))
+    assert dcp(o, g).shape == (2, 9, 8)
+    o2 = o.at[:, 1:].set(jnp.asarray(rng.standard_normal((2, 8, 8)), jnp.float32))  # all but 0
+    assert not np.allclose(dcp(o, g)[:, 0], dcp(o2, g)[:, 0], atol=1e-4)
+    np.testing.assert_allclose(cross(o, g)[:, 0], cross(o2, g)[:, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("transformer", ["cross", "dcp"])
+def test_flownet_permutation_equivariance(mesh, transformer):
     flat, edges = mesh
     n = GRID * GRID
     obs, goal = _clouds(flat, 2)
-    m = create_model("flownet", {"width": 16, "heads": 2})
+    m = create_model("flownet", {"width": 16, "heads": 2, "transformer": transformer})
     base = np.asarray(m(batch_graph(obs, edges), obs, goal))
     perm = np.random.default_rng(1).permutation(n)
     inv = np.argsort(perm)
@@ -99,11 +121,12 @@ def test_rotation_runs_and_equivariance_is_measured(mesh):
     print(f"untrained FlowNet equivariance error under a 60 deg turn: {err * 1000:.3f} mm")
 
 
-def test_padding_invariance(mesh):
+@pytest.mark.parametrize("transformer", ["cross", "dcp"])
+def test_padding_invariance(mesh, transformer):
     flat, edges = mesh
     n = GRID * GRID
     obs, goal = _clouds(flat, 2)
-    m = create_model("flownet", {"width": 16, "heads": 2})
+    m = create_model("flownet", {"width": 16, "heads": 2, "transformer": transformer})
     p = create_model("picknet2", {"width": 16, "heads": 2})
     base = np.asarray(m(batch_graph(obs, edges), obs, goal))
     x = np.concatenate([obs, goal - obs, np.ones((2, n, 1), np.float32)], -1)

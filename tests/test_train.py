@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 
 from ffan_jax.data.loader import load_split
+from ffan_jax.models import create_model
 from ffan_jax.train.config import apply_overrides, load_config
 from ffan_jax.train.losses import pick_loss_permutation_min
 from ffan_jax.train.trainer import _graph_arrays, load_trained, train_stage
@@ -36,6 +37,8 @@ def test_every_experiment_config_composes():
             assert {"seed", "data"} <= set(c), name
             # A training config has at least one FlowNet + PickNet pair.
             assert any({f, p} <= set(c) for p, f in FLOW_STAGE.items()), name
+            if "flownet" in c:  # its model fields are all known (e.g. dcp.py's transformer)
+                create_model("flownet", c["flownet"]["model"])
     paper = load_config("paper")
     assert {"ckpt", "ffn_ckpt", "experiments"} <= set(paper)
     c = apply_overrides(load_config("test"), ["flownet.lr=0.5", "picknet.flow_input=gt"])
@@ -121,6 +124,11 @@ def test_train_resume_and_round_trip(cfg, tmp_path):
     assert main(["plot-train", str(tmp_path / "pick")]) == 0
     assert (tmp_path / "pick" / "curves.png").read_bytes()[:4] == b"\x89PNG"
     assert main(["plot-train", str(tmp_path / "nothing")]) == 2
+    ab = str(tmp_path / "ab.png")  # the A/B picture: both stages' validation loss on one plot
+    assert main(["plot-train", full, str(tmp_path / "pick"), "--compare", "loss", "--out", ab]) == 0
+    assert open(ab, "rb").read()[:4] == b"\x89PNG"
+    assert main(["plot-train", full, str(tmp_path / "pick")]) == 2  # several need --compare
+    assert main(["plot-train", full, "--compare", "flow_error_mm"]) == 2  # and --out
 
 
 def test_overfit_one_batch(cfg, tmp_path):

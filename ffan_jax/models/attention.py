@@ -1,4 +1,6 @@
-"""Cross-attention from observation nodes to goal nodes (multi-head, pre-norm, residual).
+"""Cross-attention from observation nodes to goal nodes (multi-head, pre-norm, residual), and
+DCP's full Transformer (self-attention on each cloud, then cross-attention, with feed-forward
+layers) built from it.
 
 The softmax over (B, H, N, N) logits dominates training cost on CPU: written plainly, its
 backward pass streams several N x N arrays through memory. `query_block` > 0 maps over blocks of
@@ -65,3 +67,46 @@ class CrossAttention(nnx.Module):
         xo, xg = self.norm_q(obs), self.norm_kv(goal)
         q, k, v = self.q(xo), self.k(xg), self.v(xg)  # (B, N, H, D)
         return self.out(attend(q, k, v, self.query_block, goal_mask))  # (B, N, F)
+
+
+class FeedForward(nnx.Module):
+    """x (B, N, F) -> (B, N, F): LayerNorm, Dense(F, mult F), ReLU, Dense(mult F, F)."""
+
+    def __init__(self, width: int, *, rngs: nnx.Rngs, mult: int = 2):
+        self.norm = nnx.LayerNorm(width, rngs=rngs)
+        self.up = nnx.Linear(width, mult * width, rngs=rngs)
+        self.down = nnx.Linear(mult * width, width, rngs=rngs)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return self.down(jax.nn.relu(self.up(self.norm(x))))
+
+
+class DCPTransformer(nnx.Module):
+    """The Transformer of Deep Closest Point (Wang and Solomon 2019), which the paper's T follows:
+    one encoder layer over the goal and one decoder layer over the observation, pre-norm with
+    residuals.
+
+    - encoder: g = c'_g + SA(c'_g); g = g + FF(g)  (goal nodes attend to goal nodes)
+    - decoder: o = c'_o + SA(c'_o); o = o + CA(o, g); o = o + FF(o)
+
+    obs (B, N, F), goal (B, M, F) -> c' = o - c'_o (B, N, F), so that the caller's
+    c'' = c'_o + c' is the decoder's output, as in DCP. The self-attention gives every node the
+    whole cloud as context, which the two-hop GAT encoder cannot. Three attentions instead of
+    one: about three times the plain cross-attention's cost.
+    """
+
+    def __init__(self, width: int, heads: int, *, rngs: nnx.Rngs, query_block: int = 0):
+        def mha():
+            return CrossAttention(width, heads, rngs=rngs, query_block=query_block)
+
+        self.goal_self, self.goal_ff = mha(), FeedForward(width, rngs=rngs)
+        self.obs_self, self.cross, self.obs_ff = mha(), mha(), FeedForward(width, rngs=rngs)
+
+    def __call__(self, obs: jax.Array, goal: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+        """mask (B, N), optional: 0 for padded nodes (one mesh, so one mask for both clouds)."""
+        g = goal + self.goal_self(goal, goal, mask)
+        g = g + self.goal_ff(g)
+        o = obs + self.obs_self(obs, obs, mask)
+        o = o + self.cross(o, g, mask)
+        o = o + self.obs_ff(o)
+        return o - obs

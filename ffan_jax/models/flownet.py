@@ -1,8 +1,13 @@
 """3DFlowNet (paper section III-A): per-point flow from the observation to the goal.
 
 Encoder H (two GAT layers, shared by both clouds) -> c'_o, c'_g (B, N, F); transformer T
-(cross-attention from observation to goal nodes) -> c' (B, N, F); c'' = c'_o + c'; head M (two
-dense layers) -> flow (B, N, 3).
+-> c' (B, N, F); c'' = c'_o + c'; head M (two dense layers) -> flow (B, N, 3).
+
+T is chosen by `transformer`:
+- "cross": one cross-attention from observation to goal nodes (the architecture of the
+  PyTorch peer that `ffan bench train` measures against);
+- "dcp": DCP's Transformer, self-attention on each cloud, then the cross-attention, with
+  feed-forward layers (`attention.DCPTransformer`).
 """
 
 from __future__ import annotations
@@ -12,12 +17,13 @@ import jax.numpy as jnp
 import jraph
 from flax import nnx
 
-from ffan_jax.models.attention import CrossAttention
+from ffan_jax.models.attention import CrossAttention, DCPTransformer
 from ffan_jax.models.gat import GATEncoder
 
 # Cloth coordinates and flows are a few centimetres: the network works in decimetres, so its
 # inputs and outputs are O(1).
 POSITION_SCALE = 10.0
+TRANSFORMERS = {"cross": CrossAttention, "dcp": DCPTransformer}
 
 
 class FlowNet3D(nnx.Module):
@@ -28,11 +34,18 @@ class FlowNet3D(nnx.Module):
         heads: int = 4,
         in_features: int = 3,
         query_block: int = 0,
+        transformer: str = "cross",
         rngs: nnx.Rngs,
     ):
+        if transformer not in TRANSFORMERS:
+            raise ValueError(
+                f"unknown transformer {transformer!r}; choose from {list(TRANSFORMERS)}"
+            )
         self.in_features = in_features
         self.encoder = GATEncoder(in_features, width, heads, layers=2, rngs=rngs)
-        self.transformer = CrossAttention(width, heads, rngs=rngs, query_block=query_block)
+        self.transformer = TRANSFORMERS[transformer](
+            width, heads, rngs=rngs, query_block=query_block
+        )
         self.head1 = nnx.Linear(width, width, rngs=rngs)
         self.head2 = nnx.Linear(width, 3, rngs=rngs)
 

@@ -6,7 +6,7 @@ import json
 import os
 
 
-def plot_run(run_dir: str, out: str | None = None) -> str:
+def _curve_rows(run_dir: str) -> list[dict]:
     path = os.path.join(run_dir, "metrics.jsonl")
     if not os.path.exists(path):
         raise FileNotFoundError(f"no metrics.jsonl in {run_dir}")
@@ -14,6 +14,37 @@ def plot_run(run_dir: str, out: str | None = None) -> str:
     rows = [r for r in rows if r.get("kind") in ("train", "val")]  # "data" rows are not curves
     if not rows:
         raise ValueError(f"{path} is empty")
+    return rows
+
+
+def compare_runs(run_dirs: list[str], out: str, key: str = "flow_error_mm") -> str:
+    """One plot of each stage directory's validation `key` against step (an A/B picture)."""
+    curves = []
+    for d in run_dirs:
+        pts = [(r["step"], r[key]) for r in _curve_rows(d) if r["kind"] == "val" and key in r]
+        if not pts:
+            raise ValueError(f"{d}: no validation rows with {key!r}")
+        curves.append((d, pts))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for d, pts in curves:
+        ax.plot(*zip(*pts, strict=True), "o-", label=d, markersize=3)
+    ax.set_xlabel("step")
+    ax.set_ylabel(f"validation {key}")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def plot_run(run_dir: str, out: str | None = None) -> str:
+    rows = _curve_rows(run_dir)
     import matplotlib
 
     matplotlib.use("Agg")
