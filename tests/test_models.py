@@ -54,7 +54,7 @@ def test_factory_rejects_unknown():
         create_model("picknet1", {"transformer": "dcp"})
 
 
-def test_dcp_transformer_shapes_and_context(mesh):
+def test_dcp_transformer_shapes_and_context():
     """DCP's T: (B, N, F) out, and, unlike the plain cross-attention, an observation node's
     output depends on the other observation nodes (its self-attention), not only on the goal."""
     from flax import nnx

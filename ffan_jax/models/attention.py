@@ -82,9 +82,9 @@ class FeedForward(nnx.Module):
 
 
 class DCPTransformer(nnx.Module):
-    """The Transformer of Deep Closest Point (Wang and Solomon 2019), which the paper's T follows:
-    one encoder layer over the goal and one decoder layer over the observation, pre-norm with
-    residuals.
+    """The Transformer of Deep Closest Point (Wang and Solomon 2019), which the paper cites as T's
+    inspiration: one encoder layer over the goal and one decoder layer over the observation,
+    pre-norm with residuals.
 
     - encoder: g = c'_g + SA(c'_g); g = g + FF(g)  (goal nodes attend to goal nodes)
     - decoder: o = c'_o + SA(c'_o); o = o + CA(o, g); o = o + FF(o)
