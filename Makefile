@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: bench-ffn paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-bundled eval eval-hard clean
+.PHONY: bench-procedural bench-ffn paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-bundled eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -32,6 +32,9 @@ bench-sim: setup
 
 bench-data: setup
 	$(BIN)/ffan bench data --json
+
+bench-procedural: setup
+	$(BIN)/ffan bench procedural --json
 
 # The default fold dataset (2,500 / 125 / 125 episodes, about 10k training samples). Resumable:
 # rerun to continue; shards already written are skipped.

@@ -11,6 +11,8 @@ import json
 import os
 import sys
 
+from ffan_jax import cache
+
 
 def _cmd_bench(args) -> None:
     if args.what == "sim":
@@ -86,6 +88,18 @@ def _cmd_bench(args) -> None:
             bench_policy(ckpt=args.ckpt, repeats=args.repeats if args.repeats != 3 else 20),
             args.json,
         )
+    elif args.what == "procedural":
+        from ffan_jax.data.bench import bench_procedural
+
+        _print_row(
+            bench_procedural(
+                batch_size=args.batch_size,
+                repeats=args.repeats if args.repeats != 3 else 20,
+                rotate_fraction=args.rotate_fraction,
+                reference=not args.no_reference,
+            ),
+            args.json,
+        )
     elif args.what == "data":
         from ffan_jax.data.bench import bench_data
 
@@ -138,6 +152,10 @@ def _cmd_eval(args) -> None:
     overrides = {"ransac": RansacConfig(hypotheses=args.hypotheses, eps=args.eps, in_plane=True)}
     if args.iterations is not None:
         overrides["iterations"] = args.iterations
+    if args.first_pass is not None:
+        overrides["first_pass"] = args.first_pass
+    if args.search_angles is not None:
+        overrides["search_angles"] = args.search_angles
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -261,6 +279,17 @@ def _cmd_goals(args) -> None:
 def _cmd_data(args) -> None:
     from ffan_jax.data.generate import DataConfig, generate
 
+    if args.config:  # the experiment's dataset, in the cache when its data.dir is "cache"
+        from ffan_jax.train.config import load_config
+
+        ecfg = cache.resolve_data_dir(load_config(args.config))
+        args.out = ecfg["data"]["dir"]
+        dcfg = cache.data_config(ecfg["data"])
+        args.seed, args.grid = dcfg.seed, dcfg.grid
+        args.train, args.val, args.test = (dcfg.episodes[k] for k in ("train", "val", "test"))
+        args.episodes_per_shard, args.depth_size = dcfg.episodes_per_shard, dcfg.depth_size
+        print(f"ffan data: {args.config} dataset at {args.out}", file=sys.stderr)
+
     if args.action == "validate":
         from ffan_jax.data.validate import validate_dataset
 
@@ -321,12 +350,11 @@ def _cmd_train(args) -> None:
         )
     from ffan_jax.train.config import apply_overrides, load_config
     from ffan_jax.train.parallel import init_distributed, scale_for_devices
-    from ffan_jax.train.trainer import FLOW_STAGE, STAGES, train_stage
+    from ffan_jax.train.trainer import FLOW_STAGE, STAGES, procedural_only, train_stage
 
     if args.distributed or args.coordinator is not None:
         init_distributed(args.coordinator, args.num_processes, args.process_id)
     cfg = apply_overrides(load_config(args.config), args.set)
-    run = args.run_dir or os.path.join("runs", cfg["name"])
     stages = [s for s in STAGES if s in cfg] if args.stage == "all" else [args.stage]
     if args.stage not in ("all", *cfg):
         raise ValueError(f"config {cfg['name']} has no {args.stage} stage")
@@ -334,12 +362,17 @@ def _cmd_train(args) -> None:
         import jax
 
         cfg = scale_for_devices(cfg, stages, jax.device_count())
-    if not os.path.exists(os.path.join(cfg["data"]["dir"], "config.json")):
+    run = args.run_dir or cache.run_dir(cfg)  # FFAN_HOME/runs/NAME-HASH by default
+    cfg = cache.resolve_data_dir(cfg)
+    needs_data = [s for s in stages if not (s == "flownet" and procedural_only(cfg["flownet"]))]
+    if needs_data and not os.path.exists(os.path.join(cfg["data"]["dir"], "config.json")):
         raise FileNotFoundError(
             f"no dataset at {cfg['data']['dir']}; run `make data` (or "
             "`make train`, which generates it first)"
         )
-    out = {}
+    if not args.run_dir:  # linked from runs/NAME in the working directory
+        _link(os.path.join("runs", cfg["name"]), run)
+    out = {"run_dir": run}
     for stage in stages:
         out[stage] = train_stage(
             cfg,
@@ -349,6 +382,32 @@ def _cmd_train(args) -> None:
             flownet_dir=os.path.join(run, FLOW_STAGE.get(stage, "flownet")),
         )
     print(json.dumps(out))
+
+
+def _cmd_flow_eval(args) -> None:
+    from ffan_jax.train.goal_eval import goal_set_flow_error
+
+    ks = [int(k) for k in args.k.split(",")]
+    if min(ks) < 1:
+        raise ValueError(f"--k values must be >= 1, got {args.k}")
+    rows = goal_set_flow_error(
+        args.run_dir, ks, args.goals, ransac=not args.no_ransac, search=args.search
+    )
+    for row in rows:
+        print(json.dumps(row), flush=True)
+
+
+def _link(link: str, target: str) -> None:
+    """Point the symlink `link` at `target` (a real directory there is left alone)."""
+    if os.path.islink(link):
+        if os.readlink(link) == target:
+            return
+        os.remove(link)
+    elif os.path.exists(link):
+        print(f"ffan: {link} is a directory, not a link; left as it is", file=sys.stderr)
+        return
+    os.makedirs(os.path.dirname(link) or ".", exist_ok=True)
+    os.symlink(target, link)
 
 
 def _cmd_plot_train(args) -> None:
@@ -403,7 +462,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("bench", help="benchmarks that print ratios against their references")
-    b.add_argument("what", choices=["sim", "data", "train", "ransac", "policy", "scaling", "ffn"])
+    b.add_argument(
+        "what",
+        choices=["sim", "data", "procedural", "train", "ransac", "policy", "scaling", "ffn"],
+    )
     b.add_argument("--out", default="results/scaling", help="scaling: JSON and plot go here")
     b.add_argument("--points", type=int, default=1600, help="ransac: N")
     b.add_argument("--hypotheses", default="1000,4096,10000", help="ransac: M values")
@@ -420,11 +482,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="one JSON object per line")
     b.add_argument("--grids", default="25,47", help="sim: comma-separated grid sizes")
     b.add_argument("--episodes", type=int, default=8, help="data: episodes per timed run")
+    b.add_argument("--batch-size", type=int, default=1024, help="procedural: samples per call")
+    b.add_argument(
+        "--rotate-fraction",
+        type=float,
+        default=None,
+        help="procedural: share of rotated (relabelled) goals (default: the generator's, 0)",
+    )
     b.add_argument(
         "--repeats",
         type=int,
         default=3,
-        help="sim: timed folds; train: processes; ransac/policy: timed calls (30/20)",
+        help="sim: timed folds; train: processes; ransac/policy/procedural: timed calls (30/20/20)",
     )
     b.add_argument("--workers", type=int, default=None, help="processes for folds/s (all cores)")
     b.add_argument("--self-collision", choices=["on", "off", "both"], default="on")
@@ -440,6 +509,11 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("data", help="fold dataset: generate (resumable) or validate")
     d.add_argument("action", choices=["generate", "validate"])
     d.add_argument("--out", default="datasets/folds")
+    d.add_argument(
+        "--config",
+        default=None,
+        help="an experiment's dataset (its data section; the size flags and --out are ignored)",
+    )
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--grid", type=int, default=25)
     d.add_argument("--train", type=int, default=2500, help="training episodes (3-5 samples each)")
@@ -468,7 +542,11 @@ def build_parser() -> argparse.ArgumentParser:
         default="all",
         help="all: every stage the config has, flow stages first",
     )
-    t.add_argument("--run-dir", default=None, help="default runs/NAME")
+    t.add_argument(
+        "--run-dir",
+        default=None,
+        help="default $FFAN_HOME/runs/NAME-HASH (HASH of the config), linked from runs/NAME",
+    )
     t.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     t.add_argument(
         "--host-devices",
@@ -490,6 +568,19 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--num-processes", type=int, default=None, help="multi-host: process count")
     t.add_argument("--process-id", type=int, default=None, help="multi-host: this process")
     t.set_defaults(func=_cmd_train)
+
+    fe = sub.add_parser(
+        "flow-eval",
+        help="a FlowNet's flow error on the goal sets' pairs, and RANSAC on the hard set, per K",
+    )
+    fe.add_argument("run_dir", help="a run's or a bundle's flownet/ directory")
+    fe.add_argument("--k", default="1,2,3", help="iterations of Alg. 1, comma-separated")
+    fe.add_argument("--goals", default="datasets/goals")
+    fe.add_argument("--no-ransac", action="store_true", help="skip the hard-set RANSAC")
+    fe.add_argument(
+        "--search", action="store_true", help="also the rotation search's hard-set alignment"
+    )
+    fe.set_defaults(func=_cmd_flow_eval)
 
     bu = sub.add_parser("bundle", help="copy a run's final checkpoints to a small bundle")
     bu.add_argument("run_dir", help="holds flownet/ and picknet/")
@@ -526,6 +617,15 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=None, help="simulator processes (all cores)")
     e.add_argument("--limit", type=int, default=None, help="only the first N goals")
     e.add_argument("--iterations", type=int, default=None, help="K of the iterative flow (3)")
+    e.add_argument(
+        "--first-pass",
+        choices=["flow", "search"],
+        default=None,
+        help="FFAN's alignment: one flow to the goal as given (the paper), or a rotation search",
+    )
+    e.add_argument(
+        "--search-angles", type=int, default=None, help="--first-pass search: candidates (24)"
+    )
     e.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
     e.add_argument("--eps", type=float, default=0.01, help="RANSAC inlier threshold (m)")
     e.add_argument("--hypotheses", type=int, default=4096, help="RANSAC hypotheses M")

@@ -6,7 +6,10 @@ so far, summed. `make_policy` builds one function from (params, obs, goal, graph
 
 1. iterative flow from the observation to the goal;
 2. RANSAC on that flow (or on the ground-truth flow, for "FFAN with GT correspondence") gives
-   T with goal ~ T obs;
+   T with goal ~ T obs. With `first_pass="search"`, steps 1-2 are instead `rotation_search`:
+   the flow and a RANSAC fit for the goal turned back by each of `search_angles` candidate
+   angles, the fit with the most inliers kept and refined (for a FlowNet that is accurate near
+   alignment but was not trained on large rotations);
 3. the goal is moved by T^-1 onto the observation ("virtual alignment");
 4. iterative flow again, to the aligned goal;
 5. PickNet1 picks p1 (argmax), PickNet2 picks p2 given a Gaussian at p1;
@@ -42,9 +45,11 @@ __all__ = [
     "iterative_flow",
     "make_action",
     "make_policy",
+    "rotation_search",
 ]
 
 CORRESPONDENCES = ("estimated", "gt")
+FIRST_PASSES = ("flow", "search")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,10 +61,25 @@ class PolicyConfig:
     gaussian_sigma: float = 0.02  # m, PickNet2's channel at p1 (match the PickNet config)
     min_action: float = 0.027  # m; FFN drops an arm whose action is under 10 px (2.7 mm/px)
     min_pick_separation: float = 0.08  # m; FFN keeps only arm 1 when picks are under 30 px
+    # How the estimated alignment gets its correspondences: "flow" (the paper: one iterative
+    # flow to the goal as given) or "search" (`rotation_search`: the goal turned by each of
+    # `search_angles` candidate angles, a flow and a RANSAC fit for each, the most inliers
+    # kept, then `search_refine` re-estimates from the goal aligned so far).
+    first_pass: str = "flow"
+    search_angles: int = 24
+    search_refine: int = 2
+    search_hypotheses: int = 1024  # RANSAC M per candidate (the refinements use `ransac`'s)
 
     def __post_init__(self):
         if self.iterations < 1:
             raise ValueError(f"iterations (K) must be >= 1, got {self.iterations}")
+        if self.first_pass not in FIRST_PASSES:
+            raise ValueError(f"unknown first_pass {self.first_pass!r}; choose from {FIRST_PASSES}")
+        if self.search_angles < 1 or self.search_refine < 0 or self.search_hypotheses < 1:
+            raise ValueError(
+                "search_angles and search_hypotheses must be >= 1 and search_refine >= 0, got "
+                f"{self.search_angles}, {self.search_hypotheses}, {self.search_refine}"
+            )
         if self.correspondence not in CORRESPONDENCES:
             raise ValueError(
                 f"unknown correspondence {self.correspondence!r}; choose from {CORRESPONDENCES}"
@@ -97,6 +117,48 @@ def iterative_flow(
 
     _, f_bar = jax.lax.fori_loop(0, iterations, body, (obs, jnp.zeros_like(obs)))
     return f_bar
+
+
+def _turn(x, angle, centre):
+    """x (N, 3) turned in-plane by `angle` about `centre` (2,)."""
+    c, sn = jnp.cos(angle), jnp.sin(angle)
+    rot = jnp.array([[c, -sn], [sn, c]])
+    return jnp.concatenate([(x[:, :2] - centre) @ rot.T + centre, x[:, 2:]], axis=-1)
+
+
+def rotation_search(
+    flow_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    obs: jax.Array,
+    goal: jax.Array,
+    key: jax.Array,
+    cfg: PolicyConfig,
+):
+    """The goal's in-plane pose relative to the observation, by search: a FlowNet trained on
+    (nearly) aligned pairs gives good correspondences only near alignment, so try the goal
+    turned back by each of cfg.search_angles angles (about its centroid, moved onto the
+    observation's), fit RANSAC to each candidate's correspondences in the goal's own frame, and
+    keep the fit with the most inliers; then `search_refine` times align the goal by the fit so
+    far, estimate the flow again and refit. Returns a RansacResult (goal ~ R obs + t)."""
+    n_c = cfg.search_angles
+    angles = jnp.arange(n_c, dtype=jnp.float32) * (2 * jnp.pi / n_c)
+    cg, co = goal[:, :2].mean(0), obs[:, :2].mean(0)
+    shift = jnp.concatenate([cg - co, jnp.zeros(1)])
+    cands = jax.vmap(lambda a: _turn(goal, -a, cg) - shift)(angles)  # (C, N, 3)
+    flows = jax.vmap(lambda c: iterative_flow(flow_fn, obs, c, cfg.iterations))(cands)
+    # Candidate j's correspondence for obs_i, in the goal's frame: turn (obs_i + f_i + shift)
+    # forward by angle j about the goal's centroid.
+    targets = jax.vmap(lambda f, a: _turn(obs + f + shift, a, cg))(flows, angles)
+    coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
+    keys = jax.random.split(jax.random.fold_in(key, 1), n_c)
+    fits = jax.vmap(lambda t, k: ransac_align(obs, t - obs, k, coarse))(targets, keys)
+    best = jnp.argmax(fits.score)
+    res = jax.tree.map(lambda x: x[best], fits)
+    for r in range(cfg.search_refine):
+        aligned = (goal - res.translation) @ res.rotation  # row-wise R^T (g - t)
+        f = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+        target = (obs + f) @ res.rotation.T + res.translation
+        res = ransac_align(obs, target - obs, jax.random.fold_in(key, 2 + r), cfg.ransac)
+    return res
 
 
 def check_scene(obs, goal) -> None:
@@ -144,10 +206,12 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
 
         if cfg.align:
             if cfg.correspondence == "gt":
-                corr = goal - obs
+                res = ransac_align(obs, goal - obs, key, cfg.ransac)
+            elif cfg.first_pass == "search":
+                res = rotation_search(flow_fn, obs, goal, key, cfg)
             else:
                 corr = iterative_flow(flow_fn, obs, goal, cfg.iterations)
-            res = ransac_align(obs, corr, key, cfg.ransac)
+                res = ransac_align(obs, corr, key, cfg.ransac)
             rot, trans, inl = res.rotation, res.translation, res.score
             goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         else:

@@ -136,3 +136,51 @@ def test_bad_scenes_are_rejected(scene, nets):
         policy(params, obs, bad, graph, key)
     with pytest.raises(TypeError, match="floating point"):
         policy(params, obs.astype(np.int32), goal.astype(np.int32), graph, key)
+
+
+def test_rotation_search_recovers_the_pose_with_a_near_aligned_oracle(scene):
+    """A FlowNet that is right only within 10 deg of alignment (and returns noise beyond):
+    the search must find the candidate near the true angle and refine it to the exact pose,
+    whatever the goal's rotation and translation. Bookkeeping of the candidates' frames is what
+    this checks: one sign or centre wrong and the angle is off."""
+    from ffan_jax.eval.metrics import planar_kabsch
+    from ffan_jax.policy import rotation_search
+
+    obs, goal, _ = scene
+    obs, goal = jnp.asarray(obs), jnp.asarray(goal)
+
+    def oracle(o, g):
+        theta, _ = planar_kabsch(g, o)
+        noise = 0.05 * jax.random.normal(jax.random.PRNGKey(0), o.shape)
+        return jnp.where(jnp.abs(theta) < jnp.deg2rad(10.0), g - o, noise)
+
+    cfg = PolicyConfig(iterations=1, first_pass="search", ransac=RansacConfig(in_plane=True))
+    search = jax.jit(lambda g, k: rotation_search(oracle, obs, g, k, cfg))
+    rng = np.random.default_rng(0)
+    for deg in (0.0, 37.0, 100.0, 181.0, 265.0, 359.0):
+        a = np.deg2rad(deg)
+        t = rng.uniform(-0.03, 0.03, 2)
+        c = np.asarray(goal[:, :2].mean(0))
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        g = np.asarray(goal).copy()
+        g[:, :2] = (g[:, :2] - c) @ rot.T + c + t
+        res = search(jnp.asarray(g, jnp.float32), jax.random.PRNGKey(1))
+        r = np.asarray(res.rotation)
+        est = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+        assert abs((est - deg + 180.0) % 360.0 - 180.0) < 0.1, (deg, est)
+        # The whole pose, translation included, on the part of the cloth the fold left still.
+        still = np.linalg.norm(np.asarray(goal) - np.asarray(obs), axis=-1) < 0.005
+        moved = np.asarray(obs) @ r.T + np.asarray(res.translation)
+        assert still.mean() > 0.3 and np.abs(moved - g)[still].max() < 0.005, deg
+
+
+def test_search_first_pass_in_the_policy(scene, nets):
+    obs, goal, graph = scene
+    graphdefs, params, _ = nets
+    bad = [dict(first_pass="nope"), dict(search_angles=0), dict(search_refine=-1)]
+    for kw in bad:
+        with pytest.raises(ValueError):
+            PolicyConfig(**kw)
+    policy = jax.jit(make_policy(graphdefs, PolicyConfig(first_pass="search", search_angles=8)))
+    act = policy(params, jnp.asarray(obs), jnp.asarray(goal), graph, jax.random.PRNGKey(0))
+    assert act.rotation.shape == (3, 3) and np.isfinite(np.asarray(act.flow)).all()

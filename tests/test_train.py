@@ -35,8 +35,10 @@ def test_every_experiment_config_composes():
         if name.endswith(".py") and name != "paper.py":  # paper.py lists evaluations
             c = load_config(os.path.join("experiments", name))
             assert {"seed", "data"} <= set(c), name
-            # A training config has at least one FlowNet + PickNet pair.
-            assert any({f, p} <= set(c) for p, f in FLOW_STAGE.items()), name
+            # A training config has a FlowNet stage, and each PickNet stage its FlowNet's
+            # (experiments/procedural.py is FlowNet pretraining alone).
+            assert set(FLOW_STAGE.values()) & set(c), name
+            assert all(f in c for p, f in FLOW_STAGE.items() if p in c), name
             if "flownet" in c:  # its model fields are all known (e.g. dcp.py's transformer)
                 create_model("flownet", c["flownet"]["model"])
     paper = load_config("paper")

@@ -59,3 +59,65 @@ def bench_data(episodes: int = 8, workers: int | None = None, seed: int = 1234) 
         "gb_for_10k_samples": bytes_per_sample * 10_000 / 1e9,
         "diverged": par.get("diverged", 0),
     }
+
+
+PROCEDURAL_TARGET_SAMPLES_PER_SECOND = 10_000
+
+
+def bench_procedural(
+    batch_size: int = 1024,
+    repeats: int = 20,
+    grid: int = 25,
+    rotate_fraction: float | None = None,
+    reference: bool = True,
+) -> dict:
+    """Procedural folds per second (`ffan_jax.data.procedural`, default mixture, jitted, on all
+    local cores), median over `repeats` timed batches after compilation. The reference is the
+    simulator's data generator on one worker, measured in the same call (one episode); the
+    ratio against the 10,000 samples/s target is printed beside it."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from ffan_jax.data.procedural import ProceduralConfig, procedural_batch
+    from ffan_jax.train.trainer import flat_cloth
+
+    cfg = ProceduralConfig()
+    if rotate_fraction is not None:
+        cfg = dataclasses.replace(cfg, rotate_fraction=rotate_fraction)
+    flat = jax.numpy.asarray(flat_cloth(grid))
+
+    def one(i):
+        out = procedural_batch(
+            jax.random.PRNGKey(i), flat, batch_size=batch_size, grid=grid, cfg=cfg
+        )
+        jax.block_until_ready(out)
+
+    t0 = time.perf_counter()
+    one(0)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        one(i + 1)
+        times.append(time.perf_counter() - t0)
+    rate = batch_size / float(np.median(times))
+    row = {
+        "grid": grid,
+        "batch_size": batch_size,
+        "rotate_fraction": cfg.rotate_fraction,
+        "repeats": repeats,
+        "compile_seconds": compile_s,
+        "samples_per_second": rate,
+        "samples_per_second_min": batch_size / max(times),
+        "samples_per_second_max": batch_size / min(times),
+        "target_samples_per_second": PROCEDURAL_TARGET_SAMPLES_PER_SECOND,
+        "ratio_to_target": rate / PROCEDURAL_TARGET_SAMPLES_PER_SECOND,
+    }
+    if reference:
+        ref = _run(DataConfig(seed=1234, grid=grid, episodes={"train": 1, "val": 0, "test": 0}), 1)
+        ref_rate = ref["samples"] / ref["wall"]
+        row["reference_simulator_samples_per_second"] = ref_rate
+        row["speedup_vs_simulator"] = rate / ref_rate
+    return row

@@ -272,9 +272,12 @@ def _check_config(out_dir: str, cfg: DataConfig) -> None:
         with open(path) as f:
             old = json.load(f)
         if old != cfg.to_json():
+            from ffan_jax.cache import config_hash
+
             raise ValueError(
-                f"{out_dir} holds a dataset made with a different config "
-                f"({path}); use another --out or delete it"
+                f"{out_dir} holds a dataset made with a different config (hash "
+                f"{config_hash(old)}, this config's is {config_hash(cfg.to_json())}; {path}); "
+                "use another --out or delete it"
             )
     else:
         os.makedirs(out_dir, exist_ok=True)

@@ -73,7 +73,15 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
     if os.path.exists(policy_json):
         with open(policy_json) as f:
             bundled = {k: v for k, v in json.load(f).items() if not k.startswith("_")}
-        unknown = set(bundled) - {"iterations", "min_action", "min_pick_separation"}
+        unknown = set(bundled) - {
+            "iterations",
+            "min_action",
+            "min_pick_separation",
+            "first_pass",
+            "search_angles",
+            "search_refine",
+            "search_hypotheses",
+        }
         if unknown:
             raise ValueError(f"{policy_json}: unknown policy fields {sorted(unknown)}")
     overrides = {**bundled, **overrides}

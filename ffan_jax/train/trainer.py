@@ -26,7 +26,9 @@ import orbax.checkpoint as ocp
 from flax import nnx
 from jax.sharding import Mesh
 
+from ffan_jax.cache import config_hash
 from ffan_jax.data.loader import augment_goal, batch_graph, load_split
+from ffan_jax.data.procedural import ProceduralConfig, procedural_config, procedural_samples
 from ffan_jax.models import create_model
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.train.ffn import (
@@ -35,6 +37,7 @@ from ffan_jax.train.ffn import (
     make_ffn_flownet_fns,
     make_ffn_picknet_fns,
 )
+from ffan_jax.train.goal_eval import goal_pair_metrics, load_goal_pairs
 from ffan_jax.train.losses import flow_error_mm, flow_loss, pick_loss_permutation_min
 from ffan_jax.train.parallel import (
     data_mesh,
@@ -89,19 +92,118 @@ def _augment(batch, keys, grid: int, aug: dict):
     return goal, flow
 
 
-def make_flownet_step(graphdef, tx, cfg: dict, grid: int, mesh: Mesh | None = None) -> Callable:
+def _procedural_mix(batch, keys, flat, grid: int, pcfg: ProceduralConfig):
+    """Replace each sample whose batch["procedural"] is 1 by a fresh procedural fold (drawn
+    from its own key), with no pick vertex (so no pick weighting) and an aligned goal: the
+    rotation augmentation that follows treats both kinds alike."""
+    pkeys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
+    p_obs, p_goal = procedural_samples(pkeys, jnp.asarray(flat), grid, pcfg)
+    use = batch["procedural"] > 0  # (B,)
+    sel = use[:, None, None]
+    obs = jnp.where(sel, p_obs, batch["obs"])
+    goal = jnp.where(sel, p_goal, batch["goal"])
+    pick_vertex = jnp.where(use[:, None], -1, batch["pick_vertex"])
+    return {**batch, "obs": obs, "goal": goal, "flow": goal - obs, "pick_vertex": pick_vertex}
+
+
+def procedural_only(fcfg: dict) -> bool:
+    """True when every FlowNet sample is procedural, during pretraining and after."""
+    p = fcfg.get("procedural")
+    return bool(p) and float(p.get("fraction", 0.0)) >= 1.0
+
+
+def _placeholder_split(grid: int, batch_size: int):
+    """A one-batch split of flat clouds for procedural-only training: every sample is
+    replaced in the step, so only its shapes and the mesh matter."""
+    from ffan_jax.data.loader import FoldDataset
+    from ffan_jax.sim.cloth import ClothConfig, ClothSim
+
+    sim = ClothSim(ClothConfig(grid=grid))
+    try:
+        flat = np.asarray(sim.positions(), np.float32)
+        edges = np.asarray(sim.edges, np.int32)
+    finally:
+        sim.close()
+    b, n = batch_size, len(flat)
+    arrays = {
+        "obs": np.broadcast_to(flat, (b, n, 3)).copy(),
+        "goal": np.broadcast_to(flat, (b, n, 3)).copy(),
+        "flow": np.zeros((b, n, 3), np.float32),
+        "pick_vertex": np.full((b, 2), -1, np.int32),
+        "pick": np.full((b, 2, 3), np.nan, np.float32),
+        "place": np.full((b, 2, 3), np.nan, np.float32),
+        "arms": np.zeros((b, 2), bool),
+        "episode": np.zeros(b, np.int32),
+        "step": np.zeros(b, np.int32),
+    }
+    return FoldDataset(arrays, edges, grid, [])
+
+
+def _optional_split(data_dir: str, split: str):
+    try:
+        return load_split(data_dir, split)
+    except FileNotFoundError:
+        return None
+
+
+def procedural_fraction(fcfg: dict, step: int) -> float:
+    """The share of procedural samples at `step`: 1 during `pretrain_steps`, then `fraction`
+    (flownet.procedural; 0 without it)."""
+    p = fcfg.get("procedural")
+    if not p:
+        return 0.0
+    return 1.0 if step < p.get("pretrain_steps", 0) else float(p.get("fraction", 0.0))
+
+
+def make_flownet_step(
+    graphdef, tx, cfg: dict, grid: int, mesh: Mesh | None = None, flat=None
+) -> Callable:
     """The FlowNet train step. With a mesh, the batch is split over its 'data' axis (params
     replicated) and gradients are averaged with pmean; `graph` is then one device's share
-    (batch_size / devices graphs), identical on every device since all clouds share one mesh."""
+    (batch_size / devices graphs), identical on every device since all clouds share one mesh.
+
+    With flownet.procedural in the config, `flat` is the simulator's flat cloth (N, 3) and each
+    batch carries "procedural" (B,): 1 where the sample is to be a procedural fold drawn in
+    the step (`ffan_jax.data.procedural`), 0 for the dataset's sample."""
     fcfg = cfg["flownet"]
+    pcfg = (
+        procedural_config(fcfg["procedural"].get("generator")) if fcfg.get("procedural") else None
+    )
+    if pcfg is not None and flat is None:
+        raise ValueError("flownet.procedural needs the flat cloth (flat=)")
 
     def loss_fn(params, graph, batch, keys):
+        if pcfg is not None:
+            batch = _procedural_mix(batch, keys, flat, grid, pcfg)
         goal, flow = _augment(batch, keys, grid, fcfg["augment"])
-        pred = nnx.merge(graphdef, params)(graph, batch["obs"], goal)
-        loss = flow_loss(pred, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"])
+        model = nnx.merge(graphdef, params)
+        preds = unrolled_flows(model, graph, batch["obs"], goal, fcfg.get("unroll", 1))
+        losses = [
+            flow_loss(p, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"])
+            for p in preds
+        ]
+        loss = sum(losses) / len(losses)
+        pred = preds[-1]
         return loss, {"loss": loss, "flow_error_mm": flow_error_mm(pred, flow, batch["mask"])}
 
     return make_sgd_step(data_parallel_grads(loss_fn, mesh), tx)
+
+
+def unrolled_flows(model, graph, obs, goal, unroll: int) -> list:
+    """Alg. 1 unrolled for training: the summed flow after each of `unroll` passes, pass k
+    seeing the observation moved by the flow so far (held constant for the gradient, so each
+    pass learns to correct what it is given). The loss averages over the passes, so the first
+    pass stays a full estimate and later ones learn to refine (the paper's K)."""
+    if unroll < 1:
+        raise ValueError(f"flownet.unroll must be >= 1, got {unroll}")
+    total = jnp.zeros_like(obs)
+    out = []
+    for _ in range(unroll):
+        total = jax.lax.stop_gradient(total) + model(
+            graph, obs + jax.lax.stop_gradient(total), goal
+        )
+        out.append(total)
+    return out
 
 
 def make_flownet_eval(graphdef, cfg: dict, grid: int) -> Callable:
@@ -247,8 +349,9 @@ def _check_run_config(run_dir: str, cfg: dict, stage: str, resume: bool) -> None
         if have != want:
             diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
             raise ValueError(
-                f"{path} was written by a different config (differs in {diff}); "
-                "use another run directory"
+                f"{path} was written by a different config (hash {config_hash(have)}, this "
+                f"config's is {config_hash(want)}; differs in {diff}); use another run "
+                "directory"
             )
         if not resume and os.path.isdir(os.path.join(run_dir, "checkpoints")):
             raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it")
@@ -381,9 +484,16 @@ def train_stage(
         raise ValueError(f"unknown stage {stage!r}; choose from {list(STAGES)}")
     scfg = cfg[stage]
     _check_run_config(run_dir, cfg, stage, resume)
-    train = load_split(cfg["data"]["dir"], "train", cfg["data"].get("train_shards"))
-    val = load_split(cfg["data"]["dir"], "val")
-    grid = train.grid
+    if stage == "flownet" and procedural_only(scfg):
+        # Every sample is drawn in the step: no dataset needed (the validation split is used
+        # when it exists).
+        grid = int(cfg["data"]["grid"])
+        train = _placeholder_split(grid, scfg["batch_size"])
+        val = _optional_split(cfg["data"]["dir"], "val")
+    else:
+        train = load_split(cfg["data"]["dir"], "train", cfg["data"].get("train_shards"))
+        val = load_split(cfg["data"]["dir"], "val")
+        grid = train.grid
     bs = scfg["batch_size"]
     model = _build(stage, cfg)
     graphdef, params = nnx.split(model)
@@ -395,8 +505,11 @@ def train_stage(
     step_graph = _graph_arrays(
         {"graph": batch_graph(np.zeros((local_bs, train.num_vertices, 3), np.float32), train.edges)}
     )
+    flat = None
+    if stage == "flownet" and scfg.get("procedural"):
+        flat = flat_cloth(grid)  # a NumPy constant of the step (not a sharded argument)
     if stage == "flownet":
-        step_fn = make_flownet_step(graphdef, tx, cfg, grid, mesh)
+        step_fn = make_flownet_step(graphdef, tx, cfg, grid, mesh, flat)
         eval_fn = make_flownet_eval(graphdef, cfg, grid)
     elif stage == "ffn_flownet":
         step_fn, eval_fn = make_ffn_flownet_fns(graphdef, tx, cfg, grid, cloth_spacing(grid), mesh)
@@ -435,7 +548,11 @@ def train_stage(
     log.write(
         step,
         "data",
-        {"train_samples": len(train), "val_samples": len(val), "train_shards": len(train.shards)},
+        {
+            "train_samples": len(train),
+            "val_samples": 0 if val is None else len(val),
+            "train_shards": len(train.shards),
+        },
     )
     total = scfg["steps"] if stop_after is None else min(scfg["steps"], step + stop_after)
     bar = None
@@ -445,10 +562,16 @@ def train_stage(
         bar = tqdm(total=scfg["steps"], initial=step, desc=f"train {stage}", unit="step")
     last_val: dict = {}
     t0, n0 = time.perf_counter(), step
+    pairs = None
+    if stage == "flownet":  # the goal sets' pairs, when they are of this cloth
+        pairs = _goal_pairs(cfg["data"].get("goals_dir", "datasets/goals"), grid)
+        fwd = jax.jit(lambda p, g, o, gl: nnx.merge(graphdef, p)(g, o, gl))
 
     def validate():
         rows = []
-        for i, vb in enumerate(val.batches(bs, shuffle=False, drop_last=False)):
+        for i, vb in enumerate(
+            [] if val is None else val.batches(bs, shuffle=False, drop_last=False)
+        ):
             vk = jax.random.fold_in(jax.random.PRNGKey(cfg["seed"] + 1), i)
             rows.append(
                 (
@@ -460,13 +583,23 @@ def train_stage(
                 )
             )
         w = sum(r[0] for r in rows)
-        return {k: sum(r[0] * r[1][k] for r in rows) / w for k in rows[0][1]}
+        out = {k: sum(r[0] * r[1][k] for r in rows) / w for k in rows[0][1]} if rows else {}
+        if pairs is not None:
+            out.update(
+                goal_pair_metrics(lambda g, o, gl: fwd(params, g, o, gl), pairs, train.edges)
+            )
+        return out
 
     while step < total:
         for batch in train.batches(bs, shuffle=True, seed=cfg["seed"] + epoch, start=batch_pos):
             key = jax.random.fold_in(run_key, step)
+            host = _host(batch)
+            if flat is not None:  # which samples are procedural: a function of the step alone
+                frac = procedural_fraction(scfg, step)
+                u = np.random.default_rng([cfg["seed"], step]).random(bs)
+                host["procedural"] = (u < frac).astype(np.float32)
             params, opt_state, metrics = step_fn(
-                params, opt_state, step_graph, shard_batch(_host(batch), mesh), key
+                params, opt_state, step_graph, shard_batch(host, mesh), key
             )
             step += 1
             batch_pos += 1
@@ -496,6 +629,37 @@ def train_stage(
         bar.close()
     mgr.close()
     return last_val
+
+
+def _goal_pairs(goals_dir: str, grid: int):
+    """The committed goal sets' pairs for validation, or None when they are missing or of
+    another cloth size (the tests' 10 x 10 config)."""
+    if not os.path.exists(os.path.join(goals_dir, "hard.npz")):
+        return None
+    pairs = load_goal_pairs(goals_dir)
+    return pairs if pairs.grid == grid else None
+
+
+def flat_cloth(grid: int) -> np.ndarray:
+    """The simulator's flat grid x grid cloth (N, 3): the start of every procedural fold."""
+    from ffan_jax.sim.cloth import ClothConfig, ClothSim
+
+    sim = ClothSim(ClothConfig(grid=grid))
+    try:
+        return np.asarray(sim.positions(), np.float32)
+    finally:
+        sim.close()
+
+
+def flat_cloth_edges(grid: int) -> np.ndarray:
+    """The simulator's mesh edges (E, 2) of a grid x grid cloth."""
+    from ffan_jax.sim.cloth import ClothConfig, ClothSim
+
+    sim = ClothSim(ClothConfig(grid=grid))
+    try:
+        return np.asarray(sim.edges, np.int32)
+    finally:
+        sim.close()
 
 
 def _jaxify(batch: dict) -> dict:

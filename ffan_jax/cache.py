@@ -1,0 +1,82 @@
+"""Generated data and training runs outside the checkout, keyed by a hash of their config.
+
+`$FFAN_HOME` (default `~/.cache/ffan_jax`) holds:
+
+    FFAN_HOME/datasets/folds-HASH/   a fold dataset; HASH = config_hash(DataConfig.to_json())
+    FFAN_HOME/runs/NAME-HASH/        a training run; HASH = config_hash(the experiment config)
+
+so a deleted or re-cloned checkout loses neither, and a change of config gets a new directory
+instead of silently reusing the old one. Every cached directory records its config (the
+dataset's and each stage's `config.json`); opening one with another config is refused with an
+error that names both hashes.
+
+An experiment selects the cache with `data.dir = "cache"` (its dataset) and gets its run
+directory from `ffan train` when `--run-dir` is not given.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+__all__ = [
+    "CACHE",
+    "config_hash",
+    "dataset_dir",
+    "ffan_home",
+    "resolve_data_dir",
+    "run_dir",
+]
+
+CACHE = "cache"  # the value of data.dir that selects FFAN_HOME/datasets/folds-HASH
+
+
+def ffan_home() -> str:
+    """$FFAN_HOME, or ~/.cache/ffan_jax."""
+    home = os.environ.get("FFAN_HOME") or os.path.join(
+        os.path.expanduser("~"), ".cache", "ffan_jax"
+    )
+    return os.path.abspath(home)
+
+
+def config_hash(config) -> str:
+    """12 hex digits of the SHA-256 of the config's canonical JSON (sorted keys)."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def data_config(data: dict):
+    """The DataConfig an experiment's `data` section asks for (seed, grid, episodes,
+    episodes_per_shard, depth_size; the rest of the generator's defaults)."""
+    from ffan_jax.data.generate import DataConfig
+
+    kw = {
+        k: data[k]
+        for k in ("seed", "grid", "episodes", "episodes_per_shard", "depth_size")
+        if k in data
+    }
+    return DataConfig(**kw)
+
+
+def dataset_dir(data: dict) -> str:
+    """FFAN_HOME/datasets/folds-HASH for an experiment's `data` section."""
+    return os.path.join(
+        ffan_home(), "datasets", f"folds-{config_hash(data_config(data).to_json())}"
+    )
+
+
+def resolve_data_dir(cfg: dict) -> dict:
+    """The config with data.dir "cache" replaced by its cache directory (a copy); other
+    values are kept as given."""
+    if cfg.get("data", {}).get("dir") != CACHE:
+        return cfg
+    out = dict(cfg)
+    out["data"] = dict(cfg["data"], dir=dataset_dir(cfg["data"]))
+    return out
+
+
+def run_dir(cfg: dict) -> str:
+    """FFAN_HOME/runs/NAME-HASH for an experiment config."""
+    body = {k: v for k, v in cfg.items() if k != "config_path"}
+    return os.path.join(ffan_home(), "runs", f"{cfg['name']}-{config_hash(body)}")

@@ -1,0 +1,170 @@
+"""FlowNet validation on the task's own pairs: the committed goal sets.
+
+The random-state validation split measures the training distribution. What the closed loop
+needs is measured here, on the goal sets' (start, final goal) pairs with index-matched ground
+truth, flow = goal - start:
+
+- `aligned_flow_error_mm`: the flow error on the aligned set (the policy's second pass, which
+  sets every place point), next to `aligned_zero_flow_mm`;
+- `hard_gt_aligned_flow_error_mm`: the hard set's goals moved back by their ground-truth
+  rotation and translation, then the same error (equal to the aligned figure up to float
+  rounding, since the hard goals are the aligned ones rotated; logged to show it);
+- `hard_flow_error_mm`: the first pass on the hard set, against the goal relabelled by the
+  grid-symmetry rule (the label rotated training uses), and `hard_zero_flow_mm`;
+- `hard_ransac_within2_pct` and `hard_ransac_median_deg`: the rotation that RANSAC recovers
+  from the first-pass flow, against the goal's, modulo 90 deg (the square cloth's symmetry).
+
+All at K = 1 (one FlowNet pass) unless `iterations` says otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ffan_jax.align.ransac import RansacConfig, ransac_align
+from ffan_jax.data.goals import load_goal_set
+from ffan_jax.data.loader import batch_graph
+from ffan_jax.data.symmetry import canonical_relabel
+
+__all__ = ["GoalPairs", "angle_error_deg", "goal_pair_metrics", "load_goal_pairs"]
+
+RANSAC = RansacConfig(hypotheses=4096, eps=0.01, in_plane=True)
+
+
+class GoalPairs:
+    """The aligned and hard sets' (start, final goal) pairs, with the hard set's labels."""
+
+    def __init__(self, goals_dir: str = "datasets/goals"):
+        aligned = load_goal_set(os.path.join(goals_dir, "aligned.npz"))
+        hard = load_goal_set(os.path.join(goals_dir, "hard.npz"))
+        self.grid = aligned.grid
+        self.obs = np.asarray(aligned.start, np.float32)  # (G, N, 3)
+        self.goal = np.asarray(aligned.final_goals, np.float32)
+        self.hard_obs = np.asarray(hard.start, np.float32)
+        self.hard_goal = np.asarray(hard.final_goals, np.float32)
+        self.hard_deg = np.asarray(hard.rotation_deg, np.float64)
+        self.hard_translation = np.asarray(hard.translation, np.float32)
+        relabel = jax.jit(jax.vmap(lambda o, g: canonical_relabel(o, g, self.grid)[0]))
+        self.hard_label = np.asarray(relabel(self.hard_obs, self.hard_goal))
+        self.hard_unrotated = np.stack(
+            [
+                _unrotate(g, d, t)
+                for g, d, t in zip(
+                    self.hard_goal, self.hard_deg, self.hard_translation, strict=True
+                )
+            ]
+        )
+
+
+def load_goal_pairs(goals_dir: str = "datasets/goals") -> GoalPairs:
+    return GoalPairs(goals_dir)
+
+
+def _unrotate(goal, deg, t):
+    """Undo the goal sets' rotation about the centre (of the unrotated goal) and translation."""
+    a = np.deg2rad(deg)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    c = goal[:, :2].mean(0) - t  # the rotation keeps the centroid; the translation moves it
+    out = goal.copy()
+    out[:, :2] = (goal[:, :2] - t - c) @ rot + c  # row-wise R^T
+    return out
+
+
+def angle_error_deg(rotations, true_deg) -> np.ndarray:
+    """Estimated rotations (G, 3, 3) against true angles (G,) in deg, modulo 90, in [-45, 45)."""
+    r = np.asarray(rotations)
+    est = np.degrees(np.arctan2(r[:, 1, 0], r[:, 0, 0]))
+    return ((est - np.asarray(true_deg) + 45.0) % 90.0) - 45.0
+
+
+def _epe_mm(pred, flow) -> float:
+    return float(1000.0 * np.mean(np.linalg.norm(np.asarray(pred) - flow, axis=-1)))
+
+
+def goal_pair_metrics(
+    flow_fn: Callable, pairs: GoalPairs, edges: np.ndarray, seed: int = 0, ransac: bool = True
+) -> dict:
+    """flow_fn(graph, obs, goal) -> flow for a batch (B, N, 3) (a FlowNet, or K passes of one).
+    Returns the module docstring's metrics."""
+    g = len(pairs.obs)
+    graph = batch_graph(np.zeros((g, pairs.obs.shape[1], 3), np.float32), edges)
+    graph = graph._replace(
+        nodes=None, senders=jnp.asarray(graph.senders), receivers=jnp.asarray(graph.receivers)
+    )
+    aligned = np.asarray(flow_fn(graph, pairs.obs, pairs.goal))
+    gt_aligned = np.asarray(flow_fn(graph, pairs.hard_obs, pairs.hard_unrotated))
+    first = np.asarray(flow_fn(graph, pairs.hard_obs, pairs.hard_goal))
+    flow = pairs.goal - pairs.obs
+    hard_flow = pairs.hard_label - pairs.hard_obs
+    out = {
+        "aligned_flow_error_mm": _epe_mm(aligned, flow),
+        "aligned_zero_flow_mm": _epe_mm(0.0, flow),
+        "hard_gt_aligned_flow_error_mm": _epe_mm(gt_aligned, pairs.hard_unrotated - pairs.hard_obs),
+        "hard_flow_error_mm": _epe_mm(first, hard_flow),
+        "hard_zero_flow_mm": _epe_mm(0.0, hard_flow),
+    }
+    if ransac:
+        keys = jax.random.split(jax.random.PRNGKey(seed), g)
+        res = jax.vmap(lambda p, f, k: ransac_align(p, f, k, RANSAC))(
+            jnp.asarray(pairs.hard_obs), jnp.asarray(first), keys
+        )
+        err = np.abs(angle_error_deg(res.rotation, pairs.hard_deg))
+        out["hard_ransac_within2_pct"] = float(100.0 * np.mean(err <= 2.0))
+        out["hard_ransac_median_deg"] = float(np.median(err))
+    return out
+
+
+def search_alignment_metrics(model, pairs: GoalPairs, edges, k: int, seed: int = 0, **search):
+    """The policy's `first_pass="search"` alignment on the hard set: angle error modulo 90 deg
+    of `rotation_search` with the FlowNet `model` (K = k), one goal at a time."""
+    from ffan_jax.policy import PolicyConfig, rotation_search
+
+    cfg = PolicyConfig(iterations=k, first_pass="search", ransac=RANSAC, **search)
+    g1 = batch_graph(np.zeros((1, pairs.obs.shape[1], 3), np.float32), edges)
+    g1 = g1._replace(
+        nodes=None, senders=jnp.asarray(g1.senders), receivers=jnp.asarray(g1.receivers)
+    )
+
+    @jax.jit
+    def one(obs, goal, key):
+        return rotation_search(lambda o, g: model(g1, o[None], g[None])[0], obs, goal, key, cfg)
+
+    rots = [
+        np.asarray(one(jnp.asarray(o), jnp.asarray(g), jax.random.PRNGKey(seed + i)).rotation)
+        for i, (o, g) in enumerate(zip(pairs.hard_obs, pairs.hard_goal, strict=True))
+    ]
+    err = np.abs(angle_error_deg(np.stack(rots), pairs.hard_deg))
+    return {
+        "hard_search_within2_pct": float(100.0 * np.mean(err <= 2.0)),
+        "hard_search_median_deg": float(np.median(err)),
+    }
+
+
+def goal_set_flow_error(
+    run_dir: str,
+    ks: list[int],
+    goals_dir: str = "datasets/goals",
+    ransac: bool = True,
+    search: bool = False,
+) -> list[dict]:
+    """A trained FlowNet stage (a run's or a bundle's `flownet/`) on the goal sets' pairs, one
+    row per K of Alg. 1 (`ffan flow-eval`); `search` adds the rotation search's alignment."""
+    from ffan_jax.policy import iterative_flow
+    from ffan_jax.train.trainer import flat_cloth_edges, load_trained
+
+    model, cfg = load_trained(run_dir, "flownet")
+    pairs = load_goal_pairs(goals_dir)
+    edges = flat_cloth_edges(pairs.grid)
+    rows = []
+    for k in ks:
+        fn = jax.jit(lambda g, o, gl, k=k: iterative_flow(lambda a, b: model(g, a, b), o, gl, k))
+        row = {"iterations": k, **goal_pair_metrics(fn, pairs, edges, ransac=ransac)}
+        if search:
+            row.update(search_alignment_metrics(model, pairs, edges, k))
+        rows.append(row)
+    return rows

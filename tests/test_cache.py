@@ -1,0 +1,86 @@
+"""The FFAN_HOME cache: datasets and runs outside the checkout, keyed by config hash."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import pytest
+
+from ffan_jax import cache
+from ffan_jax.cli import main
+from ffan_jax.data.generate import DataConfig, _check_config
+from ffan_jax.train.config import apply_overrides, load_config
+from ffan_jax.train.trainer import _check_run_config, _stage_config, train_stage
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_hash_is_stable_and_keyed_by_content(monkeypatch, tmp_path):
+    a = {"b": 1, "a": [1, 2]}
+    assert cache.config_hash(a) == cache.config_hash({"a": [1, 2], "b": 1})
+    assert cache.config_hash(a) != cache.config_hash({"b": 2, "a": [1, 2]})
+    monkeypatch.setenv("FFAN_HOME", str(tmp_path / "home"))
+    d1 = cache.dataset_dir({"grid": 25, "episodes": {"train": 10, "val": 2, "test": 0}})
+    d2 = cache.dataset_dir({"grid": 25, "episodes": {"train": 11, "val": 2, "test": 0}})
+    assert d1.startswith(str(tmp_path / "home")) and d1 != d2
+    cfg = {"name": "x", "data": {"dir": "cache", "grid": 25}, "flownet": {"lr": 1e-3}}
+    assert cache.resolve_data_dir(cfg)["data"]["dir"] == cache.dataset_dir(cfg["data"])
+    assert cfg["data"]["dir"] == "cache"  # not modified in place
+    other = {**cfg, "flownet": {"lr": 3e-4}}
+    assert cache.run_dir(cfg) != cache.run_dir(other)
+    assert cache.run_dir(cfg) == cache.run_dir({**cfg, "config_path": "/elsewhere/x.py"})
+
+
+def test_a_cache_made_with_another_config_is_refused_naming_both_hashes(tmp_path):
+    d = str(tmp_path / "data")
+    old, new = DataConfig(seed=1, grid=10), DataConfig(seed=2, grid=10)
+    _check_config(d, old)
+    with pytest.raises(ValueError) as e:
+        _check_config(d, new)
+    h_old, h_new = cache.config_hash(old.to_json()), cache.config_hash(new.to_json())
+    assert h_old in str(e.value) and h_new in str(e.value)
+
+    cfg = apply_overrides(load_config(os.path.join(ROOT, "experiments", "test.py")), [])
+    run = str(tmp_path / "run")
+    _check_run_config(run, cfg, "flownet", resume=False)
+    changed = apply_overrides(cfg, ["flownet.lr=0.1"])
+    with pytest.raises(ValueError) as e:
+        _check_run_config(run, changed, "flownet", resume=True)
+    with open(os.path.join(run, "config.json")) as f:
+        have = json.load(f)
+    want = _stage_config(changed, "flownet")
+    assert cache.config_hash(have) in str(e.value) and cache.config_hash(want) in str(e.value)
+    assert "differs in ['flownet']" in str(e.value)
+
+
+def test_a_run_resumes_from_the_cache_after_the_checkout_is_gone(tiny_data, tmp_path, monkeypatch):
+    """Train part of a run from one checkout, delete it, and continue with `ffan train
+    --resume` from a fresh one: the run lives in FFAN_HOME and picks up where it stopped."""
+    monkeypatch.setenv("FFAN_HOME", str(tmp_path / "home"))
+    sets = [f"data.dir={tiny_data}", "flownet.steps=12", "flownet.ckpt_every=6"]
+
+    def checkout(name):
+        d = tmp_path / name
+        (d / "experiments").mkdir(parents=True)
+        shutil.copy(os.path.join(ROOT, "experiments", "test.py"), d / "experiments" / "test.py")
+        return d
+
+    first = checkout("clone1")
+    monkeypatch.chdir(first)
+    cfg = apply_overrides(load_config("test"), sets)
+    run = cache.run_dir(cfg)
+    train_stage(cfg, os.path.join(run, "flownet"), "flownet", stop_after=6, progress=False)
+    shutil.rmtree(first)
+
+    second = checkout("clone2")
+    monkeypatch.chdir(second)
+    argv = ["train", "--config", "test", "--stage", "flownet", "--resume"]
+    assert main(argv + sum((["--set", s] for s in sets), [])) == 0
+    assert os.path.realpath(second / "runs" / "test") == os.path.realpath(run)
+    with open(os.path.join(run, "flownet", "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    starts = [r["step"] for r in rows if r["kind"] == "data"]
+    assert starts == [0, 6]  # the second process started from the first one's checkpoint
+    assert max(r["step"] for r in rows) == 12
