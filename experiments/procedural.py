@@ -17,7 +17,7 @@ def get_config() -> dict:
             "batch_size": 8,
             "lr": 1e-3,
             "warmup_steps": 200,
-            "steps": 16000,
+            "steps": 24000,
             "pick_weight": 10.0,
             # Passes of Alg. 1 unrolled in training (the loss averages over them); 1 = none.
             "unroll": 1,

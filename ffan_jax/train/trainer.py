@@ -116,14 +116,8 @@ def _placeholder_split(grid: int, batch_size: int):
     """A one-batch split of flat clouds for procedural-only training: every sample is
     replaced in the step, so only its shapes and the mesh matter."""
     from ffan_jax.data.loader import FoldDataset
-    from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
-    sim = ClothSim(ClothConfig(grid=grid))
-    try:
-        flat = np.asarray(sim.positions(), np.float32)
-        edges = np.asarray(sim.edges, np.int32)
-    finally:
-        sim.close()
+    flat, edges = flat_mesh(grid)
     b, n = batch_size, len(flat)
     arrays = {
         "obs": np.broadcast_to(flat, (b, n, 3)).copy(),
@@ -640,26 +634,24 @@ def _goal_pairs(goals_dir: str, grid: int):
     return pairs if pairs.grid == grid else None
 
 
-def flat_cloth(grid: int) -> np.ndarray:
-    """The simulator's flat grid x grid cloth (N, 3): the start of every procedural fold."""
+def flat_mesh(grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """The simulator's flat grid x grid cloth: positions (N, 3), the start of every procedural
+    fold, and mesh edges (E, 2)."""
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
     sim = ClothSim(ClothConfig(grid=grid))
     try:
-        return np.asarray(sim.positions(), np.float32)
+        return np.asarray(sim.positions(), np.float32), np.asarray(sim.edges, np.int32)
     finally:
         sim.close()
+
+
+def flat_cloth(grid: int) -> np.ndarray:
+    return flat_mesh(grid)[0]
 
 
 def flat_cloth_edges(grid: int) -> np.ndarray:
-    """The simulator's mesh edges (E, 2) of a grid x grid cloth."""
-    from ffan_jax.sim.cloth import ClothConfig, ClothSim
-
-    sim = ClothSim(ClothConfig(grid=grid))
-    try:
-        return np.asarray(sim.edges, np.int32)
-    finally:
-        sim.close()
+    return flat_mesh(grid)[1]
 
 
 def _jaxify(batch: dict) -> dict:
