@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: bench-procedural bench-ffn paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-bundled eval eval-hard clean
+.PHONY: bench-procedural bench-ffn paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -42,18 +42,22 @@ data: setup
 	$(BIN)/ffan data generate --out datasets/folds
 	$(BIN)/ffan data validate --out datasets/folds
 
-# FlowNet then PickNet on the default dataset, generating it first when it is missing.
-# Rerun to resume: the data step skips finished shards and training continues from its
-# latest checkpoint. --host-devices 2: FlowNet steps data-parallel over one CPU device per core.
+# The default experiment (experiments/default.py), within 2 h on 2 cores: its small simulator
+# dataset, FlowNet pretrained on procedural folds, then PickNet on FlowNet's flow. Data and run
+# live in FFAN_HOME (default ~/.cache/ffan_jax), keyed by a hash of their config; runs/default
+# links to the run. Rerun to resume: finished shards are skipped and each stage continues from its
+# latest checkpoint. --host-devices 2: steps data-parallel over one CPU device per core.
 train: setup
-	@test -f datasets/folds/config.json && $(BIN)/ffan data validate --out datasets/folds >/dev/null || $(MAKE) data
+	$(BIN)/ffan data generate --config default
+	$(BIN)/ffan data validate --config default >/dev/null
 	$(BIN)/ffan train --config default --resume --host-devices 2
 	$(BIN)/ffan plot-train runs/default
 
-# The trained default run into the committed checkpoint, with policy.json's K chosen on the
-# validation flow error among 1-4 (the paper's method of choosing K = 3).
+# The trained default run into the committed checkpoint. policy.json gets K chosen on the
+# validation flow error among 1-4 (the paper's method of choosing K = 3), and the alignment
+# (first pass, shape rounds) that recovers the most validation goals' rotations.
 bundle: setup
-	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4
+	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4 --choose-alignment
 
 goals: setup
 	$(BIN)/ffan goals build
@@ -71,13 +75,13 @@ bench-train: setup bench-peer
 render-fold: setup
 	$(BIN)/ffan render-fold --out fold.png
 
-# The bundled checkpoint's run (experiments/bundled.py: shortened training on the default
-# data), copied to checkpoints/ffan. Resumable like `make train`.
-train-bundled: setup
+# The simulator-only regime (experiments/sim_only.py: the checkpoint bundled until 2026-12-16),
+# into runs/sim_only_bundle, for the diagnosis in docs/models.md. Resumable like `make train`.
+train-sim-only: setup
 	@test -f datasets/folds/config.json || $(MAKE) data
-	$(BIN)/ffan train --config bundled --resume --host-devices 2
-	$(BIN)/ffan plot-train runs/bundled
-	$(BIN)/ffan bundle runs/bundled --out checkpoints/ffan --choose-k 1,2,3,4
+	$(BIN)/ffan train --config sim_only --resume --host-devices 2
+	$(BIN)/ffan plot-train runs/sim_only
+	$(BIN)/ffan bundle runs/sim_only --out runs/sim_only_bundle --choose-k 1,2,3,4
 
 # The main job: FFAN (estimated and ground-truth correspondence) on the hard goal set with the
 # bundled checkpoint. Writes results/eval/hard-*/ (per-goal CSV, summary JSON, picture grid).
@@ -88,7 +92,7 @@ eval-hard: setup
 eval: setup
 	$(BIN)/ffan eval --set all --method all --ckpt checkpoints/ffan --out results/eval
 
-# The FabricFlowNet baseline (experiments/ffn.py: the bundled FFAN's data), copied to
+# The FabricFlowNet baseline (experiments/ffn.py: the simulator-only FFAN run.s data), copied to
 # checkpoints/ffn. Resumable.
 train-ffn: setup
 	@test -f datasets/folds/config.json || $(MAKE) data

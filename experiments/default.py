@@ -1,4 +1,15 @@
-"""The default FFAN experiment: FlowNet then PickNet on the default 25 x 25 fold dataset."""
+"""The default FFAN experiment (`make train`), sized to finish within 2 h on a 2-core CPU:
+
+1. a small simulator dataset in the cache (`data.dir: "cache"`, i.e.
+   `$FFAN_HOME/datasets/folds-HASH`; 200 / 20 / 20 episodes of 3-5 random actions);
+2. FlowNet pretrained on procedural folds drawn inside the train step (no simulator data;
+   `flownet.procedural`), aligned goals, validated at every `eval_every` on the data's
+   validation split and on the committed goal sets' pairs;
+3. PickNet on the simulator data, with FlowNet's predicted flow as its input.
+
+The run lives in `$FFAN_HOME/runs/default-HASH` (linked from `runs/default`), so a deleted
+checkout loses neither the data nor the run, and `make train` resumes both.
+"""
 
 
 def get_config() -> dict:
@@ -6,10 +17,10 @@ def get_config() -> dict:
         "name": "default",
         "seed": 0,
         "data": {
-            "dir": "datasets/folds",
+            "dir": "cache",
             "grid": 25,
-            # Episodes per split for `make train` when the dataset is missing (3-5 samples each).
-            "episodes": {"train": 2500, "val": 125, "test": 125},
+            # Episodes per split (3-5 samples each): about 23 min of generation on 2 cores.
+            "episodes": {"train": 200, "val": 20, "test": 20},
         },
         "flownet": {
             # transformer: "cross" (one cross-attention, the benchmark peer's architecture) or
@@ -18,16 +29,17 @@ def get_config() -> dict:
             "batch_size": 8,
             "lr": 1e-3,
             "warmup_steps": 200,
-            "steps": 30000,
+            "steps": 24000,
             "pick_weight": 10.0,
-            # Goals rotated uniformly in +-180 deg, except a fraction left aligned: the policy
-            # re-estimates flow on aligned pairs after RANSAC, so the model must do both.
-            "augment": {
-                "rotate": True,
-                "max_angle_deg": 180.0,
-                "max_translation": 0.02,
-                "aligned_fraction": 0.3,
-            },
+            # Passes of Alg. 1 unrolled in training (the loss averages over them); 1 = none.
+            "unroll": 1,
+            # Aligned goals: the policy's second pass, which sets every place point, is an
+            # aligned pair (docs/models.md, "Procedural pretraining").
+            "augment": {"rotate": False, "max_angle_deg": 180.0, "max_translation": 0.02},
+            # Every sample a fresh procedural fold (fraction 1). A fraction below 1 after
+            # `pretrain_steps` mixes in simulator samples (fine-tuning); `generator` holds
+            # ProceduralConfig fields ({} = its defaults).
+            "procedural": {"fraction": 1.0, "pretrain_steps": 0, "generator": {}},
             "eval_every": 1000,
             "ckpt_every": 1000,
             "log_every": 50,
@@ -37,13 +49,13 @@ def get_config() -> dict:
             "batch_size": 8,
             "lr": 1e-4,
             "warmup_steps": 200,
-            "steps": 20000,
+            "steps": 8000,
             "flow_input": "predicted",  # FFN trains PickNet on FlowNet's predicted flow; or "gt"
             "label_sigma": 0.01,
             "gaussian_sigma": 0.02,
             "pick_weight": 10.0,
             "eval_every": 1000,
-            "ckpt_every": 1000,
+            "ckpt_every": 500,
             "log_every": 50,
         },
     }

@@ -5,8 +5,10 @@ batch 32, +-5 deg / +-5 px scene augmentation, PickNet on predicted flow with th
 permutation-min BCE. Differences, for CPU time: 64 x 64 images (8.4 mm/px; FFN 200 px at
 2.7 mm/px) and a few thousand steps, not 300 epochs.
 
-`train_shards: 79` trains on the same shards as the bundled FFAN checkpoint
-(checkpoints/ffan/README.md), so the comparison is on equal data.
+`train_shards: 79` trains on the same shards as the simulator-only FFAN checkpoint that was
+bundled until 2026-12-16 (experiments/sim_only.py). Today's FFAN (experiments/default.py)
+pretrains its FlowNet on procedural folds as well; the README's Results say which data each
+method saw.
 """
 
 

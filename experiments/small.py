@@ -1,5 +1,6 @@
-"""A small real experiment: the default models on a 240-episode dataset (about 1k samples),
-sized to generate and train in under an hour on the 2-core machine."""
+"""A small real experiment of the simulator-only regime (experiments/sim_only.py, the default
+before procedural pretraining): its models on a 240-episode dataset (about 1k samples), sized
+to generate and train in under an hour on the 2-core machine."""
 
 import os
 
@@ -7,7 +8,7 @@ from ffan_jax.train.config import load_config
 
 
 def _default_config() -> dict:
-    cfg = load_config(os.path.join(os.path.dirname(os.path.abspath(__file__)), "default.py"))
+    cfg = load_config(os.path.join(os.path.dirname(os.path.abspath(__file__)), "sim_only.py"))
     cfg.pop("config_path")  # the loader records this file's own path instead
     return cfg
 

@@ -156,6 +156,8 @@ def _cmd_eval(args) -> None:
         overrides["first_pass"] = args.first_pass
     if args.search_angles is not None:
         overrides["search_angles"] = args.search_angles
+    if args.shape_rounds is not None:
+        overrides["shape_rounds"] = args.shape_rounds
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -239,11 +241,17 @@ def _cmd_bundle(args) -> None:
     from ffan_jax.train.bundle import bundle_run
 
     ks = _int_list(args.choose_k, "--choose-k") if args.choose_k else None
-    steps = bundle_run(args.run_dir, args.out, choose_k=ks)
+    if args.choose_alignment and not ks:
+        raise ValueError("--choose-alignment needs --choose-k (the alignment is chosen at that K)")
+    steps = bundle_run(
+        args.run_dir, args.out, choose_k=ks, choose_alignment_too=args.choose_alignment
+    )
     out = {"out": args.out, "steps": steps}
     if ks:
         with open(os.path.join(args.out, "policy.json")) as f:
-            out["policy"] = {k: v for k, v in json.load(f).items() if k != "_validation"}
+            out["policy"] = {
+                k: v for k, v in json.load(f).items() if not k.startswith("_validation")
+            }
     print(json.dumps(out))
 
 
@@ -391,7 +399,12 @@ def _cmd_flow_eval(args) -> None:
     if min(ks) < 1:
         raise ValueError(f"--k values must be >= 1, got {args.k}")
     rows = goal_set_flow_error(
-        args.run_dir, ks, args.goals, ransac=not args.no_ransac, search=args.search
+        args.run_dir,
+        ks,
+        args.goals,
+        ransac=not args.no_ransac,
+        search=args.search,
+        shape_rounds=args.shape_rounds,
     )
     for row in rows:
         print(json.dumps(row), flush=True)
@@ -580,6 +593,12 @@ def build_parser() -> argparse.ArgumentParser:
     fe.add_argument(
         "--search", action="store_true", help="also the rotation search's hard-set alignment"
     )
+    fe.add_argument(
+        "--shape-rounds",
+        type=int,
+        default=0,
+        help="also each first pass's alignment refined by this many shape-registration rounds",
+    )
     fe.set_defaults(func=_cmd_flow_eval)
 
     bu = sub.add_parser("bundle", help="copy a run's final checkpoints to a small bundle")
@@ -590,6 +609,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="K,K,...",
         help="write policy.json with the K (of these) with the lowest validation flow error",
+    )
+    bu.add_argument(
+        "--choose-alignment",
+        action="store_true",
+        help="policy.json also gets the first pass and shape rounds that recover the most "
+        "validation goals' rotations (within 2 deg)",
     )
     bu.set_defaults(func=_cmd_bundle)
 
@@ -625,6 +650,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument(
         "--search-angles", type=int, default=None, help="--first-pass search: candidates (24)"
+    )
+    e.add_argument(
+        "--shape-rounds",
+        type=int,
+        default=None,
+        help="FFAN's alignment refined by this many shape-registration rounds "
+        "(default: the checkpoint's, or 0)",
     )
     e.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
     e.add_argument("--eps", type=float, default=0.01, help="RANSAC inlier threshold (m)")

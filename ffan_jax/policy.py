@@ -9,7 +9,9 @@ so far, summed. `make_policy` builds one function from (params, obs, goal, graph
    T with goal ~ T obs. With `first_pass="search"`, steps 1-2 are instead `rotation_search`:
    the flow and a RANSAC fit for the goal turned back by each of `search_angles` candidate
    angles, the fit with the most inliers kept and refined (for a FlowNet that is accurate near
-   alignment but was not trained on large rotations);
+   alignment but was not trained on large rotations). With `shape_rounds > 0` the fit is then
+   refined by `shape_refine`: the predicted shape obs + flow registered to the goal aligned so
+   far, without correspondences (`ffan_jax.align.shape`);
 3. the goal is moved by T^-1 onto the observation ("virtual alignment");
 4. iterative flow again, to the aligned goal;
 5. PickNet1 picks p1 (argmax), PickNet2 picks p2 given a Gaussian at p1;
@@ -36,16 +38,19 @@ import numpy as np
 from flax import nnx
 
 from ffan_jax.align.ransac import RansacConfig, ransac_align
+from ffan_jax.align.shape import shape_align_in_plane
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 
 __all__ = [
     "Action",
     "PolicyConfig",
     "check_scene",
+    "estimate_alignment",
     "iterative_flow",
     "make_action",
     "make_policy",
     "rotation_search",
+    "shape_refine",
 ]
 
 CORRESPONDENCES = ("estimated", "gt")
@@ -69,6 +74,13 @@ class PolicyConfig:
     search_angles: int = 24
     search_refine: int = 2
     search_hypotheses: int = 1024  # RANSAC M per candidate (the refinements use `ransac`'s)
+    # After either first pass (estimated correspondence only), `shape_rounds` times: the flow
+    # to the goal aligned so far, then `shape_align_in_plane` of the predicted shape obs + flow
+    # to that aligned goal (a residual of at most `shape_max_deg`, kernel width `shape_sigma`
+    # m), composed into the alignment. 0 = the paper's RANSAC alone.
+    shape_rounds: int = 0
+    shape_max_deg: float = 8.0
+    shape_sigma: float = 0.01
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -79,6 +91,11 @@ class PolicyConfig:
             raise ValueError(
                 "search_angles and search_hypotheses must be >= 1 and search_refine >= 0, got "
                 f"{self.search_angles}, {self.search_hypotheses}, {self.search_refine}"
+            )
+        if self.shape_rounds < 0 or self.shape_max_deg <= 0 or self.shape_sigma <= 0:
+            raise ValueError(
+                "shape_rounds must be >= 0 and shape_max_deg, shape_sigma > 0, got "
+                f"{self.shape_rounds}, {self.shape_max_deg}, {self.shape_sigma}"
             )
         if self.correspondence not in CORRESPONDENCES:
             raise ValueError(
@@ -161,6 +178,36 @@ def rotation_search(
     return res
 
 
+def shape_refine(flow_fn, obs: jax.Array, goal: jax.Array, res, cfg: PolicyConfig):
+    """`res` (goal ~ R obs' + t for the cloth's goal shape obs') refined `cfg.shape_rounds`
+    times: align the goal by the fit so far, estimate the flow to it, register the predicted
+    shape obs + flow to the aligned goal (`shape_align_in_plane`: aligned ~ Rr (obs + flow) +
+    tr, no index correspondence) and compose: R <- R Rr, t <- R tr + t. Returns `res` with the
+    new rotation and translation."""
+    rot, t = res.rotation, res.translation
+    for _ in range(cfg.shape_rounds):
+        aligned = (goal - t) @ rot  # row-wise R^T (g - t)
+        shape = obs + iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+        r_r, t_r = shape_align_in_plane(
+            shape, aligned, max_deg=cfg.shape_max_deg, sigma=cfg.shape_sigma
+        )
+        rot, t = rot @ r_r, rot @ t_r + t
+    return res._replace(rotation=rot, translation=t)
+
+
+def estimate_alignment(flow_fn, obs: jax.Array, goal: jax.Array, key: jax.Array, cfg: PolicyConfig):
+    """Steps 1-2 with estimated correspondence: the first pass (`cfg.first_pass`: RANSAC on the
+    iterative flow to the goal as given, or `rotation_search`), then `shape_refine` when
+    cfg.shape_rounds > 0. Returns a RansacResult (goal ~ R obs' + t)."""
+    if cfg.first_pass == "search":
+        res = rotation_search(flow_fn, obs, goal, key, cfg)
+    else:
+        res = ransac_align(obs, iterative_flow(flow_fn, obs, goal, cfg.iterations), key, cfg.ransac)
+    if cfg.shape_rounds > 0:
+        res = shape_refine(flow_fn, obs, goal, res, cfg)
+    return res
+
+
 def check_scene(obs, goal) -> None:
     """Raise ValueError/TypeError on clouds the policy cannot use.
 
@@ -207,11 +254,8 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
         if cfg.align:
             if cfg.correspondence == "gt":
                 res = ransac_align(obs, goal - obs, key, cfg.ransac)
-            elif cfg.first_pass == "search":
-                res = rotation_search(flow_fn, obs, goal, key, cfg)
             else:
-                corr = iterative_flow(flow_fn, obs, goal, cfg.iterations)
-                res = ransac_align(obs, corr, key, cfg.ransac)
+                res = estimate_alignment(flow_fn, obs, goal, key, cfg)
             rot, trans, inl = res.rotation, res.translation, res.score
             goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         else:

@@ -126,10 +126,64 @@ def test_choose_iterations_takes_the_lowest_mean_validation_error():
     rows = [row(False, 1, 40.0), row(True, 1, 70.0), row(False, 3, 45.0), row(True, 3, 60.0)]
     policy = choose_iterations(rows)
     assert policy["iterations"] == 3  # means 55.0 against 52.5
-    assert "K = 1: 55.0 mm" in policy["_why"] and policy["_validation"] == rows
+    assert "K = 1: 55.00 mm" in policy["_why"] and policy["_validation"] == rows
     assert choose_iterations(rows[:2])["iterations"] == 1
     with pytest.raises(ValueError, match="aligned and one rotated"):
         choose_iterations(rows[:3])
+
+
+def test_choose_iterations_on_aligned_goals_alone_and_choose_alignment():
+    from ffan_jax.train.flow_eval import choose_alignment, choose_iterations
+
+    def row(rot, k, err):
+        return {"val_goals_rotated": rot, "iterations": k, "flow_error_mm": err, "samples": 5}
+
+    rows = [row(False, 1, 40.0), row(True, 1, 70.0), row(False, 3, 45.0), row(True, 3, 60.0)]
+    assert choose_iterations(rows)["iterations"] == 3
+    # A FlowNet trained on aligned goals is chosen on them alone.
+    assert choose_iterations(rows, aligned_only=True)["iterations"] == 1
+
+    def arow(fp, sr, within, med):
+        return {
+            "first_pass": fp,
+            "shape_rounds": sr,
+            "within2_pct": within,
+            "median_deg": med,
+            "samples": 9,
+        }
+
+    arows = [
+        arow("flow", 0, 10.0, 30.0),
+        arow("search", 0, 60.0, 1.5),
+        arow("search", 2, 60.0, 0.4),
+    ]
+    got = choose_alignment(arows)
+    assert (got["first_pass"], got["shape_rounds"]) == ("search", 2)  # the tie broken by median
+    assert got["_validation_alignment"] == arows and "60.0% within" in got["_why_alignment"]
+    arows[2]["median_deg"] = 1.5
+    assert choose_alignment(arows)["shape_rounds"] == 0  # a full tie: the cheaper candidate
+    with pytest.raises(ValueError):
+        choose_alignment([])
+
+
+def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_path):
+    import json
+
+    from ffan_jax.train.bundle import bundle_run
+    from ffan_jax.train.flow_eval import ALIGNMENT_CANDIDATES, validation_alignment
+
+    out = str(tmp_path / "bundle")
+    bundle_run(tiny_ckpt, out, choose_k=[1], choose_alignment_too=True)
+    with open(os.path.join(out, "policy.json")) as f:
+        policy = json.load(f)
+    rows = validation_alignment(os.path.join(tiny_ckpt, "flownet"), 1)
+    assert len(rows) == len(ALIGNMENT_CANDIDATES) and all(r["samples"] > 0 for r in rows)
+    assert policy["_validation_alignment"] == rows  # deterministic: the same keys and data
+    best = max(rows, key=lambda r: (r["within2_pct"], -r["median_deg"]))
+    assert policy["first_pass"] == best["first_pass"]
+    res = evaluate("hard", out, "ffan", goals_dir=tiny_goals, workers=1, limit=1)
+    assert res.summary["policy"]["first_pass"] == policy["first_pass"]
+    assert res.summary["policy"]["shape_rounds"] == policy["shape_rounds"]
 
 
 def test_bundle_chooses_k_and_drops_a_stale_policy(tiny_ckpt, tiny_goals, tmp_path):

@@ -184,3 +184,81 @@ def test_search_first_pass_in_the_policy(scene, nets):
     policy = jax.jit(make_policy(graphdefs, PolicyConfig(first_pass="search", search_angles=8)))
     act = policy(params, jnp.asarray(obs), jnp.asarray(goal), graph, jax.random.PRNGKey(0))
     assert act.rotation.shape == (3, 3) and np.isfinite(np.asarray(act.flow)).all()
+
+
+def _turned(x, deg, t=(0.0, 0.0)):
+    """x (N, 3) turned by deg about its own xy centroid, then moved by t."""
+    x = np.asarray(x, np.float32).copy()
+    c = x[:, :2].mean(0)
+    x[:, :2] = (x[:, :2] - c) @ _rot_z(deg)[:2, :2].T + c + np.asarray(t, np.float32)
+    return x
+
+
+def test_shape_align_recovers_a_small_pose_without_correspondences(scene):
+    from ffan_jax.align.shape import shape_align_in_plane
+
+    _, goal, _ = scene
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(len(goal))  # no index correspondence
+    align = jax.jit(shape_align_in_plane)
+    for deg, t in ((4.0, (0.01, -0.005)), (-6.0, (0.0, 0.02)), (7.5, (0.02, 0.02)), (0.0, (0, 0))):
+        dst = _turned(goal, deg, t)[perm]
+        rot, trans = align(jnp.asarray(goal), jnp.asarray(dst))
+        est = np.degrees(np.arctan2(float(rot[1, 0]), float(rot[0, 0])))
+        assert abs(est - deg) < 0.02, (deg, est)
+        moved = np.asarray(goal) @ np.asarray(rot).T + np.asarray(trans)
+        assert np.abs(moved - _turned(goal, deg, t)).max() < 1e-3
+        # A predicted shape with 3 mm of noise on every point still lands within 0.3 deg.
+        noisy = goal + 0.003 * rng.standard_normal(goal.shape).astype(np.float32)
+        rot, _ = align(jnp.asarray(noisy), jnp.asarray(dst))
+        est = np.degrees(np.arctan2(float(rot[1, 0]), float(rot[0, 0])))
+        assert abs(est - deg) < 0.3, (deg, est)
+    for bad in (dict(steps=2), dict(max_deg=0.0), dict(sigma=-1.0)):
+        with pytest.raises(ValueError):
+            shape_align_in_plane(jnp.asarray(goal), jnp.asarray(goal), **bad)
+
+
+def test_shape_refine_corrects_what_a_rotation_blind_flownet_cannot(scene):
+    """An oracle FlowNet that always returns the flow to the unrotated goal shape, whatever small
+    rotation the goal it is given has: RANSAC on its flow cannot see a residual rotation, the
+    shape registration of obs + flow to the aligned goal can."""
+    from ffan_jax.align.ransac import ransac_align
+    from ffan_jax.policy import shape_refine
+
+    obs, goal, _ = scene
+    obs, goal = jnp.asarray(obs), jnp.asarray(goal)
+
+    def blind(o, g):
+        return goal - o
+
+    deg = 25.0
+    g = jnp.asarray(_turned(goal, deg, (0.02, -0.01)))
+    # The first pass got the angle 4 deg wrong (and the translation with it).
+    off = jnp.asarray(_turned(goal, deg - 4.0, (0.02, -0.01)))
+    first = ransac_align(obs, off - obs, jax.random.PRNGKey(0), RansacConfig(in_plane=True))
+    for rounds in (0, 1, 2):
+        cfg = PolicyConfig(iterations=1, shape_rounds=rounds)
+        res = jax.jit(lambda r, cfg=cfg: shape_refine(blind, obs, g, r, cfg))(first)
+        r = np.asarray(res.rotation)
+        est = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+        if rounds == 0:
+            assert abs(est - (deg - 4.0)) < 0.1  # unchanged: the first pass's error
+        else:
+            assert abs(est - deg) < 0.05, (rounds, est)
+            moved = np.asarray(goal) @ r.T + np.asarray(res.translation)
+            assert np.abs(moved - np.asarray(g)).max() < 1e-3
+    for bad in (dict(shape_rounds=-1), dict(shape_sigma=0.0), dict(shape_max_deg=0.0)):
+        with pytest.raises(ValueError):
+            PolicyConfig(**bad)
+
+
+def test_shape_rounds_in_the_policy(scene, nets):
+    obs, goal, graph = scene
+    graphdefs, params, _ = nets
+    for fp in ("flow", "search"):
+        cfg = PolicyConfig(first_pass=fp, search_angles=4, shape_rounds=1)
+        policy = jax.jit(make_policy(graphdefs, cfg))
+        act = policy(params, jnp.asarray(obs), jnp.asarray(goal), graph, jax.random.PRNGKey(0))
+        r = np.asarray(act.rotation)
+        assert np.allclose(r @ r.T, np.eye(3), atol=1e-5)
+        assert np.isfinite(np.asarray(act.flow)).all()

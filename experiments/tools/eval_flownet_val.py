@@ -2,7 +2,7 @@
 against the zero-flow baseline on the same targets, for K = 1..4 iterations of Alg. 1.
 (`ffan paper fig6` plots the same rows.)
 
-Usage: python experiments/tools/eval_flownet_val.py runs/bundled/flownet [--k 1,2,3,4]
+Usage: python experiments/tools/eval_flownet_val.py runs/default/flownet [--k 1,2,3,4]
 """
 
 import argparse

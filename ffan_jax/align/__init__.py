@@ -1,4 +1,5 @@
-"""Rigid alignment from flow correspondences: a vmappable, jit-compiled RANSAC."""
+"""Rigid alignment: a vmappable, jit-compiled RANSAC on flow correspondences, and an in-plane
+shape registration without correspondences that refines it (`shape`)."""
 
 from ffan_jax.align.ransac import (
     RansacConfig,
@@ -9,13 +10,16 @@ from ffan_jax.align.ransac import (
     score_hypotheses,
     transform_points,
 )
+from ffan_jax.align.shape import kernel_correlation, shape_align_in_plane
 
 __all__ = [
     "RansacConfig",
     "RansacResult",
     "fit_rigid",
+    "kernel_correlation",
     "ransac_align",
     "sample_triples",
     "score_hypotheses",
+    "shape_align_in_plane",
     "transform_points",
 ]

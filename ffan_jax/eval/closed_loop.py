@@ -81,6 +81,9 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             "search_angles",
             "search_refine",
             "search_hypotheses",
+            "shape_rounds",
+            "shape_max_deg",
+            "shape_sigma",
         }
         if unknown:
             raise ValueError(f"{policy_json}: unknown policy fields {sorted(unknown)}")

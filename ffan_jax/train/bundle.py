@@ -22,11 +22,19 @@ __all__ = ["bundle_run"]
 KEEP = ("config.json", "metrics.jsonl", "curves.png")
 
 
-def bundle_run(run_dir: str, out_dir: str, choose_k: list[int] | None = None) -> dict:
+def bundle_run(
+    run_dir: str,
+    out_dir: str,
+    choose_k: list[int] | None = None,
+    choose_alignment_too: bool = False,
+) -> dict:
     """Returns {stage: step} of the checkpoints copied.
 
     choose_k (FFAN runs): also write DIR/policy.json with the K of Alg. 1 among these that gives
-    the lowest validation flow error (`choose_iterations`), measured on the run's validation split.
+    the lowest validation flow error (`choose_iterations`; on aligned goals alone for a FlowNet
+    trained on aligned goals), measured on the run's validation split. choose_alignment_too:
+    policy.json also gets the estimated alignment (first pass, shape rounds) that recovers the
+    most validation goals' rotations (`choose_alignment`).
     """
     steps = {}
     pairs = [(f, p) for p, f in FLOW_STAGE.items() if os.path.isdir(os.path.join(run_dir, f))]
@@ -47,10 +55,20 @@ def bundle_run(run_dir: str, out_dir: str, choose_k: list[int] | None = None) ->
     if choose_k:  # measured on the run, before anything in out_dir is replaced
         if "flownet" not in found:
             raise ValueError("choosing K needs an FFAN run (flownet/ and picknet/)")
-        from ffan_jax.train.flow_eval import choose_iterations, validation_flow_error
+        from ffan_jax.train.flow_eval import (
+            choose_alignment,
+            choose_iterations,
+            validation_alignment,
+            validation_flow_error,
+        )
 
-        rows = validation_flow_error(found["flownet"][0], choose_k)
-        policy = choose_iterations(rows)
+        flow_dir = found["flownet"][0]
+        with open(os.path.join(flow_dir, "config.json")) as f:
+            rotated = json.load(f)["flownet"].get("augment", {}).get("rotate", False)
+        rows = validation_flow_error(flow_dir, choose_k)
+        policy = choose_iterations(rows, aligned_only=not rotated)
+        if choose_alignment_too:
+            policy.update(choose_alignment(validation_alignment(flow_dir, policy["iterations"])))
     for stage, (src, step) in found.items():
         dst = os.path.join(out_dir, stage)
         if os.path.exists(dst):

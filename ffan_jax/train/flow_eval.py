@@ -10,13 +10,20 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ffan_jax.data.loader import load_split
+from ffan_jax.data.loader import batch_graph, load_split
 from ffan_jax.policy import iterative_flow
 from ffan_jax.train.losses import flow_error_mm
 from ffan_jax.train.trainer import _augment, _graph_arrays, _jaxify, load_trained
 
-__all__ = ["choose_iterations", "validation_flow_error"]
+__all__ = [
+    "ALIGNMENT_CANDIDATES",
+    "choose_alignment",
+    "choose_iterations",
+    "validation_alignment",
+    "validation_flow_error",
+]
 
 
 def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> list[dict]:
@@ -55,10 +62,13 @@ def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> l
     return rows
 
 
-def choose_iterations(rows: list[dict]) -> dict:
+def choose_iterations(rows: list[dict], aligned_only: bool = False) -> dict:
     """The policy settings for a checkpoint from `validation_flow_error` rows: the K with the
     lowest mean validation flow error over aligned and rotated goals (the policy runs both: the
     first pass on the rotated pair, the second on the aligned one), as the paper chose K = 3.
+    `aligned_only` (a FlowNet trained on aligned goals, whose rotated pairs the policy never
+    gives it: the search's candidates and the second pass are near-aligned): the aligned error
+    alone.
 
     Returns the contents of a bundle's policy.json: {"iterations": K, "_why": ..., "_validation":
     rows}; keys with a leading underscore are notes that the policy loader skips."""
@@ -66,19 +76,121 @@ def choose_iterations(rows: list[dict]) -> dict:
     if not ks:
         raise ValueError("no validation rows to choose K from")
     err = {
-        k: [r["flow_error_mm"] for r in rows if r["iterations"] == k and r["samples"] > 0]
+        k: [
+            r["flow_error_mm"]
+            for r in rows
+            if r["iterations"] == k
+            and r["samples"] > 0
+            and not (aligned_only and r["val_goals_rotated"])
+        ]
         for k in ks
     }
-    if any(len(v) != 2 for v in err.values()):
+    want = 1 if aligned_only else 2
+    if any(len(v) != want for v in err.values()):
         raise ValueError("need one aligned and one rotated validation row for every K")
-    mean = {k: sum(v) / 2 for k, v in err.items()}
+    mean = {k: sum(v) / want for k, v in err.items()}
     best = min(ks, key=lambda k: (mean[k], k))
-    table = ", ".join(f"K = {k}: {mean[k]:.1f} mm" for k in ks)
+    table = ", ".join(f"K = {k}: {mean[k]:.2f} mm" for k in ks)
+    goals = "aligned goals" if aligned_only else "mean of aligned and rotated +-180 deg goals"
     return {
         "iterations": best,
-        "_why": (
-            "K chosen on the validation flow error (mean of aligned and rotated +-180 deg goals), "
-            f"as the paper chose K = 3: {table}"
-        ),
+        "_why": f"K chosen on the validation flow error ({goals}), as the paper chose K = 3: "
+        + table,
         "_validation": rows,
+    }
+
+
+# The estimated alignments `choose_alignment` compares, cheapest first (ties go to the first).
+ALIGNMENT_CANDIDATES = (
+    {"first_pass": "flow", "shape_rounds": 0},
+    {"first_pass": "flow", "shape_rounds": 2},
+    {"first_pass": "search", "shape_rounds": 0},
+    {"first_pass": "search", "shape_rounds": 2},
+)
+
+
+def validation_alignment(
+    run_dir: str,
+    iterations: int,
+    candidates=ALIGNMENT_CANDIDATES,
+    batch_size: int = 8,
+    max_samples: int | None = None,
+) -> list[dict]:
+    """The policy's estimated alignment (`estimate_alignment`) on the validation split, each
+    goal turned by a uniform angle in [-180, 180) deg about its centroid and moved up to 2 cm:
+    one row per candidate policy setting with the share of goals whose recovered angle is within
+    2 deg of the true one modulo 90 deg (the square cloth's symmetry) and the median error."""
+    from ffan_jax.align.ransac import RansacConfig, fit_rigid
+    from ffan_jax.data.loader import augment_goal
+    from ffan_jax.policy import PolicyConfig, estimate_alignment
+    from ffan_jax.train.goal_eval import angle_error_deg
+
+    model, cfg = load_trained(run_dir, "flownet")
+    val = load_split(cfg["data"]["dir"], "val")
+    n = len(val) if max_samples is None else min(max_samples, len(val))
+    rows = []
+    for cand in candidates:
+        pcfg = PolicyConfig(iterations=iterations, ransac=RansacConfig(in_plane=True), **cand)
+
+        @jax.jit
+        def align(g, obs, goal, keys, pcfg=pcfg):
+            def one(o, gl, k):
+                return estimate_alignment(
+                    lambda a, b: model(g, a[None], b[None])[0], o, gl, k, pcfg
+                ).rotation
+
+            return jax.vmap(one)(obs, goal, keys)
+
+        errs = []
+        for i, vb in enumerate(val.batches(batch_size, shuffle=False, drop_last=False)):
+            key = jax.random.fold_in(jax.random.PRNGKey(cfg["seed"] + 2), i)
+            jb = _jaxify(vb)
+            keys = jax.random.split(key, jb["obs"].shape[0])
+            turned, _, _ = jax.vmap(
+                lambda k, o, gl, pv: augment_goal(
+                    k, o, gl, pv, val.grid, 180.0, 0.02, relabel=False
+                )
+            )(keys, jb["obs"], jb["goal"], jb["pick_vertex"])
+            # The true angle, from the goal and its turned copy (index-matched by construction).
+            true = jax.vmap(lambda a, b: fit_rigid(a, b, in_plane=True)[0])(jb["goal"], turned)
+            true_deg = np.degrees(np.arctan2(np.asarray(true[:, 1, 0]), np.asarray(true[:, 0, 0])))
+            g1 = _graph_arrays({"graph": batch_graph(np.asarray(vb["obs"][:1]), val.edges)})
+            rot = np.asarray(align(g1, jb["obs"], turned, jax.random.split(key, len(keys))))
+            err = np.abs(angle_error_deg(rot, true_deg))
+            errs.extend(err[np.asarray(vb["mask"]) > 0].tolist())
+            if len(errs) >= n:
+                break
+        errs = np.asarray(errs[:n])
+        rows.append(
+            {
+                **cand,
+                "iterations": iterations,
+                "within2_pct": float(100.0 * np.mean(errs <= 2.0)),
+                "median_deg": float(np.median(errs)),
+                "samples": int(len(errs)),
+            }
+        )
+    return rows
+
+
+def choose_alignment(rows: list[dict]) -> dict:
+    """The policy's alignment settings from `validation_alignment` rows: the most goals within
+    2 deg, then the lowest median (ties to the first, cheaper, candidate)."""
+    if not rows:
+        raise ValueError("no validation rows to choose the alignment from")
+    best = min(range(len(rows)), key=lambda i: (-rows[i]["within2_pct"], rows[i]["median_deg"], i))
+    r = rows[best]
+    table = "; ".join(
+        f"{x['first_pass']} + {x['shape_rounds']} shape rounds: {x['within2_pct']:.1f}% within "
+        f"2 deg, median {x['median_deg']:.2f} deg"
+        for x in rows
+    )
+    return {
+        "first_pass": r["first_pass"],
+        "shape_rounds": r["shape_rounds"],
+        "_why_alignment": (
+            f"alignment chosen on the validation split's goals turned by +-180 deg "
+            f"({r['samples']} samples): {table}"
+        ),
+        "_validation_alignment": rows,
     }

@@ -119,12 +119,15 @@ def goal_pair_metrics(
     return out
 
 
-def search_alignment_metrics(model, pairs: GoalPairs, edges, k: int, seed: int = 0, **search):
-    """The policy's `first_pass="search"` alignment on the hard set: angle error modulo 90 deg
-    of `rotation_search` with the FlowNet `model` (K = k), one goal at a time."""
-    from ffan_jax.policy import PolicyConfig, rotation_search
+def search_alignment_metrics(model, pairs: GoalPairs, edges, k: int, seed: int = 0, **policy):
+    """The policy's estimated alignment on the hard set (`estimate_alignment`; by default
+    `first_pass="search"`, and `shape_rounds` etc. from `policy`): angle error modulo 90 deg with
+    the FlowNet `model` (K = k), one goal at a time. The keys name the first pass, with
+    "_shape" when shape registration refines it."""
+    from ffan_jax.policy import PolicyConfig, estimate_alignment
 
-    cfg = PolicyConfig(iterations=k, first_pass="search", ransac=RANSAC, **search)
+    policy = {"first_pass": "search", **policy}
+    cfg = PolicyConfig(iterations=k, ransac=RANSAC, **policy)
     g1 = batch_graph(np.zeros((1, pairs.obs.shape[1], 3), np.float32), edges)
     g1 = g1._replace(
         nodes=None, senders=jnp.asarray(g1.senders), receivers=jnp.asarray(g1.receivers)
@@ -132,16 +135,18 @@ def search_alignment_metrics(model, pairs: GoalPairs, edges, k: int, seed: int =
 
     @jax.jit
     def one(obs, goal, key):
-        return rotation_search(lambda o, g: model(g1, o[None], g[None])[0], obs, goal, key, cfg)
+        return estimate_alignment(lambda o, g: model(g1, o[None], g[None])[0], obs, goal, key, cfg)
 
     rots = [
         np.asarray(one(jnp.asarray(o), jnp.asarray(g), jax.random.PRNGKey(seed + i)).rotation)
         for i, (o, g) in enumerate(zip(pairs.hard_obs, pairs.hard_goal, strict=True))
     ]
     err = np.abs(angle_error_deg(np.stack(rots), pairs.hard_deg))
+    name = "hard_" + ("search" if cfg.first_pass == "search" else "ransac")
+    name += "_shape" if cfg.shape_rounds else ""
     return {
-        "hard_search_within2_pct": float(100.0 * np.mean(err <= 2.0)),
-        "hard_search_median_deg": float(np.median(err)),
+        f"{name}_within2_pct": float(100.0 * np.mean(err <= 2.0)),
+        f"{name}_median_deg": float(np.median(err)),
     }
 
 
@@ -151,9 +156,11 @@ def goal_set_flow_error(
     goals_dir: str = "datasets/goals",
     ransac: bool = True,
     search: bool = False,
+    shape_rounds: int = 0,
 ) -> list[dict]:
     """A trained FlowNet stage (a run's or a bundle's `flownet/`) on the goal sets' pairs, one
-    row per K of Alg. 1 (`ffan flow-eval`); `search` adds the rotation search's alignment."""
+    row per K of Alg. 1 (`ffan flow-eval`); `search` adds the rotation search's alignment and
+    `shape_rounds` > 0 the shape-refined alignment of each first pass asked for."""
     from ffan_jax.policy import iterative_flow
     from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
@@ -166,5 +173,13 @@ def goal_set_flow_error(
         row = {"iterations": k, **goal_pair_metrics(fn, pairs, edges, ransac=ransac)}
         if search:
             row.update(search_alignment_metrics(model, pairs, edges, k))
+        if shape_rounds:
+            passes = (["flow"] if ransac else []) + (["search"] if search else [])
+            for fp in passes:
+                row.update(
+                    search_alignment_metrics(
+                        model, pairs, edges, k, first_pass=fp, shape_rounds=shape_rounds
+                    )
+                )
         rows.append(row)
     return rows

@@ -1,0 +1,73 @@
+"""In-plane registration of two clouds of one shape, without correspondences: a jit- and
+vmap-safe refinement of a rigid alignment that is already close (a few degrees).
+
+The policy uses it after RANSAC: the FlowNet's flow to the goal aligned so far gives the shape
+the cloth would take, `obs + flow`, in the observation's frame, and `shape_align_in_plane`
+registers that predicted shape to the aligned goal. It needs no index correspondence, only that
+the predicted shape resembles the goal's, so it corrects the small residual rotations that a
+FlowNet trained on aligned pairs cannot see in its own flow.
+
+Nearest-neighbour ICP does not work here: both clouds are the same dense mesh lattice, so at
+any pose within a cell every point finds a near neighbour and the fit snaps to the lattice
+(measured: a 4 deg offset "refined" to 0.2 deg). The score used instead is the Gaussian kernel
+correlation of the two clouds, sum_ij exp(-|x_i - y_j|^2 / (4 sigma^2)), with sigma about the
+mesh spacing: inside the cloth it is flat, so only the outline and the layers decide. It is
+maximised over a coarse then a fine grid of angles about the source's centroid moved onto the
+target's, with a parabolic fit around each best angle.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["kernel_correlation", "shape_align_in_plane"]
+
+
+def kernel_correlation(x: jax.Array, y: jax.Array, sigma: float) -> jax.Array:
+    """sum_ij exp(-|x_i - y_j|^2 / (4 sigma^2)) / (N M), x (N, 3), y (M, 3)."""
+    d2 = jnp.sum(x * x, -1)[:, None] - 2.0 * x @ y.T + jnp.sum(y * y, -1)[None, :]
+    return jnp.mean(jnp.exp(-jnp.maximum(d2, 0.0) / (4.0 * sigma * sigma)))
+
+
+def _rot_z(angle):
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    z, o = jnp.zeros_like(c), jnp.ones_like(c)
+    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
+
+
+def _best_angle(s0, d0, angles, sigma):
+    """The angle of `angles` (a uniform grid) maximising the kernel correlation, refined by a
+    parabola through the best and its neighbours."""
+    n = angles.shape[0]
+    scores = jax.vmap(lambda a: kernel_correlation(s0 @ _rot_z(a).T, d0, sigma))(angles)
+    i = jnp.clip(jnp.argmax(scores), 1, n - 2)
+    lo, mid, hi = scores[i - 1], scores[i], scores[i + 1]
+    denom = lo - 2.0 * mid + hi
+    shift = jnp.where(denom < 0, 0.5 * (lo - hi) / jnp.where(denom < 0, denom, -1.0), 0.0)
+    return angles[i] + jnp.clip(shift, -1.0, 1.0) * (angles[1] - angles[0])
+
+
+def shape_align_in_plane(
+    src: jax.Array,
+    dst: jax.Array,
+    max_deg: float = 8.0,
+    steps: int = 17,
+    sigma: float = 0.01,
+) -> tuple[jax.Array, jax.Array]:
+    """(R (3, 3), t (3,)) with dst ~ R src + t, R a rotation about z by at most `max_deg`:
+    src's centroid goes onto dst's, and the angle maximises `kernel_correlation`, first over
+    `steps` angles in [-max_deg, max_deg], then over 9 angles within one coarse step of the best
+    (each refined by a parabola). src (N, 3) and dst (M, 3) need not correspond point by point."""
+    if steps < 3 or max_deg <= 0.0 or sigma <= 0.0:
+        raise ValueError(
+            f"need steps >= 3, max_deg > 0 and sigma > 0, got {steps}, {max_deg}, {sigma}"
+        )
+    cs, cd = src.mean(0), dst.mean(0)
+    s0, d0 = src - cs, dst - cd
+    coarse = jnp.deg2rad(jnp.linspace(-max_deg, max_deg, steps)).astype(src.dtype)
+    a0 = _best_angle(s0, d0, coarse, sigma)
+    fine = a0 + jnp.linspace(-1.0, 1.0, 9).astype(src.dtype) * (coarse[1] - coarse[0])
+    angle = _best_angle(s0, d0, fine, sigma)
+    rot = _rot_z(angle).astype(src.dtype)
+    return rot, cd - rot @ cs
