@@ -92,7 +92,7 @@ eval-hard: setup
 eval: setup
 	$(BIN)/ffan eval --set all --method all --ckpt checkpoints/ffan --out results/eval
 
-# The FabricFlowNet baseline (experiments/ffn.py: the simulator-only FFAN run.s data), copied to
+# The FabricFlowNet baseline (experiments/ffn.py: the simulator-only FFAN run's data), copied to
 # checkpoints/ffn. Resumable.
 train-ffn: setup
 	@test -f datasets/folds/config.json || $(MAKE) data

@@ -85,7 +85,12 @@ def _cmd_bench(args) -> None:
         from ffan_jax.eval.bench import bench_policy
 
         _print_row(
-            bench_policy(ckpt=args.ckpt, repeats=args.repeats if args.repeats != 3 else 20),
+            bench_policy(
+                ckpt=args.ckpt,
+                repeats=args.repeats if args.repeats != 3 else 20,
+                first_pass=args.first_pass,
+                shape_rounds=args.shape_rounds,
+            ),
             args.json,
         )
     elif args.what == "procedural":
@@ -372,7 +377,7 @@ def _cmd_train(args) -> None:
         cfg = scale_for_devices(cfg, stages, jax.device_count())
     run = args.run_dir or cache.run_dir(cfg)  # FFAN_HOME/runs/NAME-HASH by default
     cfg = cache.resolve_data_dir(cfg)
-    needs_data = [s for s in stages if not (s == "flownet" and procedural_only(cfg["flownet"]))]
+    needs_data = [s for s in stages if not (s in FLOW_STAGE.values() and procedural_only(cfg[s]))]
     if needs_data and not os.path.exists(os.path.join(cfg["data"]["dir"], "config.json")):
         raise FileNotFoundError(
             f"no dataset at {cfg['data']['dir']}; run `make data` (or "
@@ -495,6 +500,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="one JSON object per line")
     b.add_argument("--grids", default="25,47", help="sim: comma-separated grid sizes")
     b.add_argument("--episodes", type=int, default=8, help="data: episodes per timed run")
+    b.add_argument(
+        "--first-pass",
+        choices=["flow", "search"],
+        default=None,
+        help="policy: the alignment's first pass (default: the checkpoint's, or flow)",
+    )
+    b.add_argument(
+        "--shape-rounds",
+        type=int,
+        default=None,
+        help="policy: shape-registration rounds (default: the checkpoint's, or 0)",
+    )
     b.add_argument("--batch-size", type=int, default=1024, help="procedural: samples per call")
     b.add_argument(
         "--rotate-fraction",

@@ -233,3 +233,14 @@ def test_aligned_fraction_skips_rotation(small_dataset):
     assert np.all(angle(1.0) < 1e-5)
     frac = np.mean(angle(0.5) < 1e-5)
     assert 0.25 < frac < 0.75
+
+
+def test_up_to_step_keeps_the_early_states_only(tiny_data):
+    from ffan_jax.data.loader import load_split
+
+    train = load_split(tiny_data, "train")
+    flat = train.up_to_step(0)
+    assert 0 < len(flat) < len(train) and (flat.arrays["step"] == 0).all()
+    assert len(train.up_to_step(int(train.arrays["step"].max()))) == len(train)
+    with pytest.raises(ValueError, match="episode step"):
+        train.up_to_step(-1)

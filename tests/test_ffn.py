@@ -211,3 +211,27 @@ def test_ffn_missing_checkpoint_is_a_clear_error(tiny_ckpt, tiny_goals):
 
     with pytest.raises(FileNotFoundError, match="no FFN checkpoint"):
         evaluate("aligned", tiny_ckpt, "ffn", goals_dir=tiny_goals, workers=1, limit=1)
+
+
+def test_ffn_flownet_trains_on_procedural_folds_without_a_dataset(tmp_path):
+    """ffn_flownet.procedural offers FFN the same procedural folds as FFAN, rasterised in the
+    step: with fraction 1 no dataset is needed, and the targets are the folds' flows (with the
+    placeholder's flat-to-flat pairs they would be zero)."""
+    import json
+
+    from ffan_jax.train.config import apply_overrides, load_config
+    from ffan_jax.train.trainer import train_stage
+
+    cfg = apply_overrides(load_config("test"), ["ffn_flownet.steps=10"])
+    cfg["data"]["dir"] = str(tmp_path / "no-dataset")
+    run = str(tmp_path / "run")
+    with pytest.raises(FileNotFoundError):  # without procedural folds it needs the dataset
+        train_stage(cfg, run, "ffn_flownet", progress=False)
+    cfg["ffn_flownet"]["procedural"] = {"fraction": 1.0, "pretrain_steps": 0, "generator": {}}
+    train_stage(cfg, str(tmp_path / "run2"), "ffn_flownet", progress=False)
+    with open(os.path.join(tmp_path, "run2", "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f if '"train"' in line]
+    assert rows and all(np.isfinite(r["loss"]) for r in rows)
+    # Procedural targets: 27-34 mm here; the placeholder's zero targets gave 7-8 mm (the
+    # untrained net's output alone).
+    assert min(r["flow_error_mm"] for r in rows) > 15.0

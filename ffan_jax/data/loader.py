@@ -42,6 +42,16 @@ class FoldDataset:
     def __len__(self) -> int:
         return len(self.arrays["obs"])
 
+    def up_to_step(self, max_step: int) -> FoldDataset:
+        """The samples whose observation is at most `max_step` actions into its episode (0: the
+        flat cloth only), e.g. to train without the later, multi-layer states."""
+        keep = self.arrays["step"] <= max_step
+        if not keep.any():
+            raise ValueError(f"no samples at episode step <= {max_step}")
+        return FoldDataset(
+            {k: v[keep] for k, v in self.arrays.items()}, self.edges, self.grid, self.shards
+        )
+
     @property
     def num_vertices(self) -> int:
         return self.arrays["obs"].shape[1]

@@ -4,8 +4,10 @@ Batches are timed two ways: `vmap` over the 16 scenes (one wide computation) and
 (one scene at a time inside one jitted call), which keeps each scene's attention in cache.
 
 One call is the full policy: K FlowNet passes, RANSAC with M hypotheses, K passes again on the
-aligned goal, PickNet1 and PickNet2. The networks are the default experiment's architecture
-(randomly initialised unless a checkpoint is given: the cost does not depend on the weights).
+aligned goal, PickNet1 and PickNet2 (with `first_pass="search"`, the first two are the rotation
+search's candidates; `shape_rounds` adds a flow and a shape registration per round). The
+networks are the default experiment's architecture (randomly initialised unless a checkpoint is
+given: the cost does not depend on the weights).
 Scenes are the hard goal set's goals against the flat start cloth.
 """
 
@@ -46,17 +48,33 @@ def _random_policy(cfg: PolicyConfig, exp: str = "default"):
 
 def bench_policy(
     ckpt: str | None = None,
-    iterations: int = 3,
+    iterations: int | None = None,
     hypotheses: int = 4096,
     batch: int = 16,
     repeats: int = 20,
     goals_dir: str = "datasets/goals",
+    first_pass: str | None = None,
+    shape_rounds: int | None = None,
 ) -> dict:
+    """iterations, first_pass, shape_rounds: None = the checkpoint's policy.json (or the
+    PolicyConfig defaults, K = 3, with random weights)."""
     rc = RansacConfig(hypotheses=hypotheses, in_plane=True)
+    over = {
+        k: v
+        for k, v in (
+            ("iterations", iterations),
+            ("first_pass", first_pass),
+            ("shape_rounds", shape_rounds),
+        )
+        if v is not None
+    }
     if ckpt:
-        policy, params, _ = load_policy(ckpt, "ffan", iterations=iterations, ransac=rc)
+        policy, params, info = load_policy(ckpt, "ffan", ransac=rc, **over)
+        pcfg = info["policy"]
     else:
-        policy, params = _random_policy(PolicyConfig(iterations=iterations, ransac=rc))
+        cfg = PolicyConfig(ransac=rc, **over)
+        policy, params = _random_policy(cfg)
+        pcfg = {k: getattr(cfg, k) for k in ("iterations", "first_pass", "shape_rounds")}
     gs = load_goal_set(f"{goals_dir}/hard.npz")
     n = gs.start.shape[1]
     sim = ClothSim(ClothConfig(grid=gs.grid))
@@ -100,7 +118,10 @@ def bench_policy(
     return {
         "grid": gs.grid,
         "nodes": n,
-        "iterations": iterations,
+        "iterations": pcfg["iterations"],
+        "first_pass": pcfg["first_pass"],
+        "shape_rounds": pcfg["shape_rounds"],
+        "search_angles": pcfg.get("search_angles", PolicyConfig.search_angles),
         "hypotheses": hypotheses,
         "call_ms_median": ms1,
         "call_ms_all": [round(1e3 * x, 2) for x in t1],

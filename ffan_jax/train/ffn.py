@@ -113,13 +113,18 @@ def camera_for(cfg: dict) -> ImageCamera:
     return ImageCamera(size=int(cfg["ffn_flownet"]["model"]["image_size"]))
 
 
-def make_ffn_flownet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, mesh=None):
-    """(step, evaluate) for the FFN FlowNet stage; the same signatures as FFAN's steps."""
+def make_ffn_flownet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, mesh=None, mix=None):
+    """(step, evaluate) for the FFN FlowNet stage; the same signatures as FFAN's steps.
+
+    mix(batch, keys) -> batch, in training only: e.g. the trainer's procedural mixture
+    (ffn_flownet.procedural), whose clouds are then rasterised like the dataset's."""
     scfg = cfg["ffn_flownet"]
     cam = camera_for(cfg)
 
-    def loss_fn(params, graph, batch, keys, aug=scfg["augment"]):
+    def loss_fn(params, graph, batch, keys, aug=scfg["augment"], mix=mix):
         del graph
+        if mix is not None:
+            batch = mix(batch, keys)
         _, d_obs, d_goal, flow = _batch_images(
             cam, grid, spacing, batch["obs"], batch["goal"], keys, aug
         )
@@ -132,7 +137,7 @@ def make_ffn_flownet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, mes
     @jax.jit
     def evaluate(params, graph, batch, key):
         del key  # validation on the unaugmented pairs
-        return loss_fn(params, graph, batch, None, aug=None)[1]
+        return loss_fn(params, graph, batch, None, aug=None, mix=None)[1]
 
     return step, evaluate
 

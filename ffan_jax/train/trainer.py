@@ -86,6 +86,7 @@ def _augment(batch, keys, grid: int, aug: dict):
             grid,
             aug["max_angle_deg"],
             aug["max_translation"],
+            relabel=aug.get("relabel", True),
             aligned_fraction=aug.get("aligned_fraction", 0.0),
         )
     )(keys, batch["obs"], batch["goal"], batch["pick_vertex"])
@@ -107,7 +108,8 @@ def _procedural_mix(batch, keys, flat, grid: int, pcfg: ProceduralConfig):
 
 
 def procedural_only(fcfg: dict) -> bool:
-    """True when every FlowNet sample is procedural, during pretraining and after."""
+    """True when every sample of a FlowNet stage (FFAN's or FFN's) is procedural, during
+    pretraining and after."""
     p = fcfg.get("procedural")
     return bool(p) and float(p.get("fraction", 0.0)) >= 1.0
 
@@ -478,7 +480,7 @@ def train_stage(
         raise ValueError(f"unknown stage {stage!r}; choose from {list(STAGES)}")
     scfg = cfg[stage]
     _check_run_config(run_dir, cfg, stage, resume)
-    if stage == "flownet" and procedural_only(scfg):
+    if stage in FLOW_STAGE.values() and procedural_only(scfg):
         # Every sample is drawn in the step: no dataset needed (the validation split is used
         # when it exists).
         grid = int(cfg["data"]["grid"])
@@ -486,6 +488,8 @@ def train_stage(
         val = _optional_split(cfg["data"]["dir"], "val")
     else:
         train = load_split(cfg["data"]["dir"], "train", cfg["data"].get("train_shards"))
+        if cfg["data"].get("max_episode_step") is not None:  # the training split only
+            train = train.up_to_step(int(cfg["data"]["max_episode_step"]))
         val = load_split(cfg["data"]["dir"], "val")
         grid = train.grid
     bs = scfg["batch_size"]
@@ -500,13 +504,19 @@ def train_stage(
         {"graph": batch_graph(np.zeros((local_bs, train.num_vertices, 3), np.float32), train.edges)}
     )
     flat = None
-    if stage == "flownet" and scfg.get("procedural"):
+    if stage in FLOW_STAGE.values() and scfg.get("procedural"):
         flat = flat_cloth(grid)  # a NumPy constant of the step (not a sharded argument)
     if stage == "flownet":
         step_fn = make_flownet_step(graphdef, tx, cfg, grid, mesh, flat)
         eval_fn = make_flownet_eval(graphdef, cfg, grid)
     elif stage == "ffn_flownet":
-        step_fn, eval_fn = make_ffn_flownet_fns(graphdef, tx, cfg, grid, cloth_spacing(grid), mesh)
+        mix = None
+        if flat is not None:  # the same procedural folds as FFAN's, rasterised in the step
+            pcfg = procedural_config(scfg["procedural"].get("generator"))
+            mix = lambda b, k: _procedural_mix(b, k, flat, grid, pcfg)  # noqa: E731
+        step_fn, eval_fn = make_ffn_flownet_fns(
+            graphdef, tx, cfg, grid, cloth_spacing(grid), mesh, mix=mix
+        )
     else:
         flow_fn = None
         if scfg["flow_input"] == "predicted":

@@ -1,0 +1,30 @@
+"""The FabricFlowNet baseline offered FFAN's data (issue: a fair comparison): FFN's FlowNet on
+the same procedural folds as `experiments/default.py`'s FlowNet, rasterised to depth images
+inside the train step (`ffn_flownet.procedural`), as many samples as FFAN's FlowNet saw
+(6,000 steps of batch 32 = 24,000 of batch 8); then FFN's PickNet on `default.py`'s cached
+simulator dataset, as FFAN's PickNet. The other FFN variant, `experiments/ffn.py`
+(`checkpoints/ffn`), trained on 2,511 simulator samples alone.
+
+    ffan data generate --config default        # the cached dataset (make train makes it too)
+    ffan train --config ffn_procedural --resume --host-devices 2
+    ffan bundle runs/ffn_procedural --out checkpoints/ffn_procedural
+"""
+
+import os
+
+from ffan_jax.train.config import load_config
+
+
+def get_config() -> dict:
+    here = os.path.dirname(os.path.abspath(__file__))
+    ffn = load_config(os.path.join(here, "ffn.py"))
+    default = load_config(os.path.join(here, "default.py"))
+    flownet = dict(ffn["ffn_flownet"], steps=6000, eval_every=500, ckpt_every=500)
+    flownet["procedural"] = dict(default["flownet"]["procedural"])
+    return {
+        "name": "ffn_procedural",
+        "seed": 0,
+        "data": dict(default["data"]),
+        "ffn_flownet": flownet,
+        "ffn_picknet": dict(ffn["ffn_picknet"]),
+    }
