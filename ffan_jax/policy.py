@@ -38,7 +38,7 @@ import numpy as np
 from flax import nnx
 
 from ffan_jax.align.ransac import RansacConfig, ransac_align
-from ffan_jax.align.shape import shape_align_in_plane
+from ffan_jax.align.shape import kernel_correlation, shape_align_in_plane
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 
 __all__ = [
@@ -74,6 +74,12 @@ class PolicyConfig:
     search_angles: int = 24
     search_refine: int = 2
     search_hypotheses: int = 1024  # RANSAC M per candidate (the refinements use `ransac`'s)
+    # How the search ranks its candidates: "inliers" (RANSAC's count) or "shape" (the kernel
+    # correlation of the predicted shape obs + flow with the candidate goal).
+    search_score: str = "inliers"
+    # > 1: the search's best `search_top` candidates are re-estimated once each from the goal
+    # aligned by their own fit, and ranked again by inliers.
+    search_top: int = 1
     # After either first pass (estimated correspondence only), `shape_rounds` times: the flow
     # to the goal aligned so far, then `shape_align_in_plane` of the predicted shape obs + flow
     # to that aligned goal (a residual of at most `shape_max_deg`, kernel width `shape_sigma`
@@ -85,8 +91,14 @@ class PolicyConfig:
     def __post_init__(self):
         if self.iterations < 1:
             raise ValueError(f"iterations (K) must be >= 1, got {self.iterations}")
+        if self.search_score not in ("inliers", "shape"):
+            raise ValueError(
+                f"search_score must be 'inliers' or 'shape', got {self.search_score!r}"
+            )
         if self.first_pass not in FIRST_PASSES:
             raise ValueError(f"unknown first_pass {self.first_pass!r}; choose from {FIRST_PASSES}")
+        if not 1 <= self.search_top <= self.search_angles:
+            raise ValueError(f"search_top must be in [1, search_angles], got {self.search_top}")
         if self.search_angles < 1 or self.search_refine < 0 or self.search_hypotheses < 1:
             raise ValueError(
                 "search_angles and search_hypotheses must be >= 1 and search_refine >= 0, got "
@@ -168,7 +180,28 @@ def rotation_search(
     coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
     keys = jax.random.split(jax.random.fold_in(key, 1), n_c)
     fits = jax.vmap(lambda t, k: ransac_align(obs, t - obs, k, coarse))(targets, keys)
-    best = jnp.argmax(fits.score)
+    if cfg.search_score == "shape":
+        # How well the predicted shape obs + f matches the candidate it was predicted for: a
+        # FlowNet given a near-aligned goal predicts the goal's shape.
+        score = jax.vmap(lambda f, c: kernel_correlation(obs + f, c, cfg.shape_sigma))(flows, cands)
+    else:
+        score = fits.score
+    if cfg.search_top > 1:
+        # The best few candidates each re-estimated once from the goal aligned by their own fit
+        # (which moves it by the fit's translation too, not only onto the centroid), then ranked
+        # again: a fold shifts the cloth's centroid, so the right angle's first fit can be poor.
+        top = jnp.argsort(-score)[: cfg.search_top]
+
+        def again(i, k):
+            r0 = jax.tree.map(lambda x: x[i], fits)
+            aligned = (goal - r0.translation) @ r0.rotation
+            f = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+            target = (obs + f) @ r0.rotation.T + r0.translation
+            return ransac_align(obs, target - obs, k, coarse)
+
+        fits = jax.vmap(again)(top, jax.random.split(jax.random.fold_in(key, 9), cfg.search_top))
+        score = fits.score
+    best = jnp.argmax(score)
     res = jax.tree.map(lambda x: x[best], fits)
     for r in range(cfg.search_refine):
         aligned = (goal - res.translation) @ res.rotation  # row-wise R^T (g - t)

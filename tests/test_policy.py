@@ -1,5 +1,7 @@
 """Iterative flow and the FFAN policy: K=1 equals one FlowNet call, jit/vmap safety, alignment."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -156,6 +158,9 @@ def test_rotation_search_recovers_the_pose_with_a_near_aligned_oracle(scene):
 
     cfg = PolicyConfig(iterations=1, first_pass="search", ransac=RansacConfig(in_plane=True))
     search = jax.jit(lambda g, k: rotation_search(oracle, obs, g, k, cfg))
+    # Re-ranking the best 3 candidates after one re-estimate each keeps the exact pose.
+    top = dataclasses.replace(cfg, search_top=3)
+    search_top = jax.jit(lambda g, k: rotation_search(oracle, obs, g, k, top))
     rng = np.random.default_rng(0)
     for deg in (0.0, 37.0, 100.0, 181.0, 265.0, 359.0):
         a = np.deg2rad(deg)
@@ -168,6 +173,9 @@ def test_rotation_search_recovers_the_pose_with_a_near_aligned_oracle(scene):
         r = np.asarray(res.rotation)
         est = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
         assert abs((est - deg + 180.0) % 360.0 - 180.0) < 0.1, (deg, est)
+        r3 = np.asarray(search_top(jnp.asarray(g, jnp.float32), jax.random.PRNGKey(1)).rotation)
+        est3 = np.degrees(np.arctan2(r3[1, 0], r3[0, 0]))
+        assert abs((est3 - deg + 180.0) % 360.0 - 180.0) < 0.1, (deg, est3)
         # The whole pose, translation included, on the part of the cloth the fold left still.
         still = np.linalg.norm(np.asarray(goal) - np.asarray(obs), axis=-1) < 0.005
         moved = np.asarray(obs) @ r.T + np.asarray(res.translation)
@@ -177,7 +185,14 @@ def test_rotation_search_recovers_the_pose_with_a_near_aligned_oracle(scene):
 def test_search_first_pass_in_the_policy(scene, nets):
     obs, goal, graph = scene
     graphdefs, params, _ = nets
-    bad = [dict(first_pass="nope"), dict(search_angles=0), dict(search_refine=-1)]
+    bad = [
+        dict(first_pass="nope"),
+        dict(search_angles=0),
+        dict(search_refine=-1),
+        dict(search_top=0),
+        dict(search_top=30),
+        dict(search_score="most"),
+    ]
     for kw in bad:
         with pytest.raises(ValueError):
             PolicyConfig(**kw)

@@ -81,6 +81,8 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             "search_angles",
             "search_refine",
             "search_hypotheses",
+            "search_score",
+            "search_top",
             "shape_rounds",
             "shape_max_deg",
             "shape_sigma",

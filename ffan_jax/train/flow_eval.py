@@ -106,6 +106,7 @@ ALIGNMENT_CANDIDATES = (
     {"first_pass": "flow", "shape_rounds": 2},
     {"first_pass": "search", "shape_rounds": 0},
     {"first_pass": "search", "shape_rounds": 2},
+    {"first_pass": "search", "shape_rounds": 2, "search_top": 4},
 )
 
 
@@ -173,6 +174,11 @@ def validation_alignment(
     return rows
 
 
+def _setting(row: dict) -> str:
+    text = f"{row['first_pass']} + {row['shape_rounds']} shape rounds"
+    return text + (f", top {row['search_top']}" if row.get("search_top", 1) > 1 else "")
+
+
 def choose_alignment(rows: list[dict]) -> dict:
     """The policy's alignment settings from `validation_alignment` rows: the most goals within
     2 deg, then the lowest median (ties to the first, cheaper, candidate)."""
@@ -181,13 +187,12 @@ def choose_alignment(rows: list[dict]) -> dict:
     best = min(range(len(rows)), key=lambda i: (-rows[i]["within2_pct"], rows[i]["median_deg"], i))
     r = rows[best]
     table = "; ".join(
-        f"{x['first_pass']} + {x['shape_rounds']} shape rounds: {x['within2_pct']:.1f}% within "
-        f"2 deg, median {x['median_deg']:.2f} deg"
+        f"{_setting(x)}: {x['within2_pct']:.1f}% within 2 deg, median {x['median_deg']:.2f} deg"
         for x in rows
     )
+    chosen = {k: r[k] for k in r if k in ("first_pass", "shape_rounds", "search_top")}
     return {
-        "first_pass": r["first_pass"],
-        "shape_rounds": r["shape_rounds"],
+        **chosen,
         "_why_alignment": (
             f"alignment chosen on the validation split's goals turned by +-180 deg "
             f"({r['samples']} samples): {table}"
