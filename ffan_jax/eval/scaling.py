@@ -48,6 +48,9 @@ def _epoch_rows(sizes, repeats):
     from ffan_jax.train.trainer import _graph_arrays, _host, make_flownet_step
 
     cfg = load_config("default")
+    # The step on dataset samples: an epoch is a pass over stored samples, so the procedural
+    # folds the default FlowNet draws in its step are left out here.
+    cfg["flownet"] = {**cfg["flownet"], "procedural": None}
     sim = ClothSim(ClothConfig(grid=25))
     edges, flat = sim.edges, sim.positions().astype(np.float32)
     sim.close()
