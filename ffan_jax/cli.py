@@ -415,6 +415,25 @@ def _cmd_flow_eval(args) -> None:
         print(json.dumps(row), flush=True)
 
 
+def _add_alignment_args(parser, what: str) -> None:
+    """--first-pass and --shape-rounds (FFAN's estimated alignment), for `eval` and `bench`;
+    None keeps the checkpoint's policy.json (or the PolicyConfig default)."""
+    parser.add_argument(
+        "--first-pass",
+        choices=["flow", "search"],
+        default=None,
+        help=what + "the alignment's first pass: one flow to the goal as given (the paper) "
+        "or a rotation search (default: the checkpoint's, or flow)",
+    )
+    parser.add_argument(
+        "--shape-rounds",
+        type=int,
+        default=None,
+        help=what + "shape-registration rounds after the first pass (default: the "
+        "checkpoint's, or 0)",
+    )
+
+
 def _link(link: str, target: str) -> None:
     """Point the symlink `link` at `target` (a real directory there is left alone)."""
     if os.path.islink(link):
@@ -500,18 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="one JSON object per line")
     b.add_argument("--grids", default="25,47", help="sim: comma-separated grid sizes")
     b.add_argument("--episodes", type=int, default=8, help="data: episodes per timed run")
-    b.add_argument(
-        "--first-pass",
-        choices=["flow", "search"],
-        default=None,
-        help="policy: the alignment's first pass (default: the checkpoint's, or flow)",
-    )
-    b.add_argument(
-        "--shape-rounds",
-        type=int,
-        default=None,
-        help="policy: shape-registration rounds (default: the checkpoint's, or 0)",
-    )
+    _add_alignment_args(b, "policy: ")
     b.add_argument("--batch-size", type=int, default=1024, help="procedural: samples per call")
     b.add_argument(
         "--rotate-fraction",
@@ -659,21 +667,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=None, help="simulator processes (all cores)")
     e.add_argument("--limit", type=int, default=None, help="only the first N goals")
     e.add_argument("--iterations", type=int, default=None, help="K of the iterative flow (3)")
-    e.add_argument(
-        "--first-pass",
-        choices=["flow", "search"],
-        default=None,
-        help="FFAN's alignment: one flow to the goal as given (the paper), or a rotation search",
-    )
+    _add_alignment_args(e, "FFAN: ")
     e.add_argument(
         "--search-angles", type=int, default=None, help="--first-pass search: candidates (24)"
-    )
-    e.add_argument(
-        "--shape-rounds",
-        type=int,
-        default=None,
-        help="FFAN's alignment refined by this many shape-registration rounds "
-        "(default: the checkpoint's, or 0)",
     )
     e.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
     e.add_argument("--eps", type=float, default=0.01, help="RANSAC inlier threshold (m)")

@@ -156,7 +156,9 @@ def validation_alignment(
             true = jax.vmap(lambda a, b: fit_rigid(a, b, in_plane=True)[0])(jb["goal"], turned)
             true_deg = np.degrees(np.arctan2(np.asarray(true[:, 1, 0]), np.asarray(true[:, 0, 0])))
             g1 = _graph_arrays({"graph": batch_graph(np.asarray(vb["obs"][:1]), val.edges)})
-            rot = np.asarray(align(g1, jb["obs"], turned, jax.random.split(key, len(keys))))
+            # RANSAC's keys: independent of the augmentation's.
+            rkeys = jax.random.split(jax.random.fold_in(key, 1), len(keys))
+            rot = np.asarray(align(g1, jb["obs"], turned, rkeys))
             err = np.abs(angle_error_deg(rot, true_deg))
             errs.extend(err[np.asarray(vb["mask"]) > 0].tolist())
             if len(errs) >= n:
