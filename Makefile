@@ -101,10 +101,11 @@ train-ffn: setup
 	$(BIN)/ffan bundle runs/ffn --out checkpoints/ffn
 
 # The paper's experiments (experiments/paper.py) with the bundled checkpoints: results/paper/
-# gets each table (.md) and plot (.png). Fig. 6 needs the default dataset's validation split,
-# generated here when missing (deterministic, resumable).
+# gets each table (.md) and plot (.png). Fig. 6 needs the validation split of the dataset the
+# bundled FlowNet was validated on (make train's cached one), generated here when missing
+# (deterministic, resumable; a few minutes).
 paper: setup
-	@ls datasets/folds/val-*.npz >/dev/null 2>&1 || $(BIN)/ffan data generate --out datasets/folds --splits val
+	$(BIN)/ffan data generate --config default --splits val
 	$(BIN)/ffan paper all --out results/paper
 
 # Ablation behind the README's Results: FFAN's FlowNet trained on aligned goals only.

@@ -25,6 +25,7 @@ __all__ = [
     "config_hash",
     "dataset_dir",
     "ffan_home",
+    "locate_data_dir",
     "resolve_data_dir",
     "run_dir",
 ]
@@ -74,6 +75,27 @@ def resolve_data_dir(cfg: dict) -> dict:
     out = dict(cfg)
     out["data"] = dict(cfg["data"], dir=dataset_dir(cfg["data"]))
     return out
+
+
+def locate_data_dir(path: str) -> str:
+    """A trained stage's recorded dataset directory, found again on this machine: a stage
+    records its cache dataset by absolute path (FFAN_HOME/datasets/folds-HASH), so a bundle made
+    elsewhere, or under another FFAN_HOME, names a path that is not here. Such a path is mapped
+    to this FFAN_HOME's folds-HASH (the hash is the dataset's config, so it is the same data
+    wherever it was made). Any other path is returned as given."""
+    if os.path.isdir(path):
+        return path
+    name = os.path.basename(os.path.normpath(path))
+    if name.startswith("folds-") and len(name) == len("folds-") + 12:
+        here = os.path.join(ffan_home(), "datasets", name)
+        if os.path.isdir(here):
+            return here
+        raise FileNotFoundError(
+            f"the cached dataset {name} is neither at {path} nor in {here}; make it with "
+            "`ffan data generate --config NAME` for the experiment that trained this stage "
+            "(deterministic)"
+        )
+    return path
 
 
 def run_dir(cfg: dict) -> str:

@@ -13,6 +13,10 @@ import sys
 
 from ffan_jax import cache
 
+# `PolicyConfig.search_place`'s values (kept here so that `ffan --help` imports no JAX; a test
+# checks that they match).
+SEARCH_PLACES = ("centroid", "box", "edges", "outline")
+
 
 def _cmd_bench(args) -> None:
     if args.what == "sim":
@@ -90,6 +94,7 @@ def _cmd_bench(args) -> None:
                 repeats=args.repeats if args.repeats != 3 else 20,
                 first_pass=args.first_pass,
                 shape_rounds=args.shape_rounds,
+                search_place=args.search_place,
             ),
             args.json,
         )
@@ -163,6 +168,8 @@ def _cmd_eval(args) -> None:
         overrides["search_angles"] = args.search_angles
     if args.shape_rounds is not None:
         overrides["shape_rounds"] = args.shape_rounds
+    if args.search_place is not None:
+        overrides["search_place"] = args.search_place
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -410,13 +417,15 @@ def _cmd_flow_eval(args) -> None:
         ransac=not args.no_ransac,
         search=args.search,
         shape_rounds=args.shape_rounds,
+        search_place=args.search_place,
     )
     for row in rows:
         print(json.dumps(row), flush=True)
 
 
 def _add_alignment_args(parser, what: str) -> None:
-    """--first-pass and --shape-rounds (FFAN's estimated alignment), for `eval` and `bench`;
+    """--first-pass, --search-place and --shape-rounds (FFAN's estimated alignment), for `eval`
+    and `bench`;
     None keeps the checkpoint's policy.json (or the PolicyConfig default)."""
     parser.add_argument(
         "--first-pass",
@@ -424,6 +433,14 @@ def _add_alignment_args(parser, what: str) -> None:
         default=None,
         help=what + "the alignment's first pass: one flow to the goal as given (the paper) "
         "or a rotation search (default: the checkpoint's, or flow)",
+    )
+    parser.add_argument(
+        "--search-place",
+        choices=SEARCH_PLACES,
+        default=None,
+        help=what + "where the rotation search puts each turned goal: its centroid, also its "
+        "bounding box's centre, or more bounding-box placements (default: the checkpoint's, "
+        "or centroid)",
     )
     parser.add_argument(
         "--shape-rounds",
@@ -623,6 +640,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=0,
         help="also each first pass's alignment refined by this many shape-registration rounds",
+    )
+    fe.add_argument(
+        "--search-place",
+        choices=SEARCH_PLACES,
+        default="centroid",
+        help="where the rotation search puts each turned goal (PolicyConfig.search_place)",
     )
     fe.set_defaults(func=_cmd_flow_eval)
 

@@ -55,6 +55,7 @@ __all__ = [
 
 CORRESPONDENCES = ("estimated", "gt")
 FIRST_PASSES = ("flow", "search")
+SEARCH_PLACES = ("centroid", "box", "edges", "outline")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +75,12 @@ class PolicyConfig:
     search_angles: int = 24
     search_refine: int = 2
     search_hypotheses: int = 1024  # RANSAC M per candidate (the refinements use `ransac`'s)
+    # Where each turned candidate goal is put before its flow: "centroid" (its centroid on the
+    # observation's), "box" (also its bounding box's centre on the observation's) or
+    # "outline" (the centroid and the 9 placements that line its bounding box up with the
+    # observation's, per axis by the low edges, the centres or the high edges). A fold moves
+    # the centroid (a half fold by a quarter of the cloth) but keeps part of the outline.
+    search_place: str = "centroid"
     # How the search ranks its candidates: "inliers" (RANSAC's count) or "shape" (the kernel
     # correlation of the predicted shape obs + flow with the candidate goal).
     search_score: str = "inliers"
@@ -94,6 +101,10 @@ class PolicyConfig:
         if self.search_score not in ("inliers", "shape"):
             raise ValueError(
                 f"search_score must be 'inliers' or 'shape', got {self.search_score!r}"
+            )
+        if self.search_place not in SEARCH_PLACES:
+            raise ValueError(
+                f"unknown search_place {self.search_place!r}; choose from {SEARCH_PLACES}"
             )
         if self.first_pass not in FIRST_PASSES:
             raise ValueError(f"unknown first_pass {self.first_pass!r}; choose from {FIRST_PASSES}")
@@ -155,6 +166,27 @@ def _turn(x, angle, centre):
     return jnp.concatenate([(x[:, :2] - centre) @ rot.T + centre, x[:, 2:]], axis=-1)
 
 
+def _placements(turned: jax.Array, obs: jax.Array, mode: str) -> jax.Array:
+    """(P, 3) shifts s: the candidate goal is `turned - s`. "centroid": P = 1, the centroid on
+    the observation's; "box": P = 2, that and the bounding boxes' centres together; "outline":
+    P = 10, the centroid and the 9 bounding-box placements (per axis x and y: the low edges
+    together, the centres, or the high edges)."""
+    rows = [turned[:, :2].mean(0) - obs[:, :2].mean(0)]
+    lo_t, hi_t = turned[:, :2].min(0), turned[:, :2].max(0)
+    lo_o, hi_o = obs[:, :2].min(0), obs[:, :2].max(0)
+    per_axis = jnp.stack([lo_t - lo_o, 0.5 * (lo_t + hi_t - lo_o - hi_o), hi_t - hi_o])  # (3, 2)
+    if mode == "box":
+        rows.append(per_axis[1])
+    elif mode == "edges":
+        rows += [per_axis[1]] + [
+            per_axis[1].at[axis].set(per_axis[end, axis]) for axis in (0, 1) for end in (0, 2)
+        ]
+    elif mode == "outline":
+        rows += [jnp.stack([per_axis[i, 0], per_axis[j, 1]]) for i in range(3) for j in range(3)]
+    xy = jnp.stack(rows)
+    return jnp.concatenate([xy, jnp.zeros((xy.shape[0], 1), xy.dtype)], axis=-1)
+
+
 def rotation_search(
     flow_fn: Callable[[jax.Array, jax.Array], jax.Array],
     obs: jax.Array,
@@ -168,15 +200,20 @@ def rotation_search(
     observation's), fit RANSAC to each candidate's correspondences in the goal's own frame, and
     keep the fit with the most inliers; then `search_refine` times align the goal by the fit so
     far, estimate the flow again and refit. Returns a RansacResult (goal ~ R obs + t)."""
-    n_c = cfg.search_angles
-    angles = jnp.arange(n_c, dtype=jnp.float32) * (2 * jnp.pi / n_c)
-    cg, co = goal[:, :2].mean(0), obs[:, :2].mean(0)
-    shift = jnp.concatenate([cg - co, jnp.zeros(1)])
-    cands = jax.vmap(lambda a: _turn(goal, -a, cg) - shift)(angles)  # (C, N, 3)
+    n_a = cfg.search_angles
+    angles = jnp.arange(n_a, dtype=jnp.float32) * (2 * jnp.pi / n_a)
+    cg = goal[:, :2].mean(0)
+    turned = jax.vmap(lambda a: _turn(goal, -a, cg))(angles)  # (A, N, 3), about the centroid
+    shifts = jax.vmap(lambda t: _placements(t, obs, cfg.search_place))(turned)  # (A, P, 3)
+    n_p = shifts.shape[1]
+    angles = jnp.repeat(angles, n_p)  # candidate j = (angle j // P, placement j % P)
+    shifts = shifts.reshape(-1, 3)
+    cands = jnp.repeat(turned, n_p, axis=0) - shifts[:, None]  # (C, N, 3)
+    n_c = cands.shape[0]
     flows = jax.vmap(lambda c: iterative_flow(flow_fn, obs, c, cfg.iterations))(cands)
-    # Candidate j's correspondence for obs_i, in the goal's frame: turn (obs_i + f_i + shift)
+    # Candidate j's correspondence for obs_i, in the goal's frame: turn (obs_i + f_i + shift_j)
     # forward by angle j about the goal's centroid.
-    targets = jax.vmap(lambda f, a: _turn(obs + f + shift, a, cg))(flows, angles)
+    targets = jax.vmap(lambda f, a, s: _turn(obs + f + s, a, cg))(flows, angles, shifts)
     coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
     keys = jax.random.split(jax.random.fold_in(key, 1), n_c)
     fits = jax.vmap(lambda t, k: ransac_align(obs, t - obs, k, coarse))(targets, keys)

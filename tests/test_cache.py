@@ -84,3 +84,18 @@ def test_a_run_resumes_from_the_cache_after_the_checkout_is_gone(tiny_data, tmp_
     starts = [r["step"] for r in rows if r["kind"] == "data"]
     assert starts == [0, 6]  # the second process started from the first one's checkpoint
     assert max(r["step"] for r in rows) == 12
+
+
+def test_a_bundle_made_under_another_home_finds_its_dataset_here(monkeypatch, tmp_path):
+    """A stage records its cache dataset by absolute path; another machine's FFAN_HOME is mapped
+    to this one's folds-HASH, and a missing one is named with how to make it."""
+    monkeypatch.setenv("FFAN_HOME", str(tmp_path / "home"))
+    name = "folds-0123456789ab"
+    elsewhere = str(tmp_path / "other" / "datasets" / name)
+    with pytest.raises(FileNotFoundError, match="ffan data generate"):
+        cache.locate_data_dir(elsewhere)
+    here = tmp_path / "home" / "datasets" / name
+    here.mkdir(parents=True)
+    assert cache.locate_data_dir(elsewhere) == str(here)
+    assert cache.locate_data_dir(str(tmp_path / "home")) == str(tmp_path / "home")
+    assert cache.locate_data_dir("datasets/folds") == "datasets/folds"  # not a cache path

@@ -182,9 +182,11 @@ def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_p
     best = max(rows, key=lambda r: (r["within2_pct"], -r["median_deg"]))
     assert policy["first_pass"] == best["first_pass"]
     assert policy.get("search_top", 1) == best.get("search_top", 1)
+    assert policy.get("search_place", "centroid") == best.get("search_place", "centroid")
     res = evaluate("hard", out, "ffan", goals_dir=tiny_goals, workers=1, limit=1)
     assert res.summary["policy"]["first_pass"] == policy["first_pass"]
     assert res.summary["policy"]["shape_rounds"] == policy["shape_rounds"]
+    assert res.summary["policy"]["search_place"] == policy.get("search_place", "centroid")
 
 
 def test_bundle_chooses_k_and_drops_a_stale_policy(tiny_ckpt, tiny_goals, tmp_path):

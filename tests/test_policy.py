@@ -277,3 +277,55 @@ def test_shape_rounds_in_the_policy(scene, nets):
         r = np.asarray(act.rotation)
         assert np.allclose(r @ r.T, np.eye(3), atol=1e-5)
         assert np.isfinite(np.asarray(act.flow)).all()
+
+
+def test_box_placement_finds_a_fold_that_moves_the_centroid(scene):
+    """A triangle fold (half the cloth over the diagonal) moves the centroid by a third of the
+    half-diagonal, but keeps the bounding box. With an oracle FlowNet that is right only near
+    the true pose (within 10 deg and 1.5 cm), a search that puts each candidate's centroid on
+    the observation's never gets near, and one that also lines up the bounding boxes
+    (`search_place="box"`) recovers the angle."""
+    from ffan_jax.eval.metrics import planar_kabsch
+    from ffan_jax.policy import _placements, rotation_search
+
+    obs = jnp.asarray(scene[0])
+    c = obs[:, :2].mean(0)
+    d = obs[:, :2] - c
+    over = d.sum(-1) > 1e-6  # the half beyond the diagonal x + y = 0, folded onto the other
+    folded = jnp.where(over[:, None], c - d[:, ::-1], obs[:, :2])
+    true = jnp.concatenate([folded, jnp.where(over, 0.0054, 0.0)[:, None] + obs[:, 2:]], -1)
+    assert float(jnp.linalg.norm(true[:, :2].mean(0) - c)) > 0.03  # the centroid moved
+
+    def oracle(o, g):
+        theta, t = planar_kabsch(true, g)
+        ct = true[:, :2].mean(0)
+        rot = jnp.array([[jnp.cos(theta), -jnp.sin(theta)], [jnp.sin(theta), jnp.cos(theta)]])
+        near = (jnp.abs(theta) < jnp.deg2rad(10.0)) & (jnp.linalg.norm(rot @ ct + t - ct) < 0.015)
+        noise = 0.05 * jax.random.normal(jax.random.PRNGKey(0), o.shape)
+        return jnp.where(near, g - o, noise)
+
+    base = PolicyConfig(iterations=1, first_pass="search", ransac=RansacConfig(in_plane=True))
+    errs = {}
+    for place in ("centroid", "box"):
+        cfg = dataclasses.replace(base, search_place=place)
+        search = jax.jit(lambda g, k, cfg=cfg: rotation_search(oracle, obs, g, k, cfg))
+        errs[place] = []
+        for deg in (0.0, 37.0, 100.0, 181.0, 265.0):
+            g = _turned(true, deg, (0.02, -0.01))
+            r = np.asarray(search(jnp.asarray(g), jax.random.PRNGKey(1)).rotation)
+            est = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+            errs[place].append(abs((est - deg + 180.0) % 360.0 - 180.0))
+    assert max(errs["box"]) < 0.1, errs
+    assert min(errs["centroid"]) > 1.0, errs
+    # The placements: the centroid first, then the bounding-box ones.
+    for place, n in (("centroid", 1), ("box", 2), ("edges", 6), ("outline", 10)):
+        s = np.asarray(_placements(true, obs, place))
+        assert s.shape == (n, 3) and np.allclose(s[0, :2], true[:, :2].mean(0) - c, atol=1e-6)
+    with pytest.raises(ValueError, match="search_place"):
+        PolicyConfig(search_place="corner")
+
+
+def test_cli_search_places_match_the_policy():
+    from ffan_jax import cli, policy
+
+    assert tuple(cli.SEARCH_PLACES) == policy.SEARCH_PLACES

@@ -13,6 +13,7 @@ Scenes are the hard goal set's goals against the flat start cloth.
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 
@@ -55,9 +56,10 @@ def bench_policy(
     goals_dir: str = "datasets/goals",
     first_pass: str | None = None,
     shape_rounds: int | None = None,
+    search_place: str | None = None,
 ) -> dict:
-    """iterations, first_pass, shape_rounds: None = the checkpoint's policy.json (or the
-    PolicyConfig defaults, K = 3, with random weights)."""
+    """iterations, first_pass, shape_rounds, search_place: None = the checkpoint's policy.json
+    (or the PolicyConfig defaults, K = 3, with random weights)."""
     rc = RansacConfig(hypotheses=hypotheses, in_plane=True)
     over = {
         k: v
@@ -65,6 +67,7 @@ def bench_policy(
             ("iterations", iterations),
             ("first_pass", first_pass),
             ("shape_rounds", shape_rounds),
+            ("search_place", search_place),
         )
         if v is not None
     }
@@ -74,7 +77,7 @@ def bench_policy(
     else:
         cfg = PolicyConfig(ransac=rc, **over)
         policy, params = _random_policy(cfg)
-        pcfg = {k: getattr(cfg, k) for k in ("iterations", "first_pass", "shape_rounds")}
+        pcfg = dataclasses.asdict(cfg)
     gs = load_goal_set(f"{goals_dir}/hard.npz")
     n = gs.start.shape[1]
     sim = ClothSim(ClothConfig(grid=gs.grid))
@@ -121,7 +124,8 @@ def bench_policy(
         "iterations": pcfg["iterations"],
         "first_pass": pcfg["first_pass"],
         "shape_rounds": pcfg["shape_rounds"],
-        "search_angles": pcfg.get("search_angles", PolicyConfig.search_angles),
+        "search_place": pcfg["search_place"],
+        "search_angles": pcfg["search_angles"],
         "hypotheses": hypotheses,
         "call_ms_median": ms1,
         "call_ms_all": [round(1e3 * x, 2) for x in t1],

@@ -83,6 +83,7 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             "search_hypotheses",
             "search_score",
             "search_top",
+            "search_place",
             "shape_rounds",
             "shape_max_deg",
             "shape_sigma",

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ffan_jax.cache import locate_data_dir
 from ffan_jax.data.loader import batch_graph, load_split
 from ffan_jax.policy import iterative_flow
 from ffan_jax.train.losses import flow_error_mm
@@ -29,7 +30,7 @@ __all__ = [
 def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> list[dict]:
     """One row per (rotated, K): flow_error_mm, zero_flow_baseline_mm, samples."""
     model, cfg = load_trained(run_dir, "flownet")
-    val = load_split(cfg["data"]["dir"], "val")
+    val = load_split(locate_data_dir(cfg["data"]["dir"]), "val")
     rows = []
     for rotate in (False, True):
         aug = dict(cfg["flownet"]["augment"], rotate=rotate, aligned_fraction=0.0)
@@ -107,6 +108,7 @@ ALIGNMENT_CANDIDATES = (
     {"first_pass": "search", "shape_rounds": 0},
     {"first_pass": "search", "shape_rounds": 2},
     {"first_pass": "search", "shape_rounds": 2, "search_top": 4},
+    {"first_pass": "search", "shape_rounds": 2, "search_place": "box"},
 )
 
 
@@ -127,7 +129,7 @@ def validation_alignment(
     from ffan_jax.train.goal_eval import angle_error_deg
 
     model, cfg = load_trained(run_dir, "flownet")
-    val = load_split(cfg["data"]["dir"], "val")
+    val = load_split(locate_data_dir(cfg["data"]["dir"]), "val")
     n = len(val) if max_samples is None else min(max_samples, len(val))
     rows = []
     for cand in candidates:
@@ -178,6 +180,8 @@ def validation_alignment(
 
 def _setting(row: dict) -> str:
     text = f"{row['first_pass']} + {row['shape_rounds']} shape rounds"
+    if row.get("search_place", "centroid") != "centroid":
+        text += f", {row['search_place']} placement"
     return text + (f", top {row['search_top']}" if row.get("search_top", 1) > 1 else "")
 
 
@@ -192,7 +196,8 @@ def choose_alignment(rows: list[dict]) -> dict:
         f"{_setting(x)}: {x['within2_pct']:.1f}% within 2 deg, median {x['median_deg']:.2f} deg"
         for x in rows
     )
-    chosen = {k: r[k] for k in r if k in ("first_pass", "shape_rounds", "search_top")}
+    keys = ("first_pass", "shape_rounds", "search_top", "search_place")
+    chosen = {k: r[k] for k in r if k in keys}
     return {
         **chosen,
         "_why_alignment": (

@@ -157,10 +157,12 @@ def goal_set_flow_error(
     ransac: bool = True,
     search: bool = False,
     shape_rounds: int = 0,
+    search_place: str = "centroid",
 ) -> list[dict]:
     """A trained FlowNet stage (a run's or a bundle's `flownet/`) on the goal sets' pairs, one
     row per K of Alg. 1 (`ffan flow-eval`); `search` adds the rotation search's alignment and
-    `shape_rounds` > 0 the shape-refined alignment of each first pass asked for."""
+    `shape_rounds` > 0 the shape-refined alignment of each first pass asked for; the search
+    puts its candidates by `search_place` (`PolicyConfig.search_place`)."""
     from ffan_jax.policy import iterative_flow
     from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
@@ -172,13 +174,19 @@ def goal_set_flow_error(
         fn = jax.jit(lambda g, o, gl, k=k: iterative_flow(lambda a, b: model(g, a, b), o, gl, k))
         row = {"iterations": k, **goal_pair_metrics(fn, pairs, edges, ransac=ransac)}
         if search:
-            row.update(search_alignment_metrics(model, pairs, edges, k))
+            row.update(search_alignment_metrics(model, pairs, edges, k, search_place=search_place))
         if shape_rounds:
             passes = (["flow"] if ransac else []) + (["search"] if search else [])
             for fp in passes:
                 row.update(
                     search_alignment_metrics(
-                        model, pairs, edges, k, first_pass=fp, shape_rounds=shape_rounds
+                        model,
+                        pairs,
+                        edges,
+                        k,
+                        first_pass=fp,
+                        shape_rounds=shape_rounds,
+                        search_place=search_place,
                     )
                 )
         rows.append(row)
