@@ -75,11 +75,12 @@ class PolicyConfig:
     search_angles: int = 24
     search_refine: int = 2
     search_hypotheses: int = 1024  # RANSAC M per candidate (the refinements use `ransac`'s)
-    # Where each turned candidate goal is put before its flow: "centroid" (its centroid on the
-    # observation's), "box" (also its bounding box's centre on the observation's) or
-    # "outline" (the centroid and the 9 placements that line its bounding box up with the
-    # observation's, per axis by the low edges, the centres or the high edges). A fold moves
-    # the centroid (a half fold by a quarter of the cloth) but keeps part of the outline.
+    # Where each turned candidate goal is put before its flow (`_placements`): "centroid" (its
+    # centroid on the observation's), "box" (also its bounding box's centre on the
+    # observation's), "edges" (also the box's low or high edge, in x or in y) or "outline"
+    # (the centroid and all 9 placements that line the boxes up per axis by the low edges, the
+    # centres or the high edges). A fold moves the centroid (a half fold by a quarter of the
+    # cloth) but keeps part of the outline.
     search_place: str = "centroid"
     # How the search ranks its candidates: "inliers" (RANSAC's count) or "shape" (the kernel
     # correlation of the predicted shape obs + flow with the candidate goal).
