@@ -169,9 +169,10 @@ def _turn(x, angle, centre):
 
 def _placements(turned: jax.Array, obs: jax.Array, mode: str) -> jax.Array:
     """(P, 3) shifts s: the candidate goal is `turned - s`. "centroid": P = 1, the centroid on
-    the observation's; "box": P = 2, that and the bounding boxes' centres together; "outline":
-    P = 10, the centroid and the 9 bounding-box placements (per axis x and y: the low edges
-    together, the centres, or the high edges)."""
+    the observation's; "box": P = 2, that and the bounding boxes' centres together; "edges":
+    P = 6, those and the box's low or high edge on the observation's, in x or in y (the other
+    axis centred); "outline": P = 10, the centroid and the 9 bounding-box placements (per axis x
+    and y: the low edges together, the centres, or the high edges)."""
     rows = [turned[:, :2].mean(0) - obs[:, :2].mean(0)]
     lo_t, hi_t = turned[:, :2].min(0), turned[:, :2].max(0)
     lo_o, hi_o = obs[:, :2].min(0), obs[:, :2].max(0)
@@ -197,10 +198,11 @@ def rotation_search(
 ):
     """The goal's in-plane pose relative to the observation, by search: a FlowNet trained on
     (nearly) aligned pairs gives good correspondences only near alignment, so try the goal
-    turned back by each of cfg.search_angles angles (about its centroid, moved onto the
-    observation's), fit RANSAC to each candidate's correspondences in the goal's own frame, and
-    keep the fit with the most inliers; then `search_refine` times align the goal by the fit so
-    far, estimate the flow again and refit. Returns a RansacResult (goal ~ R obs + t)."""
+    turned back by each of cfg.search_angles angles (about its centroid, then put on the
+    observation by each of `_placements(cfg.search_place)`), fit RANSAC to each candidate's
+    correspondences in the goal's own frame, and keep the fit with the most inliers; then
+    `search_refine` times align the goal by the fit so far, estimate the flow again and refit.
+    Returns a RansacResult (goal ~ R obs + t)."""
     n_a = cfg.search_angles
     angles = jnp.arange(n_a, dtype=jnp.float32) * (2 * jnp.pi / n_a)
     cg = goal[:, :2].mean(0)
