@@ -43,7 +43,8 @@ data: setup
 	$(BIN)/ffan data validate --out datasets/folds
 
 # The default experiment (experiments/default.py), within 2 h on 2 cores: its small simulator
-# dataset, FlowNet pretrained on procedural folds, then PickNet on FlowNet's flow. Data and run
+# dataset, FlowNet pretrained on procedural folds, the alignment's FlowNet fine-tuned from it on
+# near-aligned goals, then PickNet on FlowNet's flow. Data and run
 # live in FFAN_HOME (default ~/.cache/ffan_jax), keyed by a hash of their config; runs/default
 # links to the run. Rerun to resume: finished shards are skipped and each stage continues from its
 # latest checkpoint. --host-devices 2: steps data-parallel over one CPU device per core.

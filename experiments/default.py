@@ -5,11 +5,19 @@
 2. FlowNet pretrained on procedural folds drawn inside the train step (no simulator data;
    `flownet.procedural`), aligned goals, validated at every `eval_every` on the data's
    validation split and on the committed goal sets' pairs;
-3. PickNet on the simulator data, with FlowNet's predicted flow as its input.
+3. the alignment's own FlowNet (`align_flownet`): that FlowNet fine-tuned on procedural folds
+   whose goals are turned by up to 10 deg and moved by up to 5 cm, the poses the policy's
+   rotation search gives it (docs/models.md, "Two FlowNets");
+4. PickNet on the simulator data, with FlowNet's predicted flow as its input.
 
 The run lives in `$FFAN_HOME/runs/default-HASH` (linked from `runs/default`), so a deleted
 checkout loses neither the data nor the run, and `make train` resumes both.
 """
+
+
+# transformer: "cross" (one cross-attention, the benchmark peer's architecture) or "dcp" (DCP's
+# Transformer: self-attention on each cloud, then cross-attention).
+MODEL = {"width": 64, "heads": 4, "query_block": 125, "transformer": "cross"}
 
 
 def get_config() -> dict:
@@ -23,9 +31,7 @@ def get_config() -> dict:
             "episodes": {"train": 200, "val": 20, "test": 20},
         },
         "flownet": {
-            # transformer: "cross" (one cross-attention, the benchmark peer's architecture) or
-            # "dcp" (DCP's Transformer: self-attention on each cloud, then cross-attention).
-            "model": {"width": 64, "heads": 4, "query_block": 125, "transformer": "cross"},
+            "model": dict(MODEL),
             "batch_size": 8,
             "lr": 1e-3,
             "warmup_steps": 200,
@@ -42,6 +48,31 @@ def get_config() -> dict:
             "procedural": {"fraction": 1.0, "pretrain_steps": 0, "generator": {}},
             "eval_every": 1000,
             "ckpt_every": 1000,
+            "log_every": 50,
+        },
+        "align_flownet": {
+            # Starts from the trained flownet stage (same model), the policy's alignment
+            # (first pass) runs it, and flownet keeps the second pass and the shape rounds.
+            "init": "flownet",
+            "model": dict(MODEL),
+            "batch_size": 8,
+            "lr": 3e-4,
+            "warmup_steps": 100,
+            "steps": 1000,
+            "pick_weight": 10.0,
+            "unroll": 1,
+            # Near-aligned goals: the search's candidate at the right angle is off by up to half
+            # its 15 deg step, and placed by its outline, centimetres from the fold's pose.
+            "augment": {
+                "rotate": True,
+                "max_angle_deg": 10.0,
+                "max_translation": 0.05,
+                "relabel": False,
+                "aligned_fraction": 0.0,
+            },
+            "procedural": {"fraction": 1.0, "pretrain_steps": 0, "generator": {}},
+            "eval_every": 500,
+            "ckpt_every": 500,
             "log_every": 50,
         },
         "picknet": {

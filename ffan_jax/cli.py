@@ -370,7 +370,14 @@ def _cmd_train(args) -> None:
         )
     from ffan_jax.train.config import apply_overrides, load_config
     from ffan_jax.train.parallel import init_distributed, scale_for_devices
-    from ffan_jax.train.trainer import FLOW_STAGE, STAGES, procedural_only, train_stage
+    from ffan_jax.train.trainer import (
+        FLOW_STAGE,
+        FLOWNET_STAGES,
+        STAGES,
+        procedural_only,
+        reuse_stage,
+        train_stage,
+    )
 
     if args.distributed or args.coordinator is not None:
         init_distributed(args.coordinator, args.num_processes, args.process_id)
@@ -384,7 +391,7 @@ def _cmd_train(args) -> None:
         cfg = scale_for_devices(cfg, stages, jax.device_count())
     run = args.run_dir or cache.run_dir(cfg)  # FFAN_HOME/runs/NAME-HASH by default
     cfg = cache.resolve_data_dir(cfg)
-    needs_data = [s for s in stages if not (s in FLOW_STAGE.values() and procedural_only(cfg[s]))]
+    needs_data = [s for s in stages if not (s in FLOWNET_STAGES and procedural_only(cfg[s]))]
     if needs_data and not os.path.exists(os.path.join(cfg["data"]["dir"], "config.json")):
         raise FileNotFoundError(
             f"no dataset at {cfg['data']['dir']}; run `make data` (or "
@@ -393,15 +400,37 @@ def _cmd_train(args) -> None:
     if not args.run_dir:  # linked from runs/NAME in the working directory
         _link(os.path.join("runs", cfg["name"]), run)
     out = {"run_dir": run}
+    for item in args.reuse:
+        stage, sep, src = item.partition("=")
+        if not sep or stage not in cfg or stage not in STAGES:
+            raise ValueError(f"--reuse wants STAGE=DIR with a stage of this config, got {item!r}")
+        dst = os.path.join(run, stage)
+        if not os.path.isdir(os.path.join(dst, "checkpoints")):  # already there on a rerun
+            print(f"reusing {stage} from {src} (step {reuse_stage(src, cfg, dst, stage)})")
     for stage in stages:
+        init = cfg[stage].get("init")
         out[stage] = train_stage(
             cfg,
             os.path.join(run, stage),
             stage,
-            resume=args.resume,
+            resume=args.resume or any(r.startswith(stage + "=") for r in args.reuse),
             flownet_dir=os.path.join(run, FLOW_STAGE.get(stage, "flownet")),
+            init_dir=os.path.join(run, init) if init else None,
         )
     print(json.dumps(out))
+
+
+def _align_flownet_dir(run_dir: str, choice: str) -> str | None:
+    """--align-flownet: 'none', 'auto' (RUN_DIR's sibling align_flownet/ if present) or a
+    directory, which must exist."""
+    if choice == "none":
+        return None
+    if choice == "auto":
+        sibling = os.path.join(os.path.dirname(os.path.normpath(run_dir)), "align_flownet")
+        return sibling if os.path.isdir(sibling) else None
+    if not os.path.isdir(choice):
+        raise FileNotFoundError(f"--align-flownet {choice}: no such directory")
+    return choice
 
 
 def _cmd_flow_eval(args) -> None:
@@ -418,6 +447,7 @@ def _cmd_flow_eval(args) -> None:
         search=args.search,
         shape_rounds=args.shape_rounds,
         search_place=args.search_place,
+        align_dir=_align_flownet_dir(args.run_dir, args.align_flownet),
     )
     for row in rows:
         print(json.dumps(row), flush=True)
@@ -593,9 +623,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--stage",
-        choices=["flownet", "picknet", "ffn_flownet", "ffn_picknet", "all"],
+        choices=["flownet", "align_flownet", "picknet", "ffn_flownet", "ffn_picknet", "all"],
         default="all",
         help="all: every stage the config has, flow stages first",
+    )
+    t.add_argument(
+        "--reuse",
+        action="append",
+        default=[],
+        metavar="STAGE=DIR",
+        help="take STAGE, already trained, from DIR (a bundle's or another run's stage "
+        "directory, e.g. flownet=checkpoints/ffan/flownet): its config must equal this "
+        "config's for the stage and its step be the last; it is copied into the run and "
+        "not trained again (repeatable)",
     )
     t.add_argument(
         "--run-dir",
@@ -646,6 +686,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=SEARCH_PLACES,
         default="centroid",
         help="where the rotation search puts each turned goal (PolicyConfig.search_place)",
+    )
+    fe.add_argument(
+        "--align-flownet",
+        default="auto",
+        help="an align_flownet stage for the alignment's first pass: a directory, 'none', or "
+        "'auto' (the default: RUN_DIR's sibling align_flownet/ when there is one, as the "
+        "policy uses a bundle's)",
     )
     fe.set_defaults(func=_cmd_flow_eval)
 

@@ -11,7 +11,9 @@ so far, summed. `make_policy` builds one function from (params, obs, goal, graph
    angles, the fit with the most inliers kept and refined (for a FlowNet that is accurate near
    alignment but was not trained on large rotations). With `shape_rounds > 0` the fit is then
    refined by `shape_refine`: the predicted shape obs + flow registered to the goal aligned so
-   far, without correspondences (`ffan_jax.align.shape`);
+   far, without correspondences (`ffan_jax.align.shape`). A bundle with a second FlowNet
+   (`align_flownet`, trained on near-aligned goals) runs it for this first pass, and its
+   main FlowNet for everything else;
 3. the goal is moved by T^-1 onto the observation ("virtual alignment");
 4. iterative flow again, to the aligned goal;
 5. PickNet1 picks p1 (argmax), PickNet2 picks p2 given a Gaussian at p1;
@@ -268,14 +270,25 @@ def shape_refine(flow_fn, obs: jax.Array, goal: jax.Array, res, cfg: PolicyConfi
     return res._replace(rotation=rot, translation=t)
 
 
-def estimate_alignment(flow_fn, obs: jax.Array, goal: jax.Array, key: jax.Array, cfg: PolicyConfig):
+def estimate_alignment(
+    flow_fn,
+    obs: jax.Array,
+    goal: jax.Array,
+    key: jax.Array,
+    cfg: PolicyConfig,
+    first_flow_fn=None,
+):
     """Steps 1-2 with estimated correspondence: the first pass (`cfg.first_pass`: RANSAC on the
     iterative flow to the goal as given, or `rotation_search`), then `shape_refine` when
-    cfg.shape_rounds > 0. Returns a RansacResult (goal ~ R obs' + t)."""
+    cfg.shape_rounds > 0. `first_flow_fn` (default `flow_fn`) is the first pass's FlowNet: a
+    bundle's alignment FlowNet, trained on near-aligned goals, when it has one; the shape
+    rounds use `flow_fn`, whose predicted shape is sharpest at alignment. Returns a
+    RansacResult (goal ~ R obs' + t)."""
+    first = flow_fn if first_flow_fn is None else first_flow_fn
     if cfg.first_pass == "search":
-        res = rotation_search(flow_fn, obs, goal, key, cfg)
+        res = rotation_search(first, obs, goal, key, cfg)
     else:
-        res = ransac_align(obs, iterative_flow(flow_fn, obs, goal, cfg.iterations), key, cfg.ransac)
+        res = ransac_align(obs, iterative_flow(first, obs, goal, cfg.iterations), key, cfg.ransac)
     if cfg.shape_rounds > 0:
         res = shape_refine(flow_fn, obs, goal, res, cfg)
     return res
@@ -304,17 +317,22 @@ def check_scene(obs, goal) -> None:
 
 
 def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable:
-    """graphdefs: {"flownet", "picknet"} NNX graph definitions (from `nnx.split`).
+    """graphdefs: {"flownet", "picknet"} NNX graph definitions (from `nnx.split`), and
+    optionally "align_flownet": a second 3DFlowNet for the alignment's first pass
+    (`estimate_alignment`'s first_flow_fn); without it "flownet" does both.
 
-    Returns policy(params, obs, goal, graph, key) -> Action for one scene: params
-    {"flownet", "picknet"} NNX states; obs, goal (N, 3) with goal index-matched for "gt";
+    Returns policy(params, obs, goal, graph, key) -> Action for one scene: params with the same
+    keys, NNX states; obs, goal (N, 3) with goal index-matched for "gt";
     graph the cloth's jraph.GraphsTuple for one cloud (N nodes). Jit it, or vmap it over
     (obs, goal, key) with params and graph shared.
     """
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
+    agd = graphdefs.get("align_flownet")
 
     def policy(params, obs, goal, graph: jraph.GraphsTuple, key) -> Action:
         check_scene(obs, goal)
+        if (agd is None) != ("align_flownet" not in params):
+            raise ValueError("params and graphdefs must both have align_flownet, or neither")
         flownet = nnx.merge(fgd, params["flownet"])
         picknets = nnx.merge(pgd, params["picknet"])
         obs = obs.astype(jnp.float32)
@@ -324,11 +342,18 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
         def flow_fn(o, g):
             return flownet(graph, o[None], g[None])[0]  # (N, 3)
 
+        first_flow_fn = None
+        if agd is not None:
+            align_net = nnx.merge(agd, params["align_flownet"])
+
+            def first_flow_fn(o, g):
+                return align_net(graph, o[None], g[None])[0]
+
         if cfg.align:
             if cfg.correspondence == "gt":
                 res = ransac_align(obs, goal - obs, key, cfg.ransac)
             else:
-                res = estimate_alignment(flow_fn, obs, goal, key, cfg)
+                res = estimate_alignment(flow_fn, obs, goal, key, cfg, first_flow_fn)
             rot, trans, inl = res.rotation, res.translation, res.score
             goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         else:

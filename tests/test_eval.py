@@ -166,18 +166,25 @@ def test_choose_iterations_on_aligned_goals_alone_and_choose_alignment():
         choose_alignment([])
 
 
-def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_path):
+def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_path, monkeypatch):
     import json
 
+    from ffan_jax.train import flow_eval
     from ffan_jax.train.bundle import bundle_run
-    from ffan_jax.train.flow_eval import ALIGNMENT_CANDIDATES, validation_alignment
+    from ffan_jax.train.flow_eval import validation_alignment
 
+    # Three of the candidates, one per kind (one pass, search, search with more placements), to
+    # keep the test short; the bundle looks the list up at call time.
+    full = flow_eval.ALIGNMENT_CANDIDATES
+    assert {"first_pass": "search", "shape_rounds": 2, "search_place": "edges"} in full
+    subset = (full[0], full[3], full[-1])
+    monkeypatch.setattr(flow_eval, "ALIGNMENT_CANDIDATES", subset)
     out = str(tmp_path / "bundle")
     bundle_run(tiny_ckpt, out, choose_k=[1], choose_alignment_too=True)
     with open(os.path.join(out, "policy.json")) as f:
         policy = json.load(f)
     rows = validation_alignment(os.path.join(tiny_ckpt, "flownet"), 1)
-    assert len(rows) == len(ALIGNMENT_CANDIDATES) and all(r["samples"] > 0 for r in rows)
+    assert len(rows) == len(subset) and all(r["samples"] > 0 for r in rows)
     assert policy["_validation_alignment"] == rows  # deterministic: the same keys and data
     best = max(rows, key=lambda r: (r["within2_pct"], -r["median_deg"]))
     assert policy["first_pass"] == best["first_pass"]
@@ -288,4 +295,99 @@ def test_sharded_evaluation_merges_to_the_whole(tiny_ckpt, tiny_goals, tmp_path)
     with pytest.raises(ValueError, match="need shards 0..1"):
         merge_results(
             [os.path.join(split, "aligned-ffan", "shard-0-of-2")], str(tmp_path / "m"), tiny_goals
+        )
+
+
+def test_align_flownet_starts_from_flownet_is_bundled_and_runs_the_first_pass(
+    tiny_ckpt, tiny_data, tiny_goals, tmp_path
+):
+    """The second FlowNet stage: started from the trained flownet (not a fresh init), carried by
+    the bundle, and used by the policy's alignment alone. Also `reuse_stage`, which put the
+    finished stages into the run, and its refusals."""
+    import jax
+    from flax import nnx
+
+    from ffan_jax.data.goals import load_goal_set
+    from ffan_jax.eval.closed_loop import load_policy, single_graph
+    from ffan_jax.train.bundle import bundle_run
+    from ffan_jax.train.config import apply_overrides, load_config
+    from ffan_jax.train.trainer import flat_cloth_edges, load_trained, reuse_stage, train_stage
+
+    cfg = apply_overrides(load_config("test"), ["flownet.steps=6", "picknet.steps=4"])
+    cfg["data"]["dir"] = tiny_data
+    aug = {"rotate": True, "max_angle_deg": 10.0, "max_translation": 0.03, "relabel": False}
+    cfg["align_flownet"] = {
+        **cfg["flownet"],
+        "init": "flownet",
+        "steps": 3,
+        "lr": 0.0,
+        "augment": aug,
+    }
+    run = tmp_path / "run"
+    for stage in ("flownet", "picknet"):
+        assert reuse_stage(os.path.join(tiny_ckpt, stage), cfg, str(run / stage), stage) > 0
+    # A reused stage is finished: resuming it trains nothing.
+    got = train_stage(cfg, str(run / "flownet"), "flownet", resume=True, progress=False)
+    assert got == {"reused_step": 6}
+    train_stage(
+        cfg,
+        str(run / "align_flownet"),
+        "align_flownet",
+        init_dir=str(run / "flownet"),
+        progress=False,
+    )
+
+    def leaves(d, stage):
+        return [np.asarray(x) for x in jax.tree.leaves(nnx.state(load_trained(d, stage)[0]))]
+
+    # At lr 0 the stage ends where it started: the trained flownet's parameters.
+    for a, b in zip(
+        leaves(str(run / "flownet"), "flownet"),
+        leaves(str(run / "align_flownet"), "align_flownet"),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+    out = str(tmp_path / "bundle")
+    assert set(bundle_run(str(run), out)) == {"flownet", "picknet", "align_flownet"}
+    policy, params, info = load_policy(out)
+    assert info["align_flownet"] and set(params) == {"flownet", "picknet", "align_flownet"}
+    # The alignment FlowNet sets the first pass alone: spoiling it moves the estimated rotation
+    # but not the no-alignment flow.
+    hard = load_goal_set(os.path.join(tiny_goals, "hard.npz"))
+    start = np.asarray(hard.start[0], np.float32)
+    goal = np.asarray(hard.final_goals[0], np.float32)
+    graph = single_graph(flat_cloth_edges(10), len(start))
+    spoilt = {**params, "align_flownet": jax.tree.map(lambda x: x * 3.0, params["align_flownet"])}
+    run_policy = jax.jit(policy)
+    a = run_policy(params, start, goal, graph, jax.random.key(0))
+    b = run_policy(spoilt, start, goal, graph, jax.random.key(0))
+    assert not np.allclose(np.asarray(a.rotation), np.asarray(b.rotation))
+    noalign, nparams, _ = load_policy(out, "ffan-noalign")
+    spoilt_n = {**nparams, "align_flownet": spoilt["align_flownet"]}
+    c = jax.jit(noalign)(nparams, start, goal, graph, jax.random.key(0))
+    d = jax.jit(noalign)(spoilt_n, start, goal, graph, jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(c.flow), np.asarray(d.flow))
+    with pytest.raises(ValueError, match="align_flownet, or neither"):
+        run_policy({k: params[k] for k in ("flownet", "picknet")}, start, goal, graph, None)
+    # Re-bundling a run without it drops the old bundle's align_flownet.
+    bundle_run(tiny_ckpt, out)
+    assert not os.path.exists(os.path.join(out, "align_flownet"))
+    # Refusals: another stage config (both hashes named), an unfinished stage, another model.
+    other = apply_overrides(cfg, ["flownet.lr=0.5"])
+    hashes = r"another flownet config \(hash [0-9a-f]{12}, this config's is [0-9a-f]{12}"
+    with pytest.raises(ValueError, match=hashes):
+        reuse_stage(os.path.join(tiny_ckpt, "flownet"), other, str(tmp_path / "r2"), "flownet")
+    part = str(tmp_path / "part" / "flownet")
+    train_stage(cfg, part, "flownet", stop_after=2, progress=False)
+    with pytest.raises(ValueError, match=r"not a finished flownet stage \(step 2 of 6\)"):
+        reuse_stage(part, cfg, str(tmp_path / "r3"), "flownet")
+    wide = json.loads(json.dumps(cfg))
+    wide["align_flownet"]["model"] = {**cfg["flownet"]["model"], "width": 8}
+    with pytest.raises(ValueError, match="must equal flownet.model"):
+        train_stage(
+            wide,
+            str(tmp_path / "w" / "align_flownet"),
+            "align_flownet",
+            init_dir=str(run / "flownet"),
+            progress=False,
         )

@@ -2,10 +2,11 @@
 
 import json
 import os
+import shutil
 
 import pytest
 
-from ffan_jax.eval.paper import run_experiment
+from ffan_jax.eval.paper import fingerprint, run_experiment
 from ffan_jax.train.config import load_config
 
 
@@ -36,10 +37,23 @@ def test_paper_experiments_write_tables_and_plots(paper_cfg, tmp_path):
     assert "K=1" in open(os.path.join(out, "table2.md")).read()
     # Shared evaluations are cached: fig5's aligned FFN run is table1's.
     s = json.load(open(os.path.join(out, "runs", "aligned-ffn", "summary.json")))
-    assert s["paper_run"] == {"ckpt": paper_cfg["ffn_ckpt"], "limit": 1, "k": None}
-    mtime = os.path.getmtime(os.path.join(out, "runs", "aligned-ffn", "summary.json"))
+    ffn = paper_cfg["ffn_ckpt"]
+    assert s["paper_run"] == {"ckpt": ffn, "fingerprint": fingerprint(ffn), "limit": 1, "k": None}
+    summary = os.path.join(out, "runs", "aligned-ffn", "summary.json")
+    mtime = os.path.getmtime(summary)
     run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
-    assert os.path.getmtime(os.path.join(out, "runs", "aligned-ffn", "summary.json")) == mtime
+    assert os.path.getmtime(summary) == mtime
+    # A checkpoint changed at the same path (rebundled) is evaluated again, never reused.
+    copy = str(tmp_path / "ffn_copy")
+    shutil.copytree(ffn, copy)
+    paper_cfg["ffn_ckpt"] = copy
+    run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
+    mtime = os.path.getmtime(summary)
+    with open(os.path.join(copy, "policy.json"), "w") as f:
+        json.dump({}, f)  # any file changes the fingerprint
+    assert fingerprint(copy) != fingerprint(ffn)
+    run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
+    assert os.path.getmtime(summary) > mtime
 
 
 def test_paper_errors(paper_cfg, tmp_path):
@@ -48,3 +62,15 @@ def test_paper_errors(paper_cfg, tmp_path):
     paper_cfg["ffn_ckpt"] = str(tmp_path / "missing")
     with pytest.raises(FileNotFoundError, match="not found"):
         run_experiment("table1", paper_cfg, str(tmp_path))
+
+
+def test_a_k_equal_to_the_checkpoints_own_shares_its_run(paper_cfg, tmp_path):
+    ckpt = str(tmp_path / "ckpt")
+    shutil.copytree(paper_cfg["ckpt"], ckpt)
+    with open(os.path.join(ckpt, "policy.json"), "w") as f:
+        json.dump({"iterations": 1}, f)
+    paper_cfg["ckpt"] = ckpt
+    paper_cfg["experiments"]["table2"]["runs"] = [("hard", "ffan", 1)]
+    out = str(tmp_path / "paper")
+    run_experiment("table2", paper_cfg, out, workers=1, limit=1, progress=False)
+    assert sorted(os.listdir(os.path.join(out, "runs"))) == ["hard-ffan"]

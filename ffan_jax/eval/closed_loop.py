@@ -41,7 +41,8 @@ METHODS = ("ffan", "ffan-gt", "ffan-noalign", "ffn")
 
 # ---------------------------------------------------------------------------- policy loading
 def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
-    """Load a trained FFAN from CKPT/{flownet,picknet} and build its policy.
+    """Load a trained FFAN from CKPT/{flownet,picknet} (and CKPT/align_flownet, the
+    alignment's FlowNet, when the bundle has one) and build its policy.
 
     Returns (policy, params, info): policy(params, obs, goal, graph, key) -> Action (not yet
     jitted), and info with the policy config and the checkpoint steps. overrides go to
@@ -101,7 +102,12 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
     )
     fgd, fparams = nnx.split(flownet)
     pgd, pparams = nnx.split(picknets)
-    policy = make_policy({"flownet": fgd, "picknet": pgd}, cfg)
+    graphdefs, params = {"flownet": fgd, "picknet": pgd}, {"flownet": fparams, "picknet": pparams}
+    align_dir = os.path.join(ckpt_dir, "align_flownet")
+    if os.path.isdir(align_dir):  # the alignment's own FlowNet (`make_policy`)
+        align_net, _ = load_trained(align_dir, "align_flownet")
+        graphdefs["align_flownet"], params["align_flownet"] = nnx.split(align_net)
+    policy = make_policy(graphdefs, cfg)
     info = {
         "ckpt": ckpt_dir,
         "method": method,
@@ -109,8 +115,9 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
         "flownet_config": fcfg["flownet"]["model"],
         "picknet_config": pcfg["picknet"]["model"],
         "grid": fcfg["data"]["grid"],
+        "align_flownet": "align_flownet" in params,
     }
-    return policy, {"flownet": fparams, "picknet": pparams}, info
+    return policy, params, info
 
 
 def _load_ffn_policy(ckpt_dir: str, **overrides):

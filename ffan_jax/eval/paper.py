@@ -3,7 +3,8 @@
 Each experiment writes OUT/NAME.md (its table, as printed) and OUT/NAME.png (its plot) from
 closed-loop evaluations with the bundled checkpoints. An evaluation is cached under
 OUT/runs/SET-METHOD[-kK]/ (the per-goal CSV, summary and final cloth of `ffan eval`) and reused
-when its summary names the same checkpoint, goal limit and K; `fresh=True` reruns it.
+when its summary names the same checkpoint (its path and the `fingerprint` of its files), goal
+limit and K; `fresh=True` reruns it.
 """
 
 from __future__ import annotations
@@ -38,11 +39,15 @@ class _Runs:
         return self.cfg["ffn_ckpt"] if method == "ffn" else self.cfg["ckpt"]
 
     def get(self, set_name: str, method: str, k: int | None) -> dict:
-        """(summary, per-goal rows, achieved (G, N, 3)) of one evaluation."""
+        """(summary, per-goal rows, achieved (G, N, 3)) of one evaluation. A K equal to the
+        checkpoint's own (its policy.json's) is the same policy as no K: one run serves both."""
+        if k is not None and method != "ffn" and k == _bundled_k(self.ckpt(method)):
+            k = None
         tag = f"{set_name}-{method}" + ("" if k is None else f"-k{k}")
         d = os.path.join(self.out, "runs", tag)
         spath = os.path.join(d, "summary.json")
-        want = {"ckpt": self.ckpt(method), "limit": self.limit, "k": k}
+        ckpt = self.ckpt(method)
+        want = {"ckpt": ckpt, "fingerprint": fingerprint(ckpt), "limit": self.limit, "k": k}
         if not self.fresh and os.path.exists(spath):
             with open(spath) as f:
                 s = json.load(f)
@@ -69,6 +74,34 @@ class _Runs:
         res.summary["paper_run"] = want
         write_results(res, d)
         return _load_run(d)
+
+
+def _bundled_k(ckpt_dir: str) -> int:
+    """The K an FFAN checkpoint's policy runs with: its policy.json's, else PolicyConfig's."""
+    from ffan_jax.policy import PolicyConfig
+
+    path = os.path.join(ckpt_dir, "policy.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return int(json.load(f).get("iterations", PolicyConfig().iterations))
+    return PolicyConfig().iterations
+
+
+def fingerprint(ckpt_dir: str) -> str:
+    """12 hex digits of the SHA-256 of every file under a checkpoint directory (paths and
+    contents): a cached evaluation is reused only for the very checkpoint it ran, not for a
+    rebundled one at the same path."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for root, dirs, files in os.walk(ckpt_dir):
+        dirs.sort()
+        for name in sorted(files):
+            path = os.path.join(root, name)
+            h.update(os.path.relpath(path, ckpt_dir).encode() + b"\0")
+            with open(path, "rb") as f:
+                h.update(f.read())
+    return h.hexdigest()[:12]
 
 
 def _load_run(d: str) -> dict:

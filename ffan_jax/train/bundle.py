@@ -1,6 +1,7 @@
 """`ffan bundle RUN --out DIR`: copy a trained run's final checkpoints into a small, committable
-checkpoint directory (DIR/{flownet,picknet} for FFAN, DIR/{ffn_flownet,ffn_picknet} for the
-FFN baseline), with each stage's config, metrics and curves.
+checkpoint directory (DIR/{flownet,picknet}, and DIR/align_flownet when the run has one, for
+FFAN; DIR/{ffn_flownet,ffn_picknet} for the FFN baseline), with each stage's config, metrics
+and curves.
 
 Only the latest step of each stage is kept, and only its parameters: the optimizer state (two
 thirds of a training checkpoint, under Adam) is left out, so a bundle evaluates but does not
@@ -51,6 +52,12 @@ def bundle_run(
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {src}/checkpoints")
         found[stage] = (src, step)
+    align = os.path.join(run_dir, "align_flownet")  # FFAN's optional alignment FlowNet
+    if "flownet" in found and os.path.isdir(align):
+        step = _manager(align).latest_step()
+        if step is None or not os.path.exists(os.path.join(align, "config.json")):
+            raise FileNotFoundError(f"{align} holds no trained align_flownet stage")
+        found["align_flownet"] = (align, step)
     policy = None
     if choose_k:  # measured on the run, before anything in out_dir is replaced
         if "flownet" not in found:
@@ -68,7 +75,15 @@ def bundle_run(
         rows = validation_flow_error(flow_dir, choose_k)
         policy = choose_iterations(rows, aligned_only=not rotated)
         if choose_alignment_too:
-            policy.update(choose_alignment(validation_alignment(flow_dir, policy["iterations"])))
+            align_dir = found.get("align_flownet", (None,))[0]
+            policy.update(
+                choose_alignment(
+                    validation_alignment(flow_dir, policy["iterations"], align_dir=align_dir)
+                )
+            )
+    stale = os.path.join(out_dir, "align_flownet")
+    if "flownet" in found and "align_flownet" not in found and os.path.isdir(stale):
+        shutil.rmtree(stale)  # the replaced bundle's: it belongs to another FlowNet
     for stage, (src, step) in found.items():
         dst = os.path.join(out_dir, stage)
         if os.path.exists(dst):

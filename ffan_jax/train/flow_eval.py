@@ -109,26 +109,33 @@ ALIGNMENT_CANDIDATES = (
     {"first_pass": "search", "shape_rounds": 2},
     {"first_pass": "search", "shape_rounds": 2, "search_top": 4},
     {"first_pass": "search", "shape_rounds": 2, "search_place": "box"},
+    {"first_pass": "search", "shape_rounds": 2, "search_place": "edges"},
 )
 
 
 def validation_alignment(
     run_dir: str,
     iterations: int,
-    candidates=ALIGNMENT_CANDIDATES,
+    candidates=None,
     batch_size: int = 8,
     max_samples: int | None = None,
+    align_dir: str | None = None,
 ) -> list[dict]:
     """The policy's estimated alignment (`estimate_alignment`) on the validation split, each
     goal turned by a uniform angle in [-180, 180) deg about its centroid and moved up to 2 cm:
     one row per candidate policy setting with the share of goals whose recovered angle is within
-    2 deg of the true one modulo 90 deg (the square cloth's symmetry) and the median error."""
+    2 deg of the true one modulo 90 deg (the square cloth's symmetry) and the median error.
+    `candidates` defaults to ALIGNMENT_CANDIDATES (looked up at call time). `align_dir`: the
+    run's align_flownet stage, which then runs the first pass (as the policy does with a
+    bundle that has one)."""
     from ffan_jax.align.ransac import RansacConfig, fit_rigid
     from ffan_jax.data.loader import augment_goal
     from ffan_jax.policy import PolicyConfig, estimate_alignment
     from ffan_jax.train.goal_eval import angle_error_deg
 
+    candidates = ALIGNMENT_CANDIDATES if candidates is None else candidates
     model, cfg = load_trained(run_dir, "flownet")
+    first = load_trained(align_dir, "align_flownet")[0] if align_dir else None
     val = load_split(locate_data_dir(cfg["data"]["dir"]), "val")
     n = len(val) if max_samples is None else min(max_samples, len(val))
     rows = []
@@ -138,8 +145,9 @@ def validation_alignment(
         @jax.jit
         def align(g, obs, goal, keys, pcfg=pcfg):
             def one(o, gl, k):
+                first_fn = None if first is None else (lambda a, b: first(g, a[None], b[None])[0])
                 return estimate_alignment(
-                    lambda a, b: model(g, a[None], b[None])[0], o, gl, k, pcfg
+                    lambda a, b: model(g, a[None], b[None])[0], o, gl, k, pcfg, first_fn
                 ).rotation
 
             return jax.vmap(one)(obs, goal, keys)

@@ -119,11 +119,14 @@ def goal_pair_metrics(
     return out
 
 
-def search_alignment_metrics(model, pairs: GoalPairs, edges, k: int, seed: int = 0, **policy):
+def search_alignment_metrics(
+    model, pairs: GoalPairs, edges, k: int, seed: int = 0, first_model=None, **policy
+):
     """The policy's estimated alignment on the hard set (`estimate_alignment`; by default
     `first_pass="search"`, and `shape_rounds` etc. from `policy`): angle error modulo 90 deg with
-    the FlowNet `model` (K = k), one goal at a time. The keys name the first pass, with
-    "_shape" when shape registration refines it."""
+    the FlowNet `model` (K = k), and `first_model` for the first pass when given (a bundle's
+    align_flownet), one goal at a time. The keys name the first pass, with "_shape" when shape
+    registration refines it."""
     from ffan_jax.policy import PolicyConfig, estimate_alignment
 
     policy = {"first_pass": "search", **policy}
@@ -133,9 +136,13 @@ def search_alignment_metrics(model, pairs: GoalPairs, edges, k: int, seed: int =
         nodes=None, senders=jnp.asarray(g1.senders), receivers=jnp.asarray(g1.receivers)
     )
 
+    first = None if first_model is None else (lambda o, g: first_model(g1, o[None], g[None])[0])
+
     @jax.jit
     def one(obs, goal, key):
-        return estimate_alignment(lambda o, g: model(g1, o[None], g[None])[0], obs, goal, key, cfg)
+        return estimate_alignment(
+            lambda o, g: model(g1, o[None], g[None])[0], obs, goal, key, cfg, first
+        )
 
     rots = [
         np.asarray(one(jnp.asarray(o), jnp.asarray(g), jax.random.PRNGKey(seed + i)).rotation)
@@ -158,23 +165,35 @@ def goal_set_flow_error(
     search: bool = False,
     shape_rounds: int = 0,
     search_place: str = "centroid",
+    align_dir: str | None = None,
 ) -> list[dict]:
     """A trained FlowNet stage (a run's or a bundle's `flownet/`) on the goal sets' pairs, one
     row per K of Alg. 1 (`ffan flow-eval`); `search` adds the rotation search's alignment and
     `shape_rounds` > 0 the shape-refined alignment of each first pass asked for; the search
-    puts its candidates by `search_place` (`PolicyConfig.search_place`)."""
+    puts its candidates by `search_place` (`PolicyConfig.search_place`). `align_dir`: an
+    align_flownet stage for the alignment's first pass (as a bundle that has one runs it);
+    the flow errors are always `run_dir`'s."""
     from ffan_jax.policy import iterative_flow
     from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
     model, cfg = load_trained(run_dir, "flownet")
+    first = load_trained(align_dir, "align_flownet")[0] if align_dir else None
     pairs = load_goal_pairs(goals_dir)
     edges = flat_cloth_edges(pairs.grid)
     rows = []
     for k in ks:
         fn = jax.jit(lambda g, o, gl, k=k: iterative_flow(lambda a, b: model(g, a, b), o, gl, k))
-        row = {"iterations": k, **goal_pair_metrics(fn, pairs, edges, ransac=ransac)}
+        row = {
+            "iterations": k,
+            "align_flownet": align_dir,
+            **goal_pair_metrics(fn, pairs, edges, ransac=ransac),
+        }
         if search:
-            row.update(search_alignment_metrics(model, pairs, edges, k, search_place=search_place))
+            row.update(
+                search_alignment_metrics(
+                    model, pairs, edges, k, first_model=first, search_place=search_place
+                )
+            )
         if shape_rounds:
             passes = (["flow"] if ransac else []) + (["search"] if search else [])
             for fp in passes:
@@ -184,6 +203,7 @@ def goal_set_flow_error(
                         pairs,
                         edges,
                         k,
+                        first_model=first,
                         first_pass=fp,
                         shape_rounds=shape_rounds,
                         search_place=search_place,

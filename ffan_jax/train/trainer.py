@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 
@@ -51,14 +52,20 @@ __all__ = [
     "load_trained",
     "make_flownet_step",
     "make_picknet_step",
+    "reuse_stage",
     "save_params",
     "train_stage",
 ]
 
 # FFAN's two stages, then the FabricFlowNet baseline's (`ffan_jax.train.ffn`).
-STAGES = ("flownet", "picknet", "ffn_flownet", "ffn_picknet")
+# "align_flownet" (optional) is FFAN's second FlowNet: the one the policy's alignment (first
+# pass) uses, fine-tuned from "flownet" (`init`) on near-aligned goals.
+STAGES = ("flownet", "align_flownet", "picknet", "ffn_flownet", "ffn_picknet")
 # The FlowNet stage each PickNet stage reads its flow from.
 FLOW_STAGE = {"picknet": "flownet", "ffn_picknet": "ffn_flownet"}
+# Stages that train a FlowNet (all but the PickNets), and FFAN's (3DFlowNet models).
+FLOWNET_STAGES = ("flownet", "align_flownet", "ffn_flownet")
+FFAN_FLOWNETS = ("flownet", "align_flownet")
 
 
 # ---------------------------------------------------------------------------- steps
@@ -152,7 +159,7 @@ def procedural_fraction(fcfg: dict, step: int) -> float:
 
 
 def make_flownet_step(
-    graphdef, tx, cfg: dict, grid: int, mesh: Mesh | None = None, flat=None
+    graphdef, tx, cfg: dict, grid: int, mesh: Mesh | None = None, flat=None, stage="flownet"
 ) -> Callable:
     """The FlowNet train step. With a mesh, the batch is split over its 'data' axis (params
     replicated) and gradients are averaged with pmean; `graph` is then one device's share
@@ -160,8 +167,9 @@ def make_flownet_step(
 
     With flownet.procedural in the config, `flat` is the simulator's flat cloth (N, 3) and each
     batch carries "procedural" (B,): 1 where the sample is to be a procedural fold drawn in
-    the step (`ffan_jax.data.procedural`), 0 for the dataset's sample."""
-    fcfg = cfg["flownet"]
+    the step (`ffan_jax.data.procedural`), 0 for the dataset's sample. `stage` names the
+    config section ("flownet" or "align_flownet")."""
+    fcfg = cfg[stage]
     pcfg = (
         procedural_config(fcfg["procedural"].get("generator")) if fcfg.get("procedural") else None
     )
@@ -202,8 +210,8 @@ def unrolled_flows(model, graph, obs, goal, unroll: int) -> list:
     return out
 
 
-def make_flownet_eval(graphdef, cfg: dict, grid: int) -> Callable:
-    fcfg = cfg["flownet"]
+def make_flownet_eval(graphdef, cfg: dict, grid: int, stage: str = "flownet") -> Callable:
+    fcfg = cfg[stage]
 
     @jax.jit
     def evaluate(params, graph, batch, key):
@@ -330,9 +338,13 @@ def _restore(mgr, step: int, params, opt_state):
 
 
 def _stage_config(cfg: dict, stage: str) -> dict:
+    """The config sections a stage's training depends on: its own, the FlowNet stage a PickNet
+    reads its flow from, and the stage it starts from (`init`)."""
     keep = {"seed", "data", stage}
     if stage in FLOW_STAGE:
         keep.add(FLOW_STAGE[stage])
+    if cfg.get(stage, {}).get("init"):
+        keep.add(cfg[stage]["init"])
     return {k: v for k, v in cfg.items() if k in keep}
 
 
@@ -375,12 +387,63 @@ def load_trained(run_dir: str, stage: str, step: int | None = None):
     step = mgr.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
-    if os.path.isdir(os.path.join(str(mgr.directory), str(step), "params")):
+    if _params_only(mgr, step):
         params = _restore_params(mgr, step, params)  # a bundle: parameters only
     else:
         tx = _optimizer(cfg[stage])
         params, _, _ = _restore(mgr, step, params, tx.init(params))
     return nnx.merge(graphdef, params), cfg
+
+
+def _same_stage_config(have: dict, want: dict) -> bool:
+    """Stage configs equal, the dataset compared by its directory's name (folds-HASH in the
+    cache is keyed by the data config, so the same name under another FFAN_HOME is the same
+    data)."""
+
+    def norm(c):
+        c = json.loads(json.dumps(c))
+        if isinstance(c.get("data"), dict) and c["data"].get("dir"):
+            c["data"]["dir"] = os.path.basename(os.path.normpath(c["data"]["dir"]))
+        return c
+
+    return norm(have) == norm(want)
+
+
+def reuse_stage(src: str, cfg: dict, run_dir: str, stage: str) -> int:
+    """Put the finished stage at `src` (a bundle's or another run's stage directory) into
+    `run_dir` as this config's `stage`, parameters only, so that `train_stage` (resuming) goes
+    on to the next stages without training it again. Its config.json must equal this config's
+    for the stage (`_stage_config`; the dataset by its cache name) and its checkpoint must be
+    the stage's last step. Returns that step."""
+    path = os.path.join(src, "config.json")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no trained stage at {src} (missing config.json)")
+    with open(path) as f:
+        have = json.load(f)
+    want = _stage_config(cfg, stage)
+    if not _same_stage_config(have, want):
+        diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        raise ValueError(
+            f"{src} was trained with another {stage} config (hash {config_hash(have)}, this "
+            f"config's is {config_hash(want)}; differs in {diff}): it cannot stand for this "
+            "run's stage"
+        )
+    step = _manager(src).latest_step()
+    if step is None or step < cfg[stage]["steps"]:
+        raise ValueError(
+            f"{src} is not a finished {stage} stage (step {step} of {cfg[stage]['steps']})"
+        )
+    model, _ = load_trained(src, stage, step)
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(want, f, indent=1, sort_keys=True)
+    for name in ("metrics.jsonl", "curves.png"):
+        if os.path.exists(os.path.join(src, name)):
+            shutil.copy2(os.path.join(src, name), os.path.join(run_dir, name))
+    with open(os.path.join(run_dir, "reused.json"), "w") as f:
+        json.dump({"from": os.path.abspath(src), "step": step}, f, indent=1)
+    save_params(run_dir, step, nnx.split(model)[1])
+    return step
 
 
 def save_params(run_dir: str, step: int, params) -> None:
@@ -390,6 +453,25 @@ def save_params(run_dir: str, step: int, params) -> None:
     mgr.save(step, args=ocp.args.Composite(params=ocp.args.StandardSave(params)))
     mgr.wait_until_finished()
     mgr.close()
+
+
+def _params_only(mgr, step: int) -> bool:
+    """True for a checkpoint of parameters alone (`save_params`: a bundle's)."""
+    return os.path.isdir(os.path.join(str(mgr.directory), str(step), "params"))
+
+
+def _init_params(init: str, init_dir: str | None, stage: str, cfg: dict, params):
+    """The trained parameters of stage `init` (at `init_dir`) to start `stage` from; the two
+    model configs must be equal."""
+    if init_dir is None:
+        raise ValueError(f"{stage} starts from the trained {init} stage: pass init_dir")
+    if cfg[stage].get("model") != cfg[init].get("model"):
+        raise ValueError(
+            f"{stage}.model {cfg[stage].get('model')} must equal {init}.model "
+            f"{cfg[init].get('model')} to start from it"
+        )
+    model, _ = load_trained(init_dir, init)
+    return nnx.split(model)[1]
 
 
 def _restore_params(mgr, step: int, params):
@@ -405,8 +487,8 @@ def _restore_params(mgr, step: int, params):
 
 def _build(stage: str, cfg: dict):
     seed = cfg["seed"]
-    if stage == "flownet":
-        return create_model("flownet", cfg["flownet"]["model"], seed=seed)
+    if stage in FFAN_FLOWNETS:
+        return create_model("flownet", cfg[stage]["model"], seed=seed)
     if stage == "ffn_flownet":
         return create_model("ffn_flownet", cfg["ffn_flownet"]["model"], seed=seed)
     if stage in ("picknet", "ffn_picknet"):
@@ -467,20 +549,23 @@ def train_stage(
     *,
     resume: bool = False,
     flownet_dir: str | None = None,
+    init_dir: str | None = None,
     stop_after: int | None = None,
     progress: bool = True,
 ) -> dict:
     """Train one stage to cfg[stage]["steps"] (or stop early after `stop_after` steps).
 
     A PickNet stage with flow_input "predicted" needs its trained FlowNet stage at
-    `flownet_dir`.
+    `flownet_dir`; a stage with `init` (align_flownet) starts from that trained stage, at
+    `init_dir`. A stage whose run directory holds a finished parameters-only checkpoint
+    (`reuse_stage`) is not trained again.
     Returns the last validation metrics.
     """
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; choose from {list(STAGES)}")
     scfg = cfg[stage]
     _check_run_config(run_dir, cfg, stage, resume)
-    if stage in FLOW_STAGE.values() and procedural_only(scfg):
+    if stage in FLOWNET_STAGES and procedural_only(scfg):
         # Every sample is drawn in the step: no dataset needed (the validation split is used
         # when it exists).
         grid = int(cfg["data"]["grid"])
@@ -504,11 +589,11 @@ def train_stage(
         {"graph": batch_graph(np.zeros((local_bs, train.num_vertices, 3), np.float32), train.edges)}
     )
     flat = None
-    if stage in FLOW_STAGE.values() and scfg.get("procedural"):
+    if stage in FLOWNET_STAGES and scfg.get("procedural"):
         flat = flat_cloth(grid)  # a NumPy constant of the step (not a sharded argument)
-    if stage == "flownet":
-        step_fn = make_flownet_step(graphdef, tx, cfg, grid, mesh, flat)
-        eval_fn = make_flownet_eval(graphdef, cfg, grid)
+    if stage in FFAN_FLOWNETS:
+        step_fn = make_flownet_step(graphdef, tx, cfg, grid, mesh, flat, stage)
+        eval_fn = make_flownet_eval(graphdef, cfg, grid, stage)
     elif stage == "ffn_flownet":
         mix = None
         if flat is not None:  # the same procedural folds as FFAN's, rasterised in the step
@@ -542,9 +627,22 @@ def train_stage(
 
     mgr = _manager(run_dir)
     step, epoch, batch_pos = 0, 0, 0
-    if resume and mgr.latest_step() is not None:
-        params, opt_state, pos = _restore(mgr, mgr.latest_step(), params, opt_state)
+    latest = mgr.latest_step() if resume else None
+    if latest is not None and _params_only(mgr, latest):
+        # A finished stage put here by `reuse_stage` (parameters only): nothing to train.
+        if latest < scfg["steps"]:
+            raise ValueError(
+                f"{run_dir} holds parameters only (no optimizer state) at step {latest} of "
+                f"{scfg['steps']}: it cannot be resumed; use another run directory"
+            )
+        mgr.close()
+        return {"reused_step": latest}
+    if latest is not None:
+        params, opt_state, pos = _restore(mgr, latest, params, opt_state)
         step, epoch, batch_pos = pos["step"], pos["epoch"], pos["batch"]
+    elif scfg.get("init"):
+        params = _init_params(scfg["init"], init_dir, stage, cfg, params)
+        opt_state = tx.init(params)
     params, opt_state, step_graph = replicate((params, opt_state, step_graph), mesh)
     run_key = jax.random.PRNGKey(cfg["seed"])
     log = _Logger(run_dir)
@@ -567,7 +665,7 @@ def train_stage(
     last_val: dict = {}
     t0, n0 = time.perf_counter(), step
     pairs = None
-    if stage == "flownet":  # the goal sets' pairs, when they are of this cloth
+    if stage in FFAN_FLOWNETS:  # the goal sets' pairs, when they are of this cloth
         pairs = _goal_pairs(cfg["data"].get("goals_dir", "datasets/goals"), grid)
         fwd = jax.jit(lambda p, g, o, gl: nnx.merge(graphdef, p)(g, o, gl))
 

@@ -1,0 +1,56 @@
+"""What PickNet's 80% target asks: two oracle pickers on a dataset's splits.
+
+PickNet's accuracy counts an argmax pick within 2 cm of a ground-truth pick. The generator's
+picks are a cloth corner jittered by up to 2 grid cells 90% of the time, uniform otherwise
+(`ffan_jax.data.generate.ActionConfig`), so two oracles bound what simple rules reach:
+- the grid corner nearest a true pick (an oracle that always chooses the right corner);
+- the vertex with the largest ground-truth flow.
+
+Usage: python experiments/tools/pick_ceiling.py [DATA_DIR]   (default: the default config's cache)
+"""
+
+import argparse
+import json
+
+import numpy as np
+
+from ffan_jax.data.loader import load_split
+
+
+def oracle_rates(data_dir: str, split: str) -> dict:
+    ds = load_split(data_dir, split)
+    obs, flow, pv, pick = (np.asarray(ds.arrays[k]) for k in ("obs", "flow", "pick_vertex", "pick"))
+    g = ds.grid
+    corners = np.array([0, g - 1, (g - 1) * g, g * g - 1])
+    corner = maxflow = 0
+    for i in range(len(obs)):
+        true = pick[i][pv[i] >= 0]  # (arms, 3)
+        d = np.linalg.norm(obs[i][corners][:, None] - true[None], axis=-1)
+        corner += d.min() < 0.02
+        v = np.argmax(np.linalg.norm(flow[i][:, :2], axis=-1))
+        maxflow += np.linalg.norm(true - obs[i][v], axis=-1).min() < 0.02
+    n = len(obs)
+    return {
+        "split": split,
+        "samples": n,
+        "corner_oracle_within2cm": corner / n,
+        "max_flow_vertex_within2cm": maxflow / n,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data_dir", nargs="?", default=None)
+    args = ap.parse_args()
+    data_dir = args.data_dir
+    if data_dir is None:
+        from ffan_jax import cache
+        from ffan_jax.train.config import load_config
+
+        data_dir = cache.resolve_data_dir(load_config("default"))["data"]["dir"]
+    for split in ("train", "val"):
+        print(json.dumps(oracle_rates(data_dir, split)))
+
+
+if __name__ == "__main__":
+    main()
