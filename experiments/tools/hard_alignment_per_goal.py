@@ -1,0 +1,68 @@
+"""The hard set's alignment error per goal: the same `estimate_alignment` and RANSAC keys as
+`ffan flow-eval --search --shape-rounds R --search-place P`, with the goals whose recovered
+angle is more than 2 deg off (modulo 90 deg) named.
+
+Usage: python experiments/tools/hard_alignment_per_goal.py CKPT_OR_RUN [--place edges] [--rounds 2]
+(CKPT_OR_RUN holds flownet/ and, when trained, align_flownet/, which then runs the first pass.)
+"""
+
+import argparse
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ffan_jax.data.goals import load_goal_set
+from ffan_jax.eval.closed_loop import single_graph
+from ffan_jax.policy import SEARCH_PLACES, PolicyConfig, estimate_alignment
+from ffan_jax.train.goal_eval import RANSAC, angle_error_deg, load_goal_pairs
+from ffan_jax.train.trainer import flat_cloth_edges, load_trained
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("ckpt")
+    ap.add_argument("--place", choices=SEARCH_PLACES, default="edges")
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--goals", default="datasets/goals")
+    args = ap.parse_args()
+    model, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
+    align_dir = os.path.join(args.ckpt, "align_flownet")
+    first = load_trained(align_dir, "align_flownet")[0] if os.path.isdir(align_dir) else None
+    pairs = load_goal_pairs(args.goals)
+    names = load_goal_set(os.path.join(args.goals, "hard.npz")).names
+    g1 = single_graph(flat_cloth_edges(pairs.grid), pairs.hard_obs.shape[1])
+    cfg = PolicyConfig(
+        iterations=1,
+        ransac=RANSAC,
+        first_pass="search",
+        shape_rounds=args.rounds,
+        search_place=args.place,
+    )
+    first_fn = None if first is None else (lambda o, g: first(g1, o[None], g[None])[0])
+
+    @jax.jit
+    def one(o, g, k):
+        flow_fn = lambda a, b: model(g1, a[None], b[None])[0]  # noqa: E731
+        return estimate_alignment(flow_fn, o, g, k, cfg, first_fn).rotation
+
+    rots = [
+        np.asarray(one(jnp.asarray(o), jnp.asarray(g), jax.random.PRNGKey(i)))
+        for i, (o, g) in enumerate(zip(pairs.hard_obs, pairs.hard_goal, strict=True))
+    ]
+    err = np.abs(angle_error_deg(np.stack(rots), pairs.hard_deg))
+    out = {
+        "align_flownet": first is not None,
+        "within2_pct": float(100.0 * np.mean(err <= 2.0)),
+        "median_deg": float(np.median(err)),
+        "off_by_more_than_2_deg": {
+            n: round(float(e), 1) for n, e in zip(names, err, strict=True) if e > 2.0
+        },
+    }
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
