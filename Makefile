@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: bench-procedural bench-ffn paper train-ffn ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard clean
+.PHONY: bench-procedural bench-ffn paper train-ffn train-ffn-procedural ablation-aligned-flow sim-sweep setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -16,12 +16,15 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The default (fast) suite and ruff. pytest exit code 5 (no tests collected) fails the target.
+# TEST_WORKERS pytest-xdist processes (a test file's tests share one), which share one XLA
+# compilation cache (tests/conftest.py).
+TEST_WORKERS ?= 2
 test: setup
 	$(BIN)/ruff check ffan_jax tests
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-slow: setup
-	$(BIN)/pytest -q -m slow
+	$(BIN)/pytest -q -m slow -n $(TEST_WORKERS) --dist loadfile
 
 lint: setup
 	$(BIN)/ruff check ffan_jax tests
@@ -100,6 +103,15 @@ train-ffn: setup
 	$(BIN)/ffan train --config ffn --resume --host-devices 2
 	$(BIN)/ffan plot-train runs/ffn
 	$(BIN)/ffan bundle runs/ffn --out checkpoints/ffn
+
+# The FFN variant offered FFAN's data (checkpoints/ffn_procedural, paper method ffn-procedural):
+# FFN's FlowNet on make train's procedural folds, its PickNet on make train's cached dataset
+# (generated here when missing). About 75 min on 2 cores.
+train-ffn-procedural: setup
+	$(BIN)/ffan data generate --config default
+	$(BIN)/ffan train --config ffn_procedural --resume --host-devices 2
+	$(BIN)/ffan plot-train runs/ffn_procedural
+	$(BIN)/ffan bundle runs/ffn_procedural --out checkpoints/ffn_procedural
 
 # The paper's experiments (experiments/paper.py) with the bundled checkpoints: results/paper/
 # gets each table (.md) and plot (.png). Fig. 6 needs the validation split of the dataset the

@@ -12,20 +12,37 @@ def get_config() -> dict:
     return {
         "ckpt": "checkpoints/ffan",
         "ffn_ckpt": "checkpoints/ffn",
+        # FFN trained on FFAN's procedural folds too (experiments/ffn_procedural.py): the fair
+        # comparison's second FFN variant, "ffn-procedural".
+        "ffn_procedural_ckpt": "checkpoints/ffn_procedural",
         "goals_dir": "datasets/goals",
         "experiments": {
             # Table I: aligned goals, FFN against FFAN without alignment, particle distance.
-            "table1": {"runs": [("aligned", "ffn", None), ("aligned", "ffan-noalign", None)]},
-            # Fig. 5: FFN, FFAN and FFAN-GT on the four single-step sets, both metrics.
+            "table1": {
+                "runs": [
+                    ("aligned", "ffn", None),
+                    ("aligned", "ffn-procedural", None),
+                    ("aligned", "ffan-noalign", None),
+                ]
+            },
+            # Fig. 5: FFN (both variants), FFAN and FFAN-GT on the single-step sets, both metrics.
             "fig5": {
-                "runs": [(s, m, None) for s in SINGLE_STEP for m in ("ffn", "ffan", "ffan-gt")]
+                "runs": [
+                    (s, m, None)
+                    for s in SINGLE_STEP
+                    for m in ("ffn", "ffn-procedural", "ffan", "ffan-gt")
+                ]
             },
             # Table II: FFAN with one FlowNet pass (K=1) against Alg. 1's K=3.
             "table2": {"runs": [(s, "ffan", k) for s in SINGLE_STEP for k in (1, 3)]},
             # Fig. 6: validation flow error against K (no simulator; needs the val split).
             "fig6": {"iterations": [1, 2, 3, 4]},
             # Multi-step goals, one action per sub-goal.
-            "multistep": {"runs": [("multistep", m, None) for m in ("ffn", "ffan", "ffan-gt")]},
+            "multistep": {
+                "runs": [
+                    ("multistep", m, None) for m in ("ffn", "ffn-procedural", "ffan", "ffan-gt")
+                ]
+            },
             # Fig. 1-style pictures: start, goal, FFN's and FFAN's results on medium goals.
             "qualitative": {
                 "runs": [("medium", "ffn", None), ("medium", "ffan", None)],

@@ -92,6 +92,7 @@ def _cmd_bench(args) -> None:
             bench_policy(
                 ckpt=args.ckpt,
                 repeats=args.repeats if args.repeats != 3 else 20,
+                batch=args.policy_batch,
                 first_pass=args.first_pass,
                 shape_rounds=args.shape_rounds,
                 search_place=args.search_place,
@@ -220,7 +221,7 @@ def _cmd_paper(args) -> None:
     from ffan_jax.train.config import load_config
 
     cfg = load_config(args.config)
-    for key in ("ckpt", "ffn_ckpt", "goals_dir"):
+    for key in ("ckpt", "ffn_ckpt", "ffn_procedural_ckpt", "goals_dir"):
         if getattr(args, key) is not None:
             cfg[key] = getattr(args, key)
     names = list(EXPERIMENTS) if args.name == "all" else args.name.split(",")
@@ -569,6 +570,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_alignment_args(b, "policy: ")
     b.add_argument("--batch-size", type=int, default=1024, help="procedural: samples per call")
     b.add_argument(
+        "--policy-batch",
+        type=int,
+        default=16,
+        help="policy: scenes per batched call (vmap, lax.map); 0 = the single call only",
+    )
+    b.add_argument(
         "--rotate-fraction",
         type=float,
         default=None,
@@ -761,6 +768,11 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--out", default="results/paper")
     pp.add_argument("--ckpt", default=None, help="FFAN checkpoint (default from the config)")
     pp.add_argument("--ffn-ckpt", default=None, help="FFN checkpoint (default from the config)")
+    pp.add_argument(
+        "--ffn-procedural-ckpt",
+        default=None,
+        help="FFN trained on procedural folds too, method ffn-procedural (default from the config)",
+    )
     pp.add_argument("--goals-dir", default=None)
     pp.add_argument("--workers", type=int, default=None, help="simulator processes (all cores)")
     pp.add_argument("--limit", type=int, default=None, help="only the first N goals of each set")

@@ -1,9 +1,33 @@
 import os
+import tempfile
 
-import numpy as np
-import pytest
+# A persistent XLA compilation cache shared by every process of a test run (the xdist workers
+# and the CLI subprocesses tests start, which inherit the environment): a program compiles
+# once per machine instead of once per process or per fresh closure. Set before JAX is
+# imported; an existing JAX_COMPILATION_CACHE_DIR is kept.
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR",
+    os.path.join(tempfile.gettempdir(), f"ffan_jax-test-xla-cache-{os.getuid()}"),
+)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-from ffan_jax.sim import ClothConfig, ClothSim
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+# The same for this process, should a plugin have imported JAX first.
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs",
+    float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+)
+jax.config.update(
+    "jax_persistent_cache_min_entry_size_bytes",
+    int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]),
+)
+
+from ffan_jax.sim import ClothConfig, ClothSim  # noqa: E402
 
 
 @pytest.fixture(scope="session")

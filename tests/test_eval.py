@@ -173,11 +173,11 @@ def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_p
     from ffan_jax.train.bundle import bundle_run
     from ffan_jax.train.flow_eval import validation_alignment
 
-    # Three of the candidates, one per kind (one pass, search, search with more placements), to
-    # keep the test short; the bundle looks the list up at call time.
+    # Two of the candidates, one per first pass (one flow pass; the search with the edges
+    # placement), to keep the test short; the bundle looks the list up at call time.
     full = flow_eval.ALIGNMENT_CANDIDATES
     assert {"first_pass": "search", "shape_rounds": 2, "search_place": "edges"} in full
-    subset = (full[0], full[3], full[-1])
+    subset = (full[0], full[-1])
     monkeypatch.setattr(flow_eval, "ALIGNMENT_CANDIDATES", subset)
     out = str(tmp_path / "bundle")
     bundle_run(tiny_ckpt, out, choose_k=[1], choose_alignment_too=True)

@@ -11,9 +11,15 @@ from ffan_jax.train.config import load_config
 
 
 @pytest.fixture()
-def paper_cfg(tiny_ckpt, tiny_ffn_ckpt, tiny_goals):
+def paper_cfg(tiny_ckpt, tiny_ffn_ckpt, tiny_goals, tmp_path_factory):
     cfg = load_config("paper")
-    cfg.update(ckpt=tiny_ckpt, ffn_ckpt=tiny_ffn_ckpt, goals_dir=tiny_goals)
+    # The FFN variant trained on procedural folds too ("ffn-procedural") gets a copy of the
+    # tiny FFN checkpoint, a directory of its own.
+    proc = str(tmp_path_factory.mktemp("ffn_procedural") / "ckpt")
+    shutil.copytree(tiny_ffn_ckpt, proc)
+    cfg.update(
+        ckpt=tiny_ckpt, ffn_ckpt=tiny_ffn_ckpt, ffn_procedural_ckpt=proc, goals_dir=tiny_goals
+    )
     # The tiny goal dirs hold aligned, hard and multistep.
     cfg["experiments"]["fig5"]["runs"] = [
         (s, m, None) for s in ("aligned", "hard") for m in ("ffn", "ffan", "ffan-gt")
@@ -34,6 +40,12 @@ def test_paper_experiments_write_tables_and_plots(paper_cfg, tmp_path):
             assert os.path.getsize(res["figure"]) > 1000
     text = open(os.path.join(out, "table1.md")).read()
     assert "FFN" in text and "FFAN w/o alignment" in text and "4.26" in text
+    # Both FFN variants, each evaluated as the FFN baseline with its own checkpoint.
+    assert "| FFN + procedural folds |" in text
+    proc = json.load(open(os.path.join(out, "runs", "aligned-ffn-procedural", "summary.json")))
+    assert proc["method"] == "ffn"
+    assert proc["paper_run"]["ckpt"] == paper_cfg["ffn_procedural_ckpt"]
+    assert "FFN + procedural folds" in open(os.path.join(out, "multistep.md")).read()
     assert "K=1" in open(os.path.join(out, "table2.md")).read()
     # Shared evaluations are cached: fig5's aligned FFN run is table1's.
     s = json.load(open(os.path.join(out, "runs", "aligned-ffn", "summary.json")))
@@ -49,8 +61,11 @@ def test_paper_experiments_write_tables_and_plots(paper_cfg, tmp_path):
     paper_cfg["ffn_ckpt"] = copy
     run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
     mtime = os.path.getmtime(summary)
+    with open(os.path.join(copy, "README.md"), "w") as f:
+        f.write("notes\n")  # documentation does not change what is evaluated
+    assert fingerprint(copy) == fingerprint(ffn)
     with open(os.path.join(copy, "policy.json"), "w") as f:
-        json.dump({}, f)  # any file changes the fingerprint
+        json.dump({}, f)  # any other file changes the fingerprint
     assert fingerprint(copy) != fingerprint(ffn)
     run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
     assert os.path.getmtime(summary) > mtime
@@ -59,6 +74,14 @@ def test_paper_experiments_write_tables_and_plots(paper_cfg, tmp_path):
 def test_paper_errors(paper_cfg, tmp_path):
     with pytest.raises(ValueError, match="unknown experiment"):
         run_experiment("table9", paper_cfg, str(tmp_path))
+    saved = paper_cfg["ffn_procedural_ckpt"]
+    paper_cfg["ffn_procedural_ckpt"] = str(tmp_path / "missing")
+    with pytest.raises(FileNotFoundError, match="ffn_procedural_ckpt"):
+        run_experiment("table1", paper_cfg, str(tmp_path))
+    del paper_cfg["ffn_procedural_ckpt"]
+    with pytest.raises(KeyError, match="ffn_procedural_ckpt"):
+        run_experiment("multistep", paper_cfg, str(tmp_path))
+    paper_cfg["ffn_procedural_ckpt"] = saved
     paper_cfg["ffn_ckpt"] = str(tmp_path / "missing")
     with pytest.raises(FileNotFoundError, match="not found"):
         run_experiment("table1", paper_cfg, str(tmp_path))

@@ -50,6 +50,7 @@ def _train(tiny_data, run, devices, lr=1e-4):
     return losses("flownet"), losses("picknet")
 
 
+@pytest.mark.slow
 def test_four_devices_match_one(tiny_data, tmp_path):
     one, four = str(tmp_path / "one"), str(tmp_path / "four")
     f1, p1 = _train(tiny_data, one, 1)
@@ -92,6 +93,7 @@ def test_batch_rule_and_errors():
     apply_overrides(cfg, [])  # unchanged config still composes
 
 
+@pytest.mark.slow
 def test_scaling_bench_runs_and_plots(tmp_path):
     import json
 
@@ -115,6 +117,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_match_one(tiny_data, tmp_path):
     """Multi-host on one machine: 2 processes joined by jax.distributed (gloo on CPU)."""
     cmd = [sys.executable, "-m", "ffan_jax.cli", "train", "--config", "test", "--stage", "flownet"]

@@ -329,3 +329,17 @@ def test_cli_search_places_match_the_policy():
     from ffan_jax import cli, policy
 
     assert tuple(cli.SEARCH_PLACES) == policy.SEARCH_PLACES
+
+
+def test_policy_bench_times_the_single_call_alone_when_asked():
+    """`ffan bench policy --policy-batch 0`: the single jitted call only (a search with many
+    candidates under vmap would multiply its memory by the batch); bad sizes raise."""
+    from ffan_jax.eval.bench import bench_policy
+
+    res = bench_policy(hypotheses=64, batch=0, repeats=2)
+    assert res["call_ms_median"] > 0 and len(res["call_ms_all"]) == 2
+    assert res["batch_ms_median"] is None and res["map_scenes_per_second"] is None
+    assert res["scenes_per_second_single"] == pytest.approx(1e3 / res["call_ms_median"])
+    for bad in ({"batch": -1}, {"repeats": 0}):
+        with pytest.raises(ValueError, match="need batch"):
+            bench_policy(hypotheses=64, **bad)

@@ -2,6 +2,7 @@
 parameters, and every command fails with a one-line reason (no traceback) on bad input."""
 
 import glob
+import json
 import os
 import random
 import signal
@@ -55,6 +56,14 @@ def test_training_killed_at_a_random_moment_resumes_exactly(tiny_data, tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
     for a, b in zip(_params(full), _params(killed), strict=True):
         np.testing.assert_array_equal(a, b)
+
+    # The log reads as one run: the rows the killed run wrote after its last checkpoint are
+    # dropped on resume, so the training rows are the uninterrupted run's, step for step.
+    def train_rows(run):
+        rows = [json.loads(x) for x in open(os.path.join(run, "flownet", "metrics.jsonl"))]
+        return [(r["step"], r["loss"]) for r in rows if r["kind"] == "train"]
+
+    assert train_rows(killed) == train_rows(full)
 
 
 def _run(args):

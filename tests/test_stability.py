@@ -17,6 +17,7 @@ def _check(res, n):
     assert res["diverged"] == 0, res["diverged_reasons"]
 
 
+@pytest.mark.slow
 def test_short_sweep_default_resolution():
     _check(stability_sweep(6, grid=25, workers=1, actions_per_episode=3), 6)
     with pytest.raises(ValueError, match="actions"):

@@ -133,6 +133,7 @@ def test_train_resume_and_round_trip(cfg, tmp_path):
     assert main(["plot-train", full, "--compare", "flow_error_mm"]) == 2  # and --out
 
 
+@pytest.mark.slow
 def test_overfit_one_batch(cfg, tmp_path):
     """FlowNet fits 4 fixed samples to under 12 mm mean flow error (about 110 mm untrained), and
     PickNet (on ground-truth

@@ -4,7 +4,9 @@ PickNet's accuracy counts an argmax pick within 2 cm of a ground-truth pick. The
 picks are a cloth corner jittered by up to 2 grid cells 90% of the time, uniform otherwise
 (`ffan_jax.data.generate.ActionConfig`), so two oracles bound what simple rules reach:
 - the grid corner nearest a true pick (an oracle that always chooses the right corner);
-- the vertex with the largest ground-truth flow.
+- the vertex with the largest ground-truth flow;
+and one rule that needs no pick label, only the flow: the grid corner (of the 4) whose
+ground-truth flow is largest.
 
 Usage: python experiments/tools/pick_ceiling.py [DATA_DIR]   (default: the default config's cache)
 """
@@ -22,19 +24,22 @@ def oracle_rates(data_dir: str, split: str) -> dict:
     obs, flow, pv, pick = (np.asarray(ds.arrays[k]) for k in ("obs", "flow", "pick_vertex", "pick"))
     g = ds.grid
     corners = np.array([0, g - 1, (g - 1) * g, g * g - 1])
-    corner = maxflow = 0
+    corner = maxflow = maxflow_corner = 0
     for i in range(len(obs)):
         true = pick[i][pv[i] >= 0]  # (arms, 3)
         d = np.linalg.norm(obs[i][corners][:, None] - true[None], axis=-1)
         corner += d.min() < 0.02
         v = np.argmax(np.linalg.norm(flow[i][:, :2], axis=-1))
         maxflow += np.linalg.norm(true - obs[i][v], axis=-1).min() < 0.02
+        c = corners[np.argmax(np.linalg.norm(flow[i][corners, :2], axis=-1))]
+        maxflow_corner += np.linalg.norm(true - obs[i][c], axis=-1).min() < 0.02
     n = len(obs)
     return {
         "split": split,
         "samples": n,
         "corner_oracle_within2cm": corner / n,
         "max_flow_vertex_within2cm": maxflow / n,
+        "max_flow_corner_within2cm": maxflow_corner / n,
     }
 
 

@@ -59,7 +59,11 @@ def bench_policy(
     search_place: str | None = None,
 ) -> dict:
     """iterations, first_pass, shape_rounds, search_place: None = the checkpoint's policy.json
-    (or the PolicyConfig defaults, K = 3, with random weights)."""
+    (or the PolicyConfig defaults, K = 3, with random weights). batch: scenes per batched call
+    (`vmap` and `lax.map`); 0 times the single call alone (a search with many candidates under
+    `vmap` multiplies its memory by the batch)."""
+    if batch < 0 or repeats < 1:
+        raise ValueError(f"need batch >= 0 and repeats >= 1, got {batch} and {repeats}")
     rc = RansacConfig(hypotheses=hypotheses, in_plane=True)
     over = {
         k: v
@@ -107,17 +111,31 @@ def bench_policy(
     t1 = time_it(
         one, lambda i: (params, obs[i % len(obs)], goal[i % len(obs)], graph, jax.random.key(i))
     )
-    tb = time_it(
-        many,
-        lambda i: (params, obs[idx], goal[idx], graph, jax.random.split(jax.random.key(i), batch)),
-    )
-    tm = time_it(
-        mapped,
-        lambda i: (params, obs[idx], goal[idx], graph, jax.random.split(jax.random.key(i), batch)),
-    )
     ms1 = 1e3 * statistics.median(t1)
-    msb = 1e3 * statistics.median(tb)
-    msm = 1e3 * statistics.median(tm)
+    msb = msm = None
+    if batch:
+        tb = time_it(
+            many,
+            lambda i: (
+                params,
+                obs[idx],
+                goal[idx],
+                graph,
+                jax.random.split(jax.random.key(i), batch),
+            ),
+        )
+        tm = time_it(
+            mapped,
+            lambda i: (
+                params,
+                obs[idx],
+                goal[idx],
+                graph,
+                jax.random.split(jax.random.key(i), batch),
+            ),
+        )
+        msb = 1e3 * statistics.median(tb)
+        msm = 1e3 * statistics.median(tm)
     return {
         "grid": gs.grid,
         "nodes": n,
@@ -132,9 +150,9 @@ def bench_policy(
         "target_ms": 100.0,
         "batch": batch,
         "batch_ms_median": msb,
-        "scenes_per_second": batch / (msb / 1e3),
+        "scenes_per_second": batch / (msb / 1e3) if batch else None,
         "map_batch_ms_median": msm,
-        "map_scenes_per_second": batch / (msm / 1e3),
+        "map_scenes_per_second": batch / (msm / 1e3) if batch else None,
         "scenes_per_second_single": 1e3 / ms1,
         "weights": ckpt or "random (default architecture)",
         "device": jax.devices()[0].platform,

@@ -22,6 +22,7 @@ __all__ = ["EXPERIMENTS", "run_experiment"]
 EXPERIMENTS = ("table1", "fig5", "table2", "fig6", "multistep", "qualitative")
 LABELS = {
     "ffn": "FFN",
+    "ffn-procedural": "FFN + procedural folds",
     "ffan": "FFAN",
     "ffan-gt": "FFAN-GT",
     "ffan-noalign": "FFAN w/o alignment",
@@ -36,12 +37,12 @@ class _Runs:
         self.workers, self.limit, self.fresh, self.progress = workers, limit, fresh, progress
 
     def ckpt(self, method: str) -> str:
-        return self.cfg["ffn_ckpt"] if method == "ffn" else self.cfg["ckpt"]
+        return self.cfg[CKPT_KEYS.get(method, "ckpt")]
 
     def get(self, set_name: str, method: str, k: int | None) -> dict:
         """(summary, per-goal rows, achieved (G, N, 3)) of one evaluation. A K equal to the
         checkpoint's own (its policy.json's) is the same policy as no K: one run serves both."""
-        if k is not None and method != "ffn" and k == _bundled_k(self.ckpt(method)):
+        if k is not None and _evaluated_as(method) != "ffn" and k == _bundled_k(self.ckpt(method)):
             k = None
         tag = f"{set_name}-{method}" + ("" if k is None else f"-k{k}")
         d = os.path.join(self.out, "runs", tag)
@@ -62,7 +63,7 @@ class _Runs:
         res = evaluate(
             set_name,
             self.ckpt(method),
-            method,
+            _evaluated_as(method),
             goals_dir=self.cfg["goals_dir"],
             workers=self.workers,
             limit=self.limit,
@@ -74,6 +75,16 @@ class _Runs:
         res.summary["paper_run"] = want
         write_results(res, d)
         return _load_run(d)
+
+
+# The config key of each method's checkpoint; the FFAN methods use "ckpt".
+CKPT_KEYS = {"ffn": "ffn_ckpt", "ffn-procedural": "ffn_procedural_ckpt"}
+
+
+def _evaluated_as(method: str) -> str:
+    """The `ffan eval` method a paper method runs: "ffn-procedural" is the FFN baseline with
+    the checkpoint trained on FFAN's procedural folds too (experiments/ffn_procedural.py)."""
+    return "ffn" if method == "ffn-procedural" else method
 
 
 def _bundled_k(ckpt_dir: str) -> int:
@@ -89,14 +100,17 @@ def _bundled_k(ckpt_dir: str) -> int:
 
 def fingerprint(ckpt_dir: str) -> str:
     """12 hex digits of the SHA-256 of every file under a checkpoint directory (paths and
-    contents): a cached evaluation is reused only for the very checkpoint it ran, not for a
-    rebundled one at the same path."""
+    contents) but its Markdown notes (*.md, which document it and change no evaluation): a
+    cached evaluation is reused only for the very checkpoint it ran, not for a rebundled one at
+    the same path."""
     import hashlib
 
     h = hashlib.sha256()
     for root, dirs, files in os.walk(ckpt_dir):
         dirs.sort()
         for name in sorted(files):
+            if name.endswith(".md"):
+                continue
             path = os.path.join(root, name)
             h.update(os.path.relpath(path, ckpt_dir).encode() + b"\0")
             with open(path, "rb") as f:
@@ -321,13 +335,19 @@ def run_experiment(
     """Run one experiment of `cfg` (experiments/paper.py); returns {"text", "table", "figure"}."""
     if name not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {name!r}; choose from {list(EXPERIMENTS)} or all")
-    for key in ("ckpt", "ffn_ckpt"):
+    spec = cfg["experiments"][name]
+    keys = {"ckpt", "ffn_ckpt"} | {
+        CKPT_KEYS[m] for _, m, _ in spec.get("runs", ()) if m in CKPT_KEYS
+    }
+    for key in sorted(keys):
+        if key not in cfg:
+            raise KeyError(f"the paper config has no {key!r}, which {name} needs")
         if not os.path.isdir(cfg[key]):
-            raise FileNotFoundError(f"checkpoint directory {cfg[key]} not found")
+            raise FileNotFoundError(f"checkpoint directory {cfg[key]} ({key}) not found")
     os.makedirs(out, exist_ok=True)
     runs = _Runs(cfg, out, workers=workers, limit=limit, fresh=fresh, progress=progress)
     png = os.path.join(out, f"{name}.png")
-    text, fig = _FUNCS[name](cfg["experiments"][name], runs, cfg, png)
+    text, fig = _FUNCS[name](spec, runs, cfg, png)
     md = os.path.join(out, f"{name}.md")
     with open(md, "w") as f:
         f.write(text + "\n")

@@ -516,8 +516,28 @@ def _optimizer(scfg: dict):
 
 # ---------------------------------------------------------------------------- loop
 class _Logger:
-    def __init__(self, run_dir: str):
+    """RUN/metrics.jsonl (and TensorBoard when installed). `keep_through`: the step the run
+    restarts from, a restored checkpoint's; the rows logged after it by the run that stopped
+    (and a line cut short by a kill) are dropped, so that a resumed run's log reads as one
+    uninterrupted run. None: a fresh start, which drops every row of an earlier attempt."""
+
+    def __init__(self, run_dir: str, keep_through: int | None = None):
         self.path = os.path.join(run_dir, "metrics.jsonl")
+        if jax.process_index() == 0 and os.path.exists(self.path):
+            kept = []
+            if keep_through is not None:
+                with open(self.path) as f:
+                    for line in f:
+                        try:
+                            row = json.loads(line)
+                        except json.JSONDecodeError:
+                            continue
+                        if row.get("step", 0) <= keep_through:
+                            kept.append(line if line.endswith("\n") else line + "\n")
+            tmp = self.path + ".tmp"
+            with open(tmp, "w") as f:
+                f.writelines(kept)
+            os.replace(tmp, self.path)
         self.tb = None
         try:  # TensorBoard when installed; the JSONL log is always written
             from tensorboardX import SummaryWriter
@@ -645,7 +665,7 @@ def train_stage(
         opt_state = tx.init(params)
     params, opt_state, step_graph = replicate((params, opt_state, step_graph), mesh)
     run_key = jax.random.PRNGKey(cfg["seed"])
-    log = _Logger(run_dir)
+    log = _Logger(run_dir, keep_through=None if latest is None else step)
     # What this run trained on: a run started on a partly generated dataset says so.
     log.write(
         step,
