@@ -114,28 +114,12 @@ def bench_policy(
     ms1 = 1e3 * statistics.median(t1)
     msb = msm = None
     if batch:
-        tb = time_it(
-            many,
-            lambda i: (
-                params,
-                obs[idx],
-                goal[idx],
-                graph,
-                jax.random.split(jax.random.key(i), batch),
-            ),
-        )
-        tm = time_it(
-            mapped,
-            lambda i: (
-                params,
-                obs[idx],
-                goal[idx],
-                graph,
-                jax.random.split(jax.random.key(i), batch),
-            ),
-        )
-        msb = 1e3 * statistics.median(tb)
-        msm = 1e3 * statistics.median(tm)
+
+        def batch_args(i):
+            return params, obs[idx], goal[idx], graph, jax.random.split(jax.random.key(i), batch)
+
+        msb = 1e3 * statistics.median(time_it(many, batch_args))
+        msm = 1e3 * statistics.median(time_it(mapped, batch_args))
     return {
         "grid": gs.grid,
         "nodes": n,
