@@ -194,7 +194,9 @@ def test_flownet_learns_folds_from_procedural_data_alone(tmp_path):
     """The default FlowNet (the paper's architecture, experiments/procedural.py), trained for
     400 steps of batch 8 on procedural folds only, beats zero flow on the committed simulator
     goal set by a wide margin: at most 0.75 x the zero-flow error (21.7 mm). A 600-step run
-    measured 13.83 mm at its step 400 and 11.24 mm (0.52 x) at its end."""
+    (`ffan train --config procedural --stage flownet --run-dir DIR --set flownet.steps=600
+    --set flownet.warmup_steps=100 --set flownet.eval_every=100`) measured 13.83 mm at its
+    step 400 and 11.24 mm (0.52 x) at its end."""
     cfg = apply_overrides(
         load_config(os.path.join(ROOT, "experiments", "procedural.py")),
         ["flownet.steps=400", "flownet.warmup_steps=100", "flownet.eval_every=400"],
