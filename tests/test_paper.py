@@ -79,7 +79,7 @@ def test_paper_errors(paper_cfg, tmp_path):
     with pytest.raises(FileNotFoundError, match="ffn_procedural_ckpt"):
         run_experiment("table1", paper_cfg, str(tmp_path))
     del paper_cfg["ffn_procedural_ckpt"]
-    with pytest.raises(KeyError, match="ffn_procedural_ckpt"):
+    with pytest.raises(ValueError, match="ffn_procedural_ckpt"):
         run_experiment("multistep", paper_cfg, str(tmp_path))
     paper_cfg["ffn_procedural_ckpt"] = saved
     paper_cfg["ffn_ckpt"] = str(tmp_path / "missing")

@@ -341,7 +341,7 @@ def run_experiment(
     }
     for key in sorted(keys):
         if key not in cfg:
-            raise KeyError(f"the paper config has no {key!r}, which {name} needs")
+            raise ValueError(f"the paper config has no {key!r}, which {name} needs")
         if not os.path.isdir(cfg[key]):
             raise FileNotFoundError(f"checkpoint directory {cfg[key]} ({key}) not found")
     os.makedirs(out, exist_ok=True)
