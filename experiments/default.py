@@ -1,4 +1,5 @@
-"""The default FFAN experiment (`make train`), sized to finish within 2 h on a 2-core CPU:
+"""The default FFAN experiment (`make train`), sized for 2 h on a 2-core CPU (115 min
+on one machine, about 165 min projected on a slower one; docs/models.md, "The default run"):
 
 1. a small simulator dataset in the cache (`data.dir: "cache"`, i.e.
    `$FFAN_HOME/datasets/folds-HASH`; 200 / 20 / 20 episodes of 3-5 random actions);
@@ -78,6 +79,9 @@ def get_config() -> dict:
         "picknet": {
             "model": {"width": 64, "heads": 4},
             "batch_size": 8,
+            # 1e-4: at 1e-3 (a controlled 8,000-step A/B) the second pick was better on
+            # validation and the first worse, and the aligned set's closed loop worse
+            # (docs/models.md, "PickNet").
             "lr": 1e-4,
             "warmup_steps": 200,
             "steps": 8000,

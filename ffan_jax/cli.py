@@ -483,16 +483,21 @@ def _add_alignment_args(parser, what: str) -> None:
 
 
 def _link(link: str, target: str) -> None:
-    """Point the symlink `link` at `target` (a real directory there is left alone)."""
+    """Point the symlink `link` at `target` (a real directory there is left alone). The new
+    link is made beside it and renamed over it, so two runs of one config name started
+    together (two A/B arms) do not fail on each other's link: the last one started wins."""
     if os.path.islink(link):
         if os.readlink(link) == target:
             return
-        os.remove(link)
     elif os.path.exists(link):
         print(f"ffan: {link} is a directory, not a link; left as it is", file=sys.stderr)
         return
     os.makedirs(os.path.dirname(link) or ".", exist_ok=True)
-    os.symlink(target, link)
+    tmp = f"{link}.{os.getpid()}.tmp"
+    if os.path.lexists(tmp):
+        os.remove(tmp)
+    os.symlink(target, tmp)
+    os.replace(tmp, link)
 
 
 def _cmd_plot_train(args) -> None:

@@ -39,3 +39,45 @@ def test_unknown_subcommand_exits_nonzero():
     with pytest.raises(SystemExit) as e:
         main(["no-such-command"])
     assert e.value.code != 0
+
+
+def test_run_link_replaced_atomically_and_directory_kept(tmp_path, capsys):
+    """runs/NAME: a stale link (another arm's) is replaced, a racing arm's link already there
+    is no error, and a real directory is left alone."""
+    import os
+
+    from ffan_jax.cli import _link
+
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    os.makedirs(a)
+    os.makedirs(b)
+    link = str(tmp_path / "runs" / "x")
+    _link(link, a)
+    assert os.readlink(link) == a
+    _link(link, b)  # another run of the same name: the link now points at it
+    assert os.readlink(link) == b
+    _link(link, b)
+    assert os.readlink(link) == b and sorted(os.listdir(tmp_path / "runs")) == ["x"]
+    real = str(tmp_path / "runs" / "y")
+    os.makedirs(real)
+    _link(real, a)
+    assert os.path.isdir(real) and not os.path.islink(real)
+    assert "is a directory, not a link" in capsys.readouterr().err
+
+
+def test_run_link_race_with_another_arm(tmp_path, monkeypatch):
+    """Another arm creates runs/NAME between this run's check and its link: no FileExistsError."""
+    import os
+
+    from ffan_jax import cli
+
+    a, b = str(tmp_path / "a"), str(tmp_path / "b")
+    os.makedirs(a)
+    os.makedirs(b)
+    link = str(tmp_path / "x")
+    os.symlink(a, link)  # made by the other arm after this one looked
+    monkeypatch.setattr(cli.os.path, "islink", lambda p: False)
+    monkeypatch.setattr(cli.os.path, "exists", lambda p: False)
+    cli._link(link, b)
+    monkeypatch.undo()
+    assert os.readlink(link) == b

@@ -1,0 +1,62 @@
+"""Validation curves of training runs side by side (a controlled A/B: one config field
+different), from each run's `STAGE/metrics.jsonl`.
+
+Usage: python experiments/tools/plot_ab.py --stage picknet --metrics loss,pick1_accuracy \
+           --out docs/figures/ab.png LABEL=RUN_DIR [LABEL=RUN_DIR ...]
+"""
+
+import argparse
+import json
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def val_rows(run_dir: str, stage: str) -> list[dict]:
+    path = os.path.join(run_dir, stage, "metrics.jsonl")
+    rows = []
+    with open(path) as f:
+        for line in f:
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut short by a kill
+            if r.get("kind") == "val":
+                rows.append(r)
+    if not rows:
+        raise SystemExit(f"{path} has no validation rows")
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="LABEL=RUN_DIR")
+    ap.add_argument("--stage", default="picknet")
+    ap.add_argument("--metrics", default="loss")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args()
+    metrics = args.metrics.split(",")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
+    for spec in args.runs:
+        label, _, run_dir = spec.partition("=")
+        if not run_dir:
+            raise SystemExit(f"expected LABEL=RUN_DIR, got {spec!r}")
+        rows = val_rows(run_dir, args.stage)
+        for ax, m in zip(axes[0], metrics, strict=True):
+            pts = [(r["step"], r[m]) for r in rows if m in r]
+            ax.plot(*zip(*pts, strict=True), marker="o", label=label)
+    for ax, m in zip(axes[0], metrics, strict=True):
+        ax.set_xlabel("step")
+        ax.set_title(f"{args.stage}: validation {m}")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=110)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
