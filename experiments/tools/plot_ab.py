@@ -17,6 +17,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 def val_rows(run_dir: str, stage: str) -> list[dict]:
     path = os.path.join(run_dir, stage, "metrics.jsonl")
+    if not os.path.isfile(path):
+        raise SystemExit(f"no {stage} metrics at {path} (is {run_dir} a run directory?)")
     rows = []
     with open(path) as f:
         for line in f:
@@ -47,6 +49,9 @@ def main() -> None:
         rows = val_rows(run_dir, args.stage)
         for ax, m in zip(axes[0], metrics, strict=True):
             pts = [(r["step"], r[m]) for r in rows if m in r]
+            if not pts:
+                known = sorted({k for r in rows for k in r} - {"step", "kind", "time"})
+                raise SystemExit(f"{run_dir}: no validation rows with {m!r}; known: {known}")
             ax.plot(*zip(*pts, strict=True), marker="o", label=label)
     for ax, m in zip(axes[0], metrics, strict=True):
         ax.set_xlabel("step")
