@@ -738,7 +738,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="closed-loop evaluation of a checkpoint on goal sets")
     e.add_argument("--set", default="hard", help="aligned, easy, medium, hard, multistep, or all")
     e.add_argument(
-        "--method", default="ffan", help="ffan, ffan-gt, ffan-noalign, ffn (comma list), or all"
+        "--method",
+        default="ffan",
+        help="ffan, ffan-gt, ffan-noalign, ffan-gtflow (oracle flow), ffn (comma list), or all",
     )
     e.add_argument("--ckpt", default="checkpoints/ffan", help="FFAN: holds flownet/, picknet/")
     e.add_argument(

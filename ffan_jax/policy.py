@@ -56,6 +56,7 @@ __all__ = [
 ]
 
 CORRESPONDENCES = ("estimated", "gt")
+FLOWS = ("predicted", "gt")
 FIRST_PASSES = ("flow", "search")
 SEARCH_PLACES = ("centroid", "box", "edges", "outline")
 
@@ -65,6 +66,10 @@ class PolicyConfig:
     iterations: int = 3  # K of Alg. 1
     align: bool = True  # False: the paper's aligned setting (no RANSAC)
     correspondence: str = "estimated"  # "gt": RANSAC on the index-matched goal - obs
+    # "gt": an oracle FlowNet, the index-matched goal - obs, for the picks' input and the
+    # places, and no alignment (the flow already carries the goal's pose). It bounds what a
+    # better FlowNet can give (`ffan eval --method ffan-gtflow`).
+    flow: str = "predicted"
     ransac: RansacConfig = RansacConfig(in_plane=True)
     gaussian_sigma: float = 0.02  # m, PickNet2's channel at p1 (match the PickNet config)
     min_action: float = 0.027  # m; FFN drops an arm whose action is under 10 px (2.7 mm/px)
@@ -97,6 +102,10 @@ class PolicyConfig:
     shape_rounds: int = 0
     shape_max_deg: float = 8.0
     shape_sigma: float = 0.01
+    # > 0: the shape rounds weigh only the vertices whose predicted flow is under this (m, in
+    # the plane), the part of the cloth the fold leaves in place, whose predicted shape is
+    # exact; the whole cloth when fewer than a tenth of the vertices are that still. 0: all.
+    shape_static: float = 0.0
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -118,11 +127,15 @@ class PolicyConfig:
                 "search_angles and search_hypotheses must be >= 1 and search_refine >= 0, got "
                 f"{self.search_angles}, {self.search_hypotheses}, {self.search_refine}"
             )
+        if not self.shape_static >= 0.0:
+            raise ValueError(f"shape_static must be >= 0, got {self.shape_static}")
         if self.shape_rounds < 0 or self.shape_max_deg <= 0 or self.shape_sigma <= 0:
             raise ValueError(
                 "shape_rounds must be >= 0 and shape_max_deg, shape_sigma > 0, got "
                 f"{self.shape_rounds}, {self.shape_max_deg}, {self.shape_sigma}"
             )
+        if self.flow not in FLOWS:
+            raise ValueError(f"unknown flow {self.flow!r}; choose from {FLOWS}")
         if self.correspondence not in CORRESPONDENCES:
             raise ValueError(
                 f"unknown correspondence {self.correspondence!r}; choose from {CORRESPONDENCES}"
@@ -262,9 +275,13 @@ def shape_refine(flow_fn, obs: jax.Array, goal: jax.Array, res, cfg: PolicyConfi
     rot, t = res.rotation, res.translation
     for _ in range(cfg.shape_rounds):
         aligned = (goal - t) @ rot  # row-wise R^T (g - t)
-        shape = obs + iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+        flow = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+        weights = None
+        if cfg.shape_static > 0.0:
+            still = (jnp.linalg.norm(flow[:, :2], axis=-1) < cfg.shape_static).astype(obs.dtype)
+            weights = jnp.where(jnp.sum(still) >= 0.1 * obs.shape[0], still, jnp.ones_like(still))
         r_r, t_r = shape_align_in_plane(
-            shape, aligned, max_deg=cfg.shape_max_deg, sigma=cfg.shape_sigma
+            obs + flow, aligned, max_deg=cfg.shape_max_deg, sigma=cfg.shape_sigma, weights=weights
         )
         rot, t = rot @ r_r, rot @ t_r + t
     return res._replace(rotation=rot, translation=t)
@@ -349,7 +366,10 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
             def first_flow_fn(o, g):
                 return align_net(graph, o[None], g[None])[0]
 
-        if cfg.align:
+        if cfg.flow == "gt":  # the oracle: no FlowNet, no alignment
+            rot, trans, inl = jnp.eye(3), jnp.zeros(3), jnp.int32(n)
+            goal_aligned = goal
+        elif cfg.align:
             if cfg.correspondence == "gt":
                 res = ransac_align(obs, goal - obs, key, cfg.ransac)
             else:
@@ -359,7 +379,10 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
         else:
             rot, trans, inl = jnp.eye(3), jnp.zeros(3), jnp.int32(n)
             goal_aligned = goal
-        flow = iterative_flow(flow_fn, obs, goal_aligned, cfg.iterations)  # (N, 3)
+        if cfg.flow == "gt":
+            flow = goal - obs
+        else:
+            flow = iterative_flow(flow_fn, obs, goal_aligned, cfg.iterations)  # (N, 3)
 
         l1 = picknets["picknet1"].logits(graph, picknet1_features(obs[None], flow[None]))[0]
         v1 = jnp.argmax(l1)

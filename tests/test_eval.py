@@ -11,7 +11,7 @@ from ffan_jax.eval.closed_loop import evaluate, format_table, merge_results, wri
 
 
 def test_end_to_end_one_goal(tiny_ckpt, tiny_goals, tmp_path):
-    for method in ("ffan", "ffan-gt", "ffan-noalign"):
+    for method in ("ffan", "ffan-gt", "ffan-gtflow", "ffan-noalign"):
         res = evaluate("hard", tiny_ckpt, method, goals_dir=tiny_goals, workers=1, limit=1)
         assert len(res.rows) == 1
         row = res.rows[0]
@@ -174,7 +174,8 @@ def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_p
     from ffan_jax.train.flow_eval import validation_alignment
 
     # Two of the candidates, one per first pass (one flow pass; the search with the edges
-    # placement), to keep the test short; the bundle looks the list up at call time.
+    # placement and static-part shape rounds), to keep the test short; the bundle looks the
+    # list up at call time.
     full = flow_eval.ALIGNMENT_CANDIDATES
     assert {"first_pass": "search", "shape_rounds": 2, "search_place": "edges"} in full
     subset = (full[0], full[-1])
@@ -190,10 +191,12 @@ def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_p
     assert policy["first_pass"] == best["first_pass"]
     assert policy.get("search_top", 1) == best.get("search_top", 1)
     assert policy.get("search_place", "centroid") == best.get("search_place", "centroid")
+    assert policy.get("shape_static", 0.0) == best.get("shape_static", 0.0)
     res = evaluate("hard", out, "ffan", goals_dir=tiny_goals, workers=1, limit=1)
     assert res.summary["policy"]["first_pass"] == policy["first_pass"]
     assert res.summary["policy"]["shape_rounds"] == policy["shape_rounds"]
     assert res.summary["policy"]["search_place"] == policy.get("search_place", "centroid")
+    assert res.summary["policy"]["shape_static"] == policy.get("shape_static", 0.0)
 
 
 def test_bundle_chooses_k_and_drops_a_stale_policy(tiny_ckpt, tiny_goals, tmp_path):

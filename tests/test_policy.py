@@ -121,6 +121,30 @@ def test_gt_correspondence_recovers_goal_rotation(scene, nets):
         PolicyConfig(iterations=0)
 
 
+def test_gt_flow_oracle_places_on_the_goal(scene, nets):
+    """flow="gt" (`ffan-gtflow`): the flow is the index-matched goal - obs, so every place is
+    the goal position of its pick vertex, whatever the goal's pose; no FlowNet, no alignment."""
+    obs, goal, graph = scene
+    gds, params, _ = nets
+    policy = jax.jit(make_policy(gds, PolicyConfig(flow="gt")))
+    c = goal.mean(0)
+    rotated = (goal - c) @ _rot_z(120.0).T + c + np.array([0.03, 0.01, 0], np.float32)
+    for g in (goal, rotated):
+        a = policy(params, obs, g, graph, jax.random.key(0))
+        np.testing.assert_allclose(np.asarray(a.flow), g - obs, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(a.rotation), np.eye(3))
+        arms = np.asarray(a.arms)
+        v = np.asarray(a.pick_vertex)[arms]
+        np.testing.assert_allclose(np.asarray(a.place)[arms], g[v], atol=1e-6)
+    # The trained FlowNet's parameters play no part.
+    spoiled = dict(params, flownet=jax.tree.map(lambda x: x * 0 + 7.0, params["flownet"]))
+    a = policy(spoiled, obs, rotated, graph, jax.random.key(0))
+    np.testing.assert_allclose(np.asarray(a.flow), rotated - obs, atol=1e-6)
+    assert np.asarray(a.arms).any()  # turned by 120 deg, most vertices move over 27 mm
+    with pytest.raises(ValueError, match="flow"):
+        PolicyConfig(flow="magic")
+
+
 def test_bad_scenes_are_rejected(scene, nets):
     obs, goal, graph = scene
     gds, params, _ = nets
@@ -265,6 +289,45 @@ def test_shape_refine_corrects_what_a_rotation_blind_flownet_cannot(scene):
     for bad in (dict(shape_rounds=-1), dict(shape_sigma=0.0), dict(shape_max_deg=0.0)):
         with pytest.raises(ValueError):
             PolicyConfig(**bad)
+
+
+def test_shape_static_registers_the_part_the_fold_leaves_in_place(scene):
+    """A half fold whose predicted shape has its folded half turned 3 deg off (the bias of the
+    big folds, docs/models.md): registering the whole predicted shape inherits part of that
+    error; registering only the vertices whose predicted flow is small (`shape_static`), the
+    half the fold leaves in place, does not."""
+    from ffan_jax.align.ransac import ransac_align
+    from ffan_jax.policy import shape_refine
+
+    obs = jnp.asarray(scene[0])
+    c = np.asarray(obs).mean(0)
+    moved = np.asarray(obs)[:, 0] > c[0]
+    fold = np.asarray(obs).copy()
+    fold[moved, 0] = 2 * c[0] - fold[moved, 0]
+    fold[moved, 2] += 0.004
+    # The predicted shape: the folded half turned by a further 3 deg about the fold line.
+    pred = fold.copy()
+    hinge = np.array([c[0], c[1], 0.0], np.float32)
+    pred[moved] = (fold[moved] - hinge) @ _rot_z(3.0).T + hinge
+
+    def biased(o, g):  # rotation-blind too: the same shape whatever goal it is given
+        return jnp.asarray(pred) - o
+
+    deg = 30.0
+    g = jnp.asarray(_turned(fold, deg, (0.01, 0.0)))
+    off = jnp.asarray(_turned(fold, deg - 2.0, (0.01, 0.0)))
+    first = ransac_align(obs, off - obs, jax.random.PRNGKey(0), RansacConfig(in_plane=True))
+
+    def error(static):
+        cfg = PolicyConfig(iterations=1, shape_rounds=2, shape_static=static)
+        r = np.asarray(jax.jit(lambda x: shape_refine(biased, obs, g, x, cfg))(first).rotation)
+        return abs(np.degrees(np.arctan2(r[1, 0], r[0, 0])) - deg)
+
+    whole, still = error(0.0), error(0.01)
+    assert whole > 0.5, whole
+    assert still < 0.3, still
+    with pytest.raises(ValueError, match="shape_static"):
+        PolicyConfig(shape_static=-0.01)
 
 
 def test_shape_rounds_in_the_policy(scene, nets):

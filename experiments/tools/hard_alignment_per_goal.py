@@ -27,6 +27,7 @@ def main() -> None:
     ap.add_argument("--place", choices=SEARCH_PLACES, default="edges")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--goals", default="datasets/goals")
+    ap.add_argument("--static", type=float, default=0.0, help="PolicyConfig.shape_static (m)")
     args = ap.parse_args()
     model, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
     align_dir = os.path.join(args.ckpt, "align_flownet")
@@ -40,6 +41,7 @@ def main() -> None:
         first_pass="search",
         shape_rounds=args.rounds,
         search_place=args.place,
+        shape_static=args.static,
     )
     first_fn = None if first is None else (lambda o, g: first(g1, o[None], g[None])[0])
 

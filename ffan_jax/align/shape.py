@@ -24,10 +24,16 @@ import jax.numpy as jnp
 __all__ = ["kernel_correlation", "shape_align_in_plane"]
 
 
-def kernel_correlation(x: jax.Array, y: jax.Array, sigma: float) -> jax.Array:
-    """sum_ij exp(-|x_i - y_j|^2 / (4 sigma^2)) / (N M), x (N, 3), y (M, 3)."""
+def kernel_correlation(
+    x: jax.Array, y: jax.Array, sigma: float, weights: jax.Array | None = None
+) -> jax.Array:
+    """sum_ij w_i exp(-|x_i - y_j|^2 / (4 sigma^2)) / (sum_i w_i M), x (N, 3), y (M, 3), and
+    weights w (N,) on x's points (default all 1)."""
     d2 = jnp.sum(x * x, -1)[:, None] - 2.0 * x @ y.T + jnp.sum(y * y, -1)[None, :]
-    return jnp.mean(jnp.exp(-jnp.maximum(d2, 0.0) / (4.0 * sigma * sigma)))
+    k = jnp.mean(jnp.exp(-jnp.maximum(d2, 0.0) / (4.0 * sigma * sigma)), axis=1)  # (N,)
+    if weights is None:
+        return jnp.mean(k)
+    return jnp.sum(weights * k) / jnp.maximum(jnp.sum(weights), 1e-12)
 
 
 def _rot_z(angle):
@@ -36,11 +42,11 @@ def _rot_z(angle):
     return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
 
 
-def _best_angle(s0, d0, angles, sigma):
+def _best_angle(s0, d0, angles, sigma, weights=None):
     """The angle of `angles` (a uniform grid) maximising the kernel correlation, refined by a
     parabola through the best and its neighbours."""
     n = angles.shape[0]
-    scores = jax.vmap(lambda a: kernel_correlation(s0 @ _rot_z(a).T, d0, sigma))(angles)
+    scores = jax.vmap(lambda a: kernel_correlation(s0 @ _rot_z(a).T, d0, sigma, weights))(angles)
     i = jnp.clip(jnp.argmax(scores), 1, n - 2)
     lo, mid, hi = scores[i - 1], scores[i], scores[i + 1]
     denom = lo - 2.0 * mid + hi
@@ -54,11 +60,13 @@ def shape_align_in_plane(
     max_deg: float = 8.0,
     steps: int = 17,
     sigma: float = 0.01,
+    weights: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """(R (3, 3), t (3,)) with dst ~ R src + t, R a rotation about z by at most `max_deg`:
     src's centroid goes onto dst's, and the angle maximises `kernel_correlation`, first over
     `steps` angles in [-max_deg, max_deg], then over 9 angles within one coarse step of the best
-    (each refined by a parabola). src (N, 3) and dst (M, 3) need not correspond point by point."""
+    (each refined by a parabola). src (N, 3) and dst (M, 3) need not correspond point by point.
+    `weights` (N,) weigh src's points in the correlation only (the centroids stay unweighted)."""
     if steps < 3 or max_deg <= 0.0 or sigma <= 0.0:
         raise ValueError(
             f"need steps >= 3, max_deg > 0 and sigma > 0, got {steps}, {max_deg}, {sigma}"
@@ -66,8 +74,8 @@ def shape_align_in_plane(
     cs, cd = src.mean(0), dst.mean(0)
     s0, d0 = src - cs, dst - cd
     coarse = jnp.deg2rad(jnp.linspace(-max_deg, max_deg, steps)).astype(src.dtype)
-    a0 = _best_angle(s0, d0, coarse, sigma)
+    a0 = _best_angle(s0, d0, coarse, sigma, weights)
     fine = a0 + jnp.linspace(-1.0, 1.0, 9).astype(src.dtype) * (coarse[1] - coarse[0])
-    angle = _best_angle(s0, d0, fine, sigma)
+    angle = _best_angle(s0, d0, fine, sigma, weights)
     rot = _rot_z(angle).astype(src.dtype)
     return rot, cd - rot @ cs

@@ -35,8 +35,10 @@ __all__ = ["METHODS", "EvalResult", "evaluate", "load_policy", "merge_results", 
 
 # ffan: estimated correspondence; ffan-gt: RANSAC on ground-truth correspondence;
 # ffan-noalign: no alignment step (the paper's aligned-goal setting, Table I);
+# ffan-gtflow: an oracle FlowNet, the index-matched goal - obs, with the trained PickNet: the
+# bound on what a better FlowNet can give;
 # ffn: the FabricFlowNet baseline on depth images (its own checkpoint).
-METHODS = ("ffan", "ffan-gt", "ffan-noalign", "ffn")
+METHODS = ("ffan", "ffan-gt", "ffan-noalign", "ffan-gtflow", "ffn")
 
 
 # ---------------------------------------------------------------------------- policy loading
@@ -88,14 +90,16 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             "shape_rounds",
             "shape_max_deg",
             "shape_sigma",
+            "shape_static",
         }
         if unknown:
             raise ValueError(f"{policy_json}: unknown policy fields {sorted(unknown)}")
     overrides = {**bundled, **overrides}
     ransac = overrides.pop("ransac", RansacConfig(in_plane=True))
     cfg = PolicyConfig(
-        align=method != "ffan-noalign",
+        align=method not in ("ffan-noalign", "ffan-gtflow"),
         correspondence="gt" if method == "ffan-gt" else "estimated",
+        flow="gt" if method == "ffan-gtflow" else "predicted",
         gaussian_sigma=pcfg["picknet"]["gaussian_sigma"],
         ransac=ransac,
         **overrides,

@@ -110,6 +110,9 @@ ALIGNMENT_CANDIDATES = (
     {"first_pass": "search", "shape_rounds": 2, "search_top": 4},
     {"first_pass": "search", "shape_rounds": 2, "search_place": "box"},
     {"first_pass": "search", "shape_rounds": 2, "search_place": "edges"},
+    # The shape rounds on the part of the cloth the fold leaves in place (1 cm: under a mesh
+    # cell of predicted motion).
+    {"first_pass": "search", "shape_rounds": 2, "search_place": "edges", "shape_static": 0.01},
 )
 
 
@@ -120,6 +123,7 @@ def validation_alignment(
     batch_size: int = 8,
     max_samples: int | None = None,
     align_dir: str | None = None,
+    max_episode_step: int | None = None,
 ) -> list[dict]:
     """The policy's estimated alignment (`estimate_alignment`) on the validation split, each
     goal turned by a uniform angle in [-180, 180) deg about its centroid and moved up to 2 cm:
@@ -127,7 +131,8 @@ def validation_alignment(
     2 deg of the true one modulo 90 deg (the square cloth's symmetry) and the median error.
     `candidates` defaults to ALIGNMENT_CANDIDATES (looked up at call time). `align_dir`: the
     run's align_flownet stage, which then runs the first pass (as the policy does with a
-    bundle that has one)."""
+    bundle that has one). `max_episode_step`: only the samples up to that step of each
+    episode (0: the folds from flat)."""
     from ffan_jax.align.ransac import RansacConfig, fit_rigid
     from ffan_jax.data.loader import augment_goal
     from ffan_jax.policy import PolicyConfig, estimate_alignment
@@ -137,6 +142,8 @@ def validation_alignment(
     model, cfg = load_trained(run_dir, "flownet")
     first = load_trained(align_dir, "align_flownet")[0] if align_dir else None
     val = load_split(locate_data_dir(cfg["data"]["dir"]), "val")
+    if max_episode_step is not None:
+        val = val.up_to_step(max_episode_step)
     n = len(val) if max_samples is None else min(max_samples, len(val))
     rows = []
     for cand in candidates:
@@ -190,6 +197,8 @@ def _setting(row: dict) -> str:
     text = f"{row['first_pass']} + {row['shape_rounds']} shape rounds"
     if row.get("search_place", "centroid") != "centroid":
         text += f", {row['search_place']} placement"
+    if row.get("shape_static", 0.0) > 0.0:
+        text += f", static part (under {100 * row['shape_static']:g} cm)"
     return text + (f", top {row['search_top']}" if row.get("search_top", 1) > 1 else "")
 
 
@@ -204,7 +213,7 @@ def choose_alignment(rows: list[dict]) -> dict:
         f"{_setting(x)}: {x['within2_pct']:.1f}% within 2 deg, median {x['median_deg']:.2f} deg"
         for x in rows
     )
-    keys = ("first_pass", "shape_rounds", "search_top", "search_place")
+    keys = ("first_pass", "shape_rounds", "search_top", "search_place", "shape_static")
     chosen = {k: r[k] for k in r if k in keys}
     return {
         **chosen,

@@ -12,7 +12,10 @@ truth, flow = goal - start:
 - `hard_flow_error_mm`: the first pass on the hard set, against the goal relabelled by the
   grid-symmetry rule (the label rotated training uses), and `hard_zero_flow_mm`;
 - `hard_ransac_within2_pct` and `hard_ransac_median_deg`: the rotation that RANSAC recovers
-  from the first-pass flow, against the goal's, modulo 90 deg (the square cloth's symmetry).
+  from the first-pass flow, against the goal's, modulo 90 deg (the square cloth's symmetry);
+- `multistep_flow_error_mm`, next to `multistep_zero_flow_mm`: the multi-step set's later
+  sub-goals, each from the sub-goal before it (folds of an already folded cloth, 5 pairs in
+  the committed set), when the set has any.
 
 All at K = 1 (one FlowNet pass) unless `iterations` says otherwise.
 """
@@ -51,6 +54,19 @@ class GoalPairs:
         self.hard_translation = np.asarray(hard.translation, np.float32)
         relabel = jax.jit(jax.vmap(lambda o, g: canonical_relabel(o, g, self.grid)[0]))
         self.hard_label = np.asarray(relabel(self.hard_obs, self.hard_goal))
+        # The multi-step set's folds of folded cloth: (sub-goal s-1, sub-goal s) for s >= 1.
+        self.multi_obs = self.multi_goal = None
+        path = os.path.join(goals_dir, "multistep.npz")
+        if os.path.exists(path):
+            ms = load_goal_set(path)
+            pairs = [
+                (ms.goals[i, s - 1], ms.goals[i, s])
+                for i in range(len(ms.start))
+                for s in range(1, int(ms.num_steps[i]))
+            ]
+            if pairs:
+                self.multi_obs = np.asarray([p[0] for p in pairs], np.float32)
+                self.multi_goal = np.asarray([p[1] for p in pairs], np.float32)
         self.hard_unrotated = np.stack(
             [
                 _unrotate(g, d, t)
@@ -82,6 +98,14 @@ def angle_error_deg(rotations, true_deg) -> np.ndarray:
     return ((est - np.asarray(true_deg) + 45.0) % 90.0) - 45.0
 
 
+def _batch_graph(count: int, n: int, edges):
+    """The graph of `count` clouds of n vertices on one mesh, without node features."""
+    graph = batch_graph(np.zeros((count, n, 3), np.float32), edges)
+    return graph._replace(
+        nodes=None, senders=jnp.asarray(graph.senders), receivers=jnp.asarray(graph.receivers)
+    )
+
+
 def _epe_mm(pred, flow) -> float:
     return float(1000.0 * np.mean(np.linalg.norm(np.asarray(pred) - flow, axis=-1)))
 
@@ -92,10 +116,7 @@ def goal_pair_metrics(
     """flow_fn(graph, obs, goal) -> flow for a batch (B, N, 3) (a FlowNet, or K passes of one).
     Returns the module docstring's metrics."""
     g = len(pairs.obs)
-    graph = batch_graph(np.zeros((g, pairs.obs.shape[1], 3), np.float32), edges)
-    graph = graph._replace(
-        nodes=None, senders=jnp.asarray(graph.senders), receivers=jnp.asarray(graph.receivers)
-    )
+    graph = _batch_graph(g, pairs.obs.shape[1], edges)
     aligned = np.asarray(flow_fn(graph, pairs.obs, pairs.goal))
     gt_aligned = np.asarray(flow_fn(graph, pairs.hard_obs, pairs.hard_unrotated))
     first = np.asarray(flow_fn(graph, pairs.hard_obs, pairs.hard_goal))
@@ -108,6 +129,13 @@ def goal_pair_metrics(
         "hard_flow_error_mm": _epe_mm(first, hard_flow),
         "hard_zero_flow_mm": _epe_mm(0.0, hard_flow),
     }
+    if pairs.multi_obs is not None:
+        mgraph = _batch_graph(len(pairs.multi_obs), pairs.multi_obs.shape[1], edges)
+        mflow = pairs.multi_goal - pairs.multi_obs
+        out["multistep_flow_error_mm"] = _epe_mm(
+            flow_fn(mgraph, pairs.multi_obs, pairs.multi_goal), mflow
+        )
+        out["multistep_zero_flow_mm"] = _epe_mm(0.0, mflow)
     if ransac:
         keys = jax.random.split(jax.random.PRNGKey(seed), g)
         res = jax.vmap(lambda p, f, k: ransac_align(p, f, k, RANSAC))(
@@ -131,10 +159,7 @@ def search_alignment_metrics(
 
     policy = {"first_pass": "search", **policy}
     cfg = PolicyConfig(iterations=k, ransac=RANSAC, **policy)
-    g1 = batch_graph(np.zeros((1, pairs.obs.shape[1], 3), np.float32), edges)
-    g1 = g1._replace(
-        nodes=None, senders=jnp.asarray(g1.senders), receivers=jnp.asarray(g1.receivers)
-    )
+    g1 = _batch_graph(1, pairs.obs.shape[1], edges)
 
     first = None if first_model is None else (lambda o, g: first_model(g1, o[None], g[None])[0])
 
