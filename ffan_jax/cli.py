@@ -171,6 +171,8 @@ def _cmd_eval(args) -> None:
         overrides["shape_rounds"] = args.shape_rounds
     if args.search_place is not None:
         overrides["search_place"] = args.search_place
+    if args.shape_static is not None:
+        overrides["shape_static"] = args.shape_static
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -754,6 +756,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_alignment_args(e, "FFAN: ")
     e.add_argument(
         "--search-angles", type=int, default=None, help="--first-pass search: candidates (24)"
+    )
+    e.add_argument(
+        "--shape-static",
+        type=float,
+        default=None,
+        help="FFAN: shape rounds on the vertices whose predicted flow is under this (m); 0 = "
+        "all (default: the checkpoint's, or 0)",
     )
     e.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
     e.add_argument("--eps", type=float, default=0.01, help="RANSAC inlier threshold (m)")

@@ -326,6 +326,9 @@ def test_shape_static_registers_the_part_the_fold_leaves_in_place(scene):
     whole, still = error(0.0), error(0.01)
     assert whole > 0.5, whole
     assert still < 0.3, still
+    # Fewer than a tenth of the vertices still (every one predicted 5 cm away): the whole cloth.
+    pred = pred + np.array([0.05, 0.0, 0.0], np.float32)
+    assert error(0.01) == pytest.approx(error(0.0), abs=1e-4)
     with pytest.raises(ValueError, match="shape_static"):
         PolicyConfig(shape_static=-0.01)
 

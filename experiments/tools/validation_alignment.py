@@ -1,0 +1,47 @@
+"""The bundle's alignment choice rerun for chosen settings: `validation_alignment` (the
+validation split's goals turned by +-180 deg, the same keys and data as `ffan bundle
+--choose-alignment`) for the checkpoint's search with and without static-part shape rounds.
+
+Usage: python experiments/tools/validation_alignment.py CKPT [--static 0.01] [--max-episode-step 0]
+(CKPT holds flownet/ and, when trained, align_flownet/; the data is the flownet's config's.)
+"""
+
+import argparse
+import json
+import os
+import sys
+
+from ffan_jax.train.flow_eval import validation_alignment
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("ckpt")
+    ap.add_argument("--place", default="edges", help="search_place of both settings (edges)")
+    ap.add_argument("--static", type=float, default=0.01, help="shape_static of the second (m)")
+    ap.add_argument(
+        "--max-episode-step", type=int, default=None, help="only samples up to this step (0: flat)"
+    )
+    args = ap.parse_args(argv)
+    if not os.path.isdir(os.path.join(args.ckpt, "flownet")):
+        print(f"error: {args.ckpt} has no flownet/", file=sys.stderr)
+        return 1
+    if not args.static > 0.0:
+        print(f"error: --static must be > 0, got {args.static}", file=sys.stderr)
+        return 1
+    base = {"first_pass": "search", "shape_rounds": 2, "search_place": args.place}
+    align_dir = os.path.join(args.ckpt, "align_flownet")
+    rows = validation_alignment(
+        os.path.join(args.ckpt, "flownet"),
+        1,
+        candidates=[base, {**base, "shape_static": args.static}],
+        align_dir=align_dir if os.path.isdir(align_dir) else None,
+        max_episode_step=args.max_episode_step,
+    )
+    for r in rows:
+        print(json.dumps(r), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
