@@ -13,9 +13,10 @@ import sys
 
 from ffan_jax import cache
 
-# `PolicyConfig.search_place`'s values (kept here so that `ffan --help` imports no JAX; a test
-# checks that they match).
+# `PolicyConfig.search_place`'s and `search_score`'s values (kept here so that `ffan --help`
+# imports no JAX; a test checks that they match).
 SEARCH_PLACES = ("centroid", "box", "edges", "outline")
+SEARCH_SCORES = ("inliers", "shape", "chamfer")
 
 
 def _cmd_bench(args) -> None:
@@ -173,6 +174,8 @@ def _cmd_eval(args) -> None:
         overrides["search_place"] = args.search_place
     if args.shape_static is not None:
         overrides["shape_static"] = args.shape_static
+    if args.search_score is not None:
+        overrides["search_score"] = args.search_score
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -763,6 +766,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="FFAN: shape rounds on the vertices whose predicted flow is under this (m); 0 = "
         "all (default: the checkpoint's, or 0)",
+    )
+    e.add_argument(
+        "--search-score",
+        choices=SEARCH_SCORES,
+        default=None,
+        help="FFAN, --first-pass search: how candidates are ranked (default: the checkpoint's, "
+        "or inliers)",
     )
     e.add_argument("--seed", type=int, default=0, help="RANSAC sampling seed")
     e.add_argument("--eps", type=float, default=0.01, help="RANSAC inlier threshold (m)")

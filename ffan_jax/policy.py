@@ -40,7 +40,7 @@ import numpy as np
 from flax import nnx
 
 from ffan_jax.align.ransac import RansacConfig, ransac_align
-from ffan_jax.align.shape import kernel_correlation, shape_align_in_plane
+from ffan_jax.align.shape import chamfer_distance, kernel_correlation, shape_align_in_plane
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 
 __all__ = [
@@ -59,6 +59,7 @@ CORRESPONDENCES = ("estimated", "gt")
 FLOWS = ("predicted", "gt")
 FIRST_PASSES = ("flow", "search")
 SEARCH_PLACES = ("centroid", "box", "edges", "outline")
+SEARCH_SCORES = ("inliers", "shape", "chamfer")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,8 +90,12 @@ class PolicyConfig:
     # centres or the high edges). A fold moves the centroid (a half fold by a quarter of the
     # cloth) but keeps part of the outline.
     search_place: str = "centroid"
-    # How the search ranks its candidates: "inliers" (RANSAC's count) or "shape" (the kernel
-    # correlation of the predicted shape obs + flow with the candidate goal).
+    # How the search ranks its candidates: "inliers" (RANSAC's count), "shape" (the kernel
+    # correlation of the predicted shape obs + flow with the candidate goal) or "chamfer" (each
+    # candidate's RANSAC fit checked: the goal aligned by the fit, the main FlowNet's flow to
+    # it, and the Chamfer distance of the predicted shape obs + flow to that aligned goal, the
+    # lowest kept; a FlowNet reproduces a goal's shape when the goal is a fold away, and not
+    # when it is turned wrong. It costs one more FlowNet pass per candidate).
     search_score: str = "inliers"
     # > 1: the search's best `search_top` candidates are re-estimated once each from the goal
     # aligned by their own fit, and ranked again by inliers.
@@ -110,9 +115,9 @@ class PolicyConfig:
     def __post_init__(self):
         if self.iterations < 1:
             raise ValueError(f"iterations (K) must be >= 1, got {self.iterations}")
-        if self.search_score not in ("inliers", "shape"):
+        if self.search_score not in SEARCH_SCORES:
             raise ValueError(
-                f"search_score must be 'inliers' or 'shape', got {self.search_score!r}"
+                f"unknown search_score {self.search_score!r}; choose from {SEARCH_SCORES}"
             )
         if self.search_place not in SEARCH_PLACES:
             raise ValueError(
@@ -210,6 +215,7 @@ def rotation_search(
     goal: jax.Array,
     key: jax.Array,
     cfg: PolicyConfig,
+    check_flow_fn: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
 ):
     """The goal's in-plane pose relative to the observation, by search: a FlowNet trained on
     (nearly) aligned pairs gives good correspondences only near alignment, so try the goal
@@ -217,6 +223,7 @@ def rotation_search(
     observation by each of `_placements(cfg.search_place)`), fit RANSAC to each candidate's
     correspondences in the goal's own frame, and keep the fit with the most inliers; then
     `search_refine` times align the goal by the fit so far, estimate the flow again and refit.
+    `check_flow_fn` (default `flow_fn`) is the FlowNet of `search_score="chamfer"`'s check.
     Returns a RansacResult (goal ~ R obs + t)."""
     n_a = cfg.search_angles
     angles = jnp.arange(n_a, dtype=jnp.float32) * (2 * jnp.pi / n_a)
@@ -239,6 +246,9 @@ def rotation_search(
         # How well the predicted shape obs + f matches the candidate it was predicted for: a
         # FlowNet given a near-aligned goal predicts the goal's shape.
         score = jax.vmap(lambda f, c: kernel_correlation(obs + f, c, cfg.shape_sigma))(flows, cands)
+    elif cfg.search_score == "chamfer":
+        check = flow_fn if check_flow_fn is None else check_flow_fn
+        score = -jax.vmap(lambda r: _fit_chamfer(check, obs, goal, r, cfg))(fits)
     else:
         score = fits.score
     if cfg.search_top > 1:
@@ -264,6 +274,13 @@ def rotation_search(
         target = (obs + f) @ res.rotation.T + res.translation
         res = ransac_align(obs, target - obs, jax.random.fold_in(key, 2 + r), cfg.ransac)
     return res
+
+
+def _fit_chamfer(flow_fn, obs, goal, res, cfg: PolicyConfig) -> jax.Array:
+    """The Chamfer distance (m) of the predicted shape obs + flow to the goal aligned by `res`
+    (goal ~ R obs + t), the flow being flow_fn's to that aligned goal."""
+    aligned = (goal - res.translation) @ res.rotation  # row-wise R^T (g - t)
+    return chamfer_distance(obs + iterative_flow(flow_fn, obs, aligned, cfg.iterations), aligned)
 
 
 def shape_refine(flow_fn, obs: jax.Array, goal: jax.Array, res, cfg: PolicyConfig):
@@ -303,7 +320,7 @@ def estimate_alignment(
     RansacResult (goal ~ R obs' + t)."""
     first = flow_fn if first_flow_fn is None else first_flow_fn
     if cfg.first_pass == "search":
-        res = rotation_search(first, obs, goal, key, cfg)
+        res = rotation_search(first, obs, goal, key, cfg, check_flow_fn=flow_fn)
     else:
         res = ransac_align(obs, iterative_flow(first, obs, goal, cfg.iterations), key, cfg.ransac)
     if cfg.shape_rounds > 0:

@@ -218,3 +218,17 @@ def test_bad_input_is_rejected():
         RansacConfig(hypotheses=0)
     with pytest.raises(ValueError, match="bad RansacConfig"):
         RansacConfig(eps=-1.0)
+
+
+def test_chamfer_distance():
+    from ffan_jax.align.shape import chamfer_distance
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.uniform(-0.1, 0.1, (50, 3)), jnp.float32)
+    assert float(chamfer_distance(x, x[::-1])) < 2e-5  # any order: 0 up to float32 rounding
+    one = jnp.zeros((1, 3))
+    assert abs(float(chamfer_distance(one, jnp.array([[0.03, 0.04, 0.0]]))) - 0.05) < 1e-6
+    # x inside y: the part of y that x misses counts, half of y's mean distance to x.
+    a = jnp.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0]])
+    b = jnp.concatenate([a, jnp.array([[0.5, 0.0, 0.0]])])
+    assert abs(float(chamfer_distance(a, b)) - 0.5 * 0.49 / 3) < 1e-6

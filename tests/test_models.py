@@ -71,12 +71,18 @@ def test_dcp_transformer_shapes_and_context():
     np.testing.assert_allclose(cross(o, g)[:, 0], cross(o2, g)[:, 0], atol=1e-6)
 
 
-@pytest.mark.parametrize("transformer", ["cross", "dcp"])
-def test_flownet_permutation_equivariance(mesh, transformer):
+VARIANTS = [("cross", False), ("dcp", False), ("cross", True)]  # (transformer, edge_features)
+
+
+@pytest.mark.parametrize("transformer,edge_features", VARIANTS)
+def test_flownet_permutation_equivariance(mesh, transformer, edge_features):
     flat, edges = mesh
     n = GRID * GRID
     obs, goal = _clouds(flat, 2)
-    m = create_model("flownet", {"width": 16, "heads": 2, "transformer": transformer})
+    m = create_model(
+        "flownet",
+        {"width": 16, "heads": 2, "transformer": transformer, "edge_features": edge_features},
+    )
     base = np.asarray(m(batch_graph(obs, edges), obs, goal))
     perm = np.random.default_rng(1).permutation(n)
     inv = np.argsort(perm)
@@ -121,12 +127,15 @@ def test_rotation_runs_and_equivariance_is_measured(mesh):
     print(f"untrained FlowNet equivariance error under a 60 deg turn: {err * 1000:.3f} mm")
 
 
-@pytest.mark.parametrize("transformer", ["cross", "dcp"])
-def test_padding_invariance(mesh, transformer):
+@pytest.mark.parametrize("transformer,edge_features", VARIANTS)
+def test_padding_invariance(mesh, transformer, edge_features):
     flat, edges = mesh
     n = GRID * GRID
     obs, goal = _clouds(flat, 2)
-    m = create_model("flownet", {"width": 16, "heads": 2, "transformer": transformer})
+    m = create_model(
+        "flownet",
+        {"width": 16, "heads": 2, "transformer": transformer, "edge_features": edge_features},
+    )
     p = create_model("picknet2", {"width": 16, "heads": 2})
     base = np.asarray(m(batch_graph(obs, edges), obs, goal))
     x = np.concatenate([obs, goal - obs, np.ones((2, n, 1), np.float32)], -1)
@@ -146,6 +155,61 @@ def test_padding_invariance(mesh, transformer):
     pout = np.asarray(p(gp, xp, node_mask=mask))
     np.testing.assert_allclose(pout[:, :n], pbase, atol=2e-5)
     assert np.all(pout[:, n:] < 1e-6)
+
+
+def test_edge_features_add_exactly_their_own_term(mesh):
+    """A FlowNet with relative-position edge features, its edge weights zeroed and every other
+    weight copied from a plain FlowNet, computes the plain one's flow; with its own edge
+    weights it does not. A layer built for edge features refuses to run without them."""
+    from flax import nnx
+
+    flat, edges = mesh
+    obs, goal = _clouds(flat, 2)
+    g = batch_graph(obs, edges)
+    plain = create_model("flownet", {"width": 16, "heads": 2})
+    edged = create_model("flownet", {"width": 16, "heads": 2, "edge_features": True})
+    own = np.asarray(edged(g, obs, goal))
+    state = nnx.state(edged, nnx.Param)
+    flat_p = dict(nnx.to_flat_state(nnx.state(plain, nnx.Param)))
+    for path, var in nnx.to_flat_state(state):
+        var[...] = flat_p[path][...] if path in flat_p else jnp.zeros_like(var[...])
+    nnx.update(edged, state)
+    np.testing.assert_allclose(
+        np.asarray(edged(g, obs, goal)), np.asarray(plain(g, obs, goal)), atol=1e-6
+    )
+    assert np.abs(own - np.asarray(plain(g, obs, goal))).max() > 1e-4
+    with pytest.raises(ValueError, match="edge features"):
+        edged.encoder.layers[0](jnp.ones((GRID * GRID, 3)), g.senders, g.receivers)
+
+
+def test_relative_edge_features_match_the_per_edge_definition(mesh):
+    """GATLayer's per-node computation of the relative edge term equals the definition edge by
+    edge: logit a_s.h_j + a_d.h_i + a_e.W_e(p_j - p_i), message W h_j + W_e (p_j - p_i)."""
+    from flax import nnx
+
+    from ffan_jax.models.gat import GATLayer, segment_softmax
+
+    flat, edges = mesh
+    n = GRID * GRID
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal((n, 5)), jnp.float32)
+    p = jnp.asarray(rng.standard_normal((n, 3)), jnp.float32)
+    layer = GATLayer(5, 4, 2, rngs=nnx.Rngs(0), rel_features=3)
+    snd, rcv = jnp.asarray(edges[:, 0]), jnp.asarray(edges[:, 1])
+    out = np.asarray(layer(x, snd, rcv, rel=p))
+    s = jnp.concatenate([snd, jnp.arange(n)])
+    r = jnp.concatenate([rcv, jnp.arange(n)])
+    h = jnp.einsum("vf,fhc->vhc", x, layer.proj[...])
+    he = jnp.einsum("ed,dhc->ehc", p[s] - p[r], layer.edge_proj[...])  # (E + V, H, C)
+    logit = (
+        jnp.einsum("ehc,hc->eh", h[s], layer.att_src[...])
+        + jnp.einsum("ehc,hc->eh", h[r], layer.att_dst[...])
+        + jnp.einsum("ehc,hc->eh", he, layer.att_edge[...])
+    )
+    alpha = segment_softmax(jax.nn.leaky_relu(logit, 0.2), r, n)
+    ref = jax.ops.segment_sum(alpha[:, :, None] * (h[s] + he), r, num_segments=n)
+    ref = ref.reshape(n, -1) + layer.bias[...]
+    np.testing.assert_allclose(out, np.asarray(ref), atol=1e-5)
 
 
 @pytest.mark.parametrize("block", [7, 16])

@@ -185,6 +185,8 @@ def test_rotation_search_recovers_the_pose_with_a_near_aligned_oracle(scene):
     # Re-ranking the best 3 candidates after one re-estimate each keeps the exact pose.
     top = dataclasses.replace(cfg, search_top=3)
     search_top = jax.jit(lambda g, k: rotation_search(oracle, obs, g, k, top))
+    cham = dataclasses.replace(cfg, search_score="chamfer")
+    search_cham = jax.jit(lambda g, k: rotation_search(oracle, obs, g, k, cham, oracle))
     rng = np.random.default_rng(0)
     for deg in (0.0, 37.0, 100.0, 181.0, 265.0, 359.0):
         a = np.deg2rad(deg)
@@ -197,6 +199,10 @@ def test_rotation_search_recovers_the_pose_with_a_near_aligned_oracle(scene):
         r = np.asarray(res.rotation)
         est = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
         assert abs((est - deg + 180.0) % 360.0 - 180.0) < 0.1, (deg, est)
+        # Ranked by the Chamfer check instead of the inliers: the same exact pose.
+        rc = np.asarray(search_cham(jnp.asarray(g, jnp.float32), jax.random.PRNGKey(1)).rotation)
+        estc = np.degrees(np.arctan2(rc[1, 0], rc[0, 0]))
+        assert abs((estc - deg + 180.0) % 360.0 - 180.0) < 0.1, (deg, estc)
         r3 = np.asarray(search_top(jnp.asarray(g, jnp.float32), jax.random.PRNGKey(1)).rotation)
         est3 = np.degrees(np.arctan2(r3[1, 0], r3[0, 0]))
         assert abs((est3 - deg + 180.0) % 360.0 - 180.0) < 0.1, (deg, est3)
@@ -395,6 +401,7 @@ def test_cli_search_places_match_the_policy():
     from ffan_jax import cli, policy
 
     assert tuple(cli.SEARCH_PLACES) == policy.SEARCH_PLACES
+    assert tuple(cli.SEARCH_SCORES) == policy.SEARCH_SCORES
 
 
 def test_policy_bench_times_the_single_call_alone_when_asked():

@@ -3,6 +3,7 @@
 angle is more than 2 deg off (modulo 90 deg) named.
 
 Usage: python experiments/tools/hard_alignment_per_goal.py CKPT_OR_RUN [--place edges] [--rounds 2]
+    [--score inliers|shape|chamfer] [--static M]
 (CKPT_OR_RUN holds flownet/ and, when trained, align_flownet/, which then runs the first pass.)
 """
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from ffan_jax.data.goals import load_goal_set
 from ffan_jax.eval.closed_loop import single_graph
-from ffan_jax.policy import SEARCH_PLACES, PolicyConfig, estimate_alignment
+from ffan_jax.policy import SEARCH_PLACES, SEARCH_SCORES, PolicyConfig, estimate_alignment
 from ffan_jax.train.goal_eval import RANSAC, angle_error_deg, load_goal_pairs
 from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
@@ -27,6 +28,7 @@ def main() -> None:
     ap.add_argument("--place", choices=SEARCH_PLACES, default="edges")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--goals", default="datasets/goals")
+    ap.add_argument("--score", choices=SEARCH_SCORES, default="inliers", help="search_score")
     ap.add_argument("--static", type=float, default=0.0, help="PolicyConfig.shape_static (m)")
     args = ap.parse_args()
     model, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
@@ -42,6 +44,7 @@ def main() -> None:
         shape_rounds=args.rounds,
         search_place=args.place,
         shape_static=args.static,
+        search_score=args.score,
     )
     first_fn = None if first is None else (lambda o, g: first(g1, o[None], g[None])[0])
 
@@ -57,6 +60,7 @@ def main() -> None:
     err = np.abs(angle_error_deg(np.stack(rots), pairs.hard_deg))
     out = {
         "align_flownet": first is not None,
+        "search_score": args.score,
         "within2_pct": float(100.0 * np.mean(err <= 2.0)),
         "median_deg": float(np.median(err)),
         "off_by_more_than_2_deg": {

@@ -10,11 +10,12 @@ from ffan_jax.align.ransac import (
     score_hypotheses,
     transform_points,
 )
-from ffan_jax.align.shape import kernel_correlation, shape_align_in_plane
+from ffan_jax.align.shape import chamfer_distance, kernel_correlation, shape_align_in_plane
 
 __all__ = [
     "RansacConfig",
     "RansacResult",
+    "chamfer_distance",
     "fit_rigid",
     "kernel_correlation",
     "ransac_align",

@@ -42,14 +42,15 @@ def create_model(name: str, cfg: dict, *, seed: int = 0):
                 rngs=rngs,
             )
         raise ValueError(f"unknown model {name!r}; choose from {list(MODELS)}")
-    allowed = {"width", "heads", "query_block", "transformer"}
+    allowed = {"width", "heads", "query_block", "transformer", "edge_features"}
     unknown = set(cfg) - allowed
     if unknown:
         raise ValueError(f"unknown model config fields {sorted(unknown)} for {name!r}")
     if name == "flownet":
         return FlowNet3D(rngs=rngs, **cfg)
-    if "transformer" in cfg:
-        raise ValueError(f"{name}: 'transformer' is a FlowNet field; PickNet has none")
+    for field in ("transformer", "edge_features"):
+        if field in cfg:
+            raise ValueError(f"{name}: {field!r} is a FlowNet field; PickNet has none")
     cfg.pop("query_block", None)
     if name == "picknet1":
         return PickNet3D(in_features=6, rngs=rngs, **cfg)

@@ -3,6 +3,9 @@
 Encoder H (two GAT layers, shared by both clouds) -> c'_o, c'_g (B, N, F); transformer T
 -> c' (B, N, F); c'' = c'_o + c'; head M (two dense layers) -> flow (B, N, 3).
 
+With `edge_features=True` every GAT layer also takes the relative position of each mesh edge's
+ends (p_sender - p_receiver, in cm) in its attention and messages (`gat.GATLayer`).
+
 T is chosen by `transformer`:
 - "cross": one cross-attention from observation to goal nodes (the architecture of the
   PyTorch peer that `ffan bench train` measures against);
@@ -23,6 +26,8 @@ from ffan_jax.models.gat import GATEncoder
 # Cloth coordinates and flows are a few centimetres: the network works in decimetres, so its
 # inputs and outputs are O(1).
 POSITION_SCALE = 10.0
+# Mesh edges are about a centimetre: relative positions in cm are O(1).
+EDGE_SCALE = 100.0
 TRANSFORMERS = {"cross": CrossAttention, "dcp": DCPTransformer}
 
 
@@ -35,6 +40,7 @@ class FlowNet3D(nnx.Module):
         in_features: int = 3,
         query_block: int = 0,
         transformer: str = "cross",
+        edge_features: bool = False,
         rngs: nnx.Rngs,
     ):
         if transformer not in TRANSFORMERS:
@@ -42,7 +48,10 @@ class FlowNet3D(nnx.Module):
                 f"unknown transformer {transformer!r}; choose from {list(TRANSFORMERS)}"
             )
         self.in_features = in_features
-        self.encoder = GATEncoder(in_features, width, heads, layers=2, rngs=rngs)
+        self.edge_features = bool(edge_features)
+        self.encoder = GATEncoder(
+            in_features, width, heads, layers=2, rngs=rngs, rel_features=3 * self.edge_features
+        )
         self.transformer = TRANSFORMERS[transformer](
             width, heads, rngs=rngs, query_block=query_block
         )
@@ -68,7 +77,9 @@ class FlowNet3D(nnx.Module):
         both = POSITION_SCALE * jnp.concatenate([obs.reshape(v, f), goal.reshape(v, f)])
         mask = None if node_mask is None else jnp.tile(node_mask.reshape(v), 2)
         two = graph._replace(senders=senders, receivers=receivers)
-        feats = self.encoder(two, both, mask)  # (2V, F)
+        # Relative-position edge features: each edge's p_sender - p_receiver, in cm.
+        rel = both[:, :3] * (EDGE_SCALE / POSITION_SCALE) if self.edge_features else None
+        feats = self.encoder(two, both, mask, rel)  # (2V, F)
         c_o = feats[:v].reshape(b, n, -1)  # (B, N, F)
         c_g = feats[v:].reshape(b, n, -1)
         c = c_o + self.transformer(c_o, c_g, node_mask)  # (B, N, F)

@@ -197,6 +197,8 @@ def _setting(row: dict) -> str:
     text = f"{row['first_pass']} + {row['shape_rounds']} shape rounds"
     if row.get("search_place", "centroid") != "centroid":
         text += f", {row['search_place']} placement"
+    if row.get("search_score", "inliers") != "inliers":
+        text += f", ranked by {row['search_score']}"
     if row.get("shape_static", 0.0) > 0.0:
         text += f", static part (under {100 * row['shape_static']:g} cm)"
     return text + (f", top {row['search_top']}" if row.get("search_top", 1) > 1 else "")
@@ -213,7 +215,14 @@ def choose_alignment(rows: list[dict]) -> dict:
         f"{_setting(x)}: {x['within2_pct']:.1f}% within 2 deg, median {x['median_deg']:.2f} deg"
         for x in rows
     )
-    keys = ("first_pass", "shape_rounds", "search_top", "search_place", "shape_static")
+    keys = (
+        "first_pass",
+        "shape_rounds",
+        "search_top",
+        "search_place",
+        "search_score",
+        "shape_static",
+    )
     chosen = {k: r[k] for k in r if k in keys}
     return {
         **chosen,
