@@ -56,6 +56,7 @@ def _cmd_bench(args) -> None:
             repeats=args.repeats,
             peer=not args.no_reference,
             devices=args.devices,
+            edge_features=args.edge_features,
         ):
             print(
                 json.dumps(row)
@@ -600,6 +601,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, default=None, help="processes for folds/s (all cores)")
     b.add_argument("--self-collision", choices=["on", "off", "both"], default="on")
     b.add_argument("--no-reference", action="store_true", help="skip the reference/peer")
+    b.add_argument(
+        "--edge-features",
+        action="store_true",
+        help="train: FlowNet with relative-position edge features, timed against the plain one",
+    )
     b.set_defaults(func=_cmd_bench)
 
     r = sub.add_parser("render-fold", help="picture of a fold: before, mid-air, after")

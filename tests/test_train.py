@@ -213,3 +213,13 @@ def test_data_parallel_matches_one_device(cfg, tmp_path):
         # Adam's m / sqrt(v) turns reduction-order noise in near-zero gradients into a sizeable
         # fraction of a step, so parameters agree to within 5% of the total update budget.
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=0.05 * 3e-3 * 8)
+
+
+def test_train_bench_worker_times_both_flownets():
+    """`ffan bench train --edge-features`'s worker: the plain and the edge-feature FlowNet each
+    run full train steps and report a positive rate (the bench's timing, at toy size)."""
+    from ffan_jax.train.bench import _jax_worker
+
+    for edge in (False, True):
+        r = _jax_worker(6, 2, 16, 2, 2, 0, 1, edge)
+        assert r["samples_per_second"] > 0 and r["ms_per_step"] > 0 and r["devices"] >= 1

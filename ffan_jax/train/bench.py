@@ -38,7 +38,14 @@ def shear_grid_edges(side: int):
 
 
 def _jax_worker(
-    side: int, batch: int, width: int, heads: int, steps: int, query_block: int, devices: int = 1
+    side: int,
+    batch: int,
+    width: int,
+    heads: int,
+    steps: int,
+    query_block: int,
+    devices: int = 1,
+    edge_features: bool = False,
 ) -> dict:
     import resource
     import time
@@ -61,7 +68,15 @@ def _jax_worker(
 
     n = side * side
     cfg = {"flownet": {"pick_weight": 1.0, "augment": {"rotate": False}}}
-    model = create_model("flownet", {"width": width, "heads": heads, "query_block": query_block})
+    model = create_model(
+        "flownet",
+        {
+            "width": width,
+            "heads": heads,
+            "query_block": query_block,
+            "edge_features": edge_features,
+        },
+    )
     graphdef, params = nnx.split(model)
     tx = optax.adam(1e-4)
     opt_state = tx.init(params)
@@ -100,11 +115,11 @@ def _jax_worker(
     }
 
 
-def _run_jax(side, batch, width, heads, steps, query_block, devices) -> dict:
+def _run_jax(side, batch, width, heads, steps, query_block, devices, edge_features=False) -> dict:
     code = (
         "import json, sys; from ffan_jax.train.bench import _jax_worker; "
         f"print('RESULT', json.dumps(_jax_worker({side}, {batch}, {width}, {heads}, "
-        f"{steps}, {query_block}, {devices})))"
+        f"{steps}, {query_block}, {devices}, {bool(edge_features)})))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     line = [x for x in out.stdout.splitlines() if x.startswith("RESULT")][-1]
@@ -157,19 +172,30 @@ def bench_train(
     repeats: int = 3,
     peer: bool = True,
     devices: int | None = None,
+    edge_features: bool = False,
 ):
     """Yield one result per side: JAX and peer samples/s (medians over `repeats` processes).
 
     devices: host devices for the JAX side's data-parallel step (default: one per core); the
-    one-device figure is measured too.
+    one-device figure is measured too. edge_features: the JAX FlowNet with relative-position
+    edge features (`flownet.model.edge_features`); the plain model is then timed too, in
+    alternating processes, and `ratio_vs_plain` is the edge model's samples/s over the plain
+    one's.
     """
     devices = devices or os.cpu_count() or 1
     for side in sides:
-        jax_runs = [
-            _run_jax(side, batch, width, heads, steps, query_block, devices) for _ in range(repeats)
-        ]
+        jax_runs, plain_runs = [], []
+        for _ in range(repeats):
+            jax_runs.append(
+                _run_jax(side, batch, width, heads, steps, query_block, devices, edge_features)
+            )
+            if edge_features:
+                plain_runs.append(_run_jax(side, batch, width, heads, steps, query_block, devices))
         one = (
-            [_run_jax(side, batch, width, heads, steps, query_block, 1) for _ in range(repeats)]
+            [
+                _run_jax(side, batch, width, heads, steps, query_block, 1, edge_features)
+                for _ in range(repeats)
+            ]
             if devices > 1
             else jax_runs
         )
@@ -187,7 +213,15 @@ def bench_train(
             "jax_one_device_samples_per_second": statistics.median(
                 r["samples_per_second"] for r in one
             ),
+            "edge_features": bool(edge_features),
         }
+        if edge_features:
+            row["jax_plain_samples_per_second"] = statistics.median(
+                r["samples_per_second"] for r in plain_runs
+            )
+            row["ratio_vs_plain"] = (
+                row["jax_samples_per_second"] / row["jax_plain_samples_per_second"]
+            )
         peer_runs = (
             [_run_peer(side, batch, width, heads, 20) for _ in range(repeats)] if peer else [None]
         )
