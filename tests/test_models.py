@@ -52,6 +52,8 @@ def test_factory_rejects_unknown():
         create_model("flownet", {"transformer": "perceiver"})
     with pytest.raises(ValueError, match="FlowNet field"):
         create_model("picknet1", {"transformer": "dcp"})
+    with pytest.raises(ValueError, match="edge_features must be true or false"):
+        create_model("flownet", {"edge_features": "yes"})
 
 
 def test_dcp_transformer_shapes_and_context():

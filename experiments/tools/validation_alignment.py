@@ -20,6 +20,12 @@ def main(argv=None) -> int:
     ap.add_argument("--place", default="edges", help="search_place of both settings (edges)")
     ap.add_argument("--static", type=float, default=0.01, help="shape_static of the second (m)")
     ap.add_argument(
+        "--score",
+        choices=("shape", "chamfer"),
+        default=None,
+        help="compare this search_score with the inliers instead of the static part",
+    )
+    ap.add_argument(
         "--max-episode-step", type=int, default=None, help="only samples up to this step (0: flat)"
     )
     args = ap.parse_args(argv)
@@ -34,7 +40,12 @@ def main(argv=None) -> int:
     rows = validation_alignment(
         os.path.join(args.ckpt, "flownet"),
         1,
-        candidates=[base, {**base, "shape_static": args.static}],
+        candidates=[
+            base,
+            {**base, "search_score": args.score}
+            if args.score
+            else {**base, "shape_static": args.static},
+        ],
         align_dir=align_dir if os.path.isdir(align_dir) else None,
         max_episode_step=args.max_episode_step,
     )

@@ -47,8 +47,10 @@ class FlowNet3D(nnx.Module):
             raise ValueError(
                 f"unknown transformer {transformer!r}; choose from {list(TRANSFORMERS)}"
             )
+        if not isinstance(edge_features, bool):
+            raise ValueError(f"edge_features must be true or false, got {edge_features!r}")
         self.in_features = in_features
-        self.edge_features = bool(edge_features)
+        self.edge_features = edge_features
         self.encoder = GATEncoder(
             in_features, width, heads, layers=2, rngs=rngs, rel_features=3 * self.edge_features
         )
