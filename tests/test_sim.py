@@ -77,22 +77,49 @@ def test_point_actions_snap_to_vertices(sim25):
     assert np.linalg.norm(sim25.positions()[c["x-y-"], :2]) < 0.03
 
 
+def _live_and_restored_folds(sim: ClothSim) -> list[np.ndarray]:
+    """Positions after a half fold of the diagonally folded cloth: continued live from the
+    moment of saving, restored in the same simulator, and restored in a fresh one."""
+    sim.reset()
+    sim.pick_and_place(*diagonal_fold_action(sim.cfg.grid))
+    start = sim.get_state()
+    pick, place = half_fold_action(sim.cfg.grid)
+    sim.pick_and_place(pick, place)
+    runs = [sim.positions()]
+    for other in (sim, ClothSim(sim.cfg)):
+        other.set_state(start)
+        other.pick_and_place(pick, place)
+        runs.append(other.positions())
+    # The fold really moved the cloth (the comparison is not between unchanged states).
+    sim.set_state(start)
+    assert np.abs(runs[0] - sim.positions()).max() > 0.1
+    return runs
+
+
 def test_save_restore_reproduces_fold_exactly(sim25):
-    """A saved folded state, restored (here or in a fresh simulator), folds identically."""
+    """A run continued live from a saved folded state and runs restored from that save (here or
+    in a fresh simulator) fold bit for bit identically."""
+    live, restored, fresh = _live_and_restored_folds(sim25)
+    np.testing.assert_array_equal(live, restored)
+    np.testing.assert_array_equal(live, fresh)
+
+
+@pytest.mark.slow
+def test_save_restore_reproduces_fold_exactly_40():
+    """The same identity at 40 x 40 (4 ms steps, near-hard edges)."""
+    live, restored, fresh = _live_and_restored_folds(ClothSim(ClothConfig(grid=40)))
+    np.testing.assert_array_equal(live, restored)
+    np.testing.assert_array_equal(live, fresh)
+
+
+def test_positions_are_current_after_an_action(sim25):
+    """After pick_and_place, positions() are those of the final qpos (what set_state of the
+    same state gives), not those of the step before."""
     sim25.reset()
     sim25.pick_and_place(*diagonal_fold_action(25))
-    start = sim25.get_state()
-    pick, place = half_fold_action(25)
-    runs = []
-    for sim in (sim25, sim25, ClothSim(ClothConfig(grid=25))):
-        sim.set_state(start)
-        sim.pick_and_place(pick, place)
-        runs.append(sim.positions())
-    np.testing.assert_array_equal(runs[0], runs[1])
-    np.testing.assert_array_equal(runs[0], runs[2])
-    # And the fold really moved the cloth (the comparison is not between unchanged states).
-    sim25.set_state(start)
-    assert np.abs(runs[0] - sim25.positions()).max() > 0.1
+    live = sim25.positions()
+    sim25.set_state(sim25.get_state())
+    np.testing.assert_array_equal(live, sim25.positions())
 
 
 def test_state_includes_grasps_and_mocap(sim25):

@@ -426,6 +426,11 @@ class ClothSim:
                     settled = True
                     break
         self._check_stable("settle")
+        # mj_step computes positions before it integrates, so after the last step flexvert_xpos
+        # (and every derived quantity) is one step old, while set_state recomputes them. Without
+        # this forward pass, the next action's pick and place points came from the stale
+        # positions, and a run continued live drifted ~1 cm from one restored from get_state.
+        mujoco.mj_forward(m, d)
         steps += settle
         grasped = np.where(active, pick_v, -1)
         return ActionResult(
