@@ -387,7 +387,9 @@ def _cmd_train(args) -> None:
     )
 
     if args.distributed or args.coordinator is not None:
-        init_distributed(args.coordinator, args.num_processes, args.process_id)
+        init_distributed(
+            args.coordinator, args.num_processes, args.process_id, timeout_s=args.dist_timeout
+        )
     cfg = apply_overrides(load_config(args.config), args.set)
     stages = [s for s in STAGES if s in cfg] if args.stage == "all" else [args.stage]
     if args.stage not in ("all", *cfg):
@@ -685,6 +687,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--coordinator", default=None, help="multi-host: coordinator host:port")
     t.add_argument("--num-processes", type=int, default=None, help="multi-host: process count")
     t.add_argument("--process-id", type=int, default=None, help="multi-host: this process")
+    t.add_argument(
+        "--dist-timeout",
+        type=int,
+        default=30,  # parallel.DIST_TIMEOUT_S, not imported here to keep the CLI start fast
+        metavar="S",
+        help="multi-host: seconds to wait for the other processes to join, for a silent peer's "
+        "heartbeat and at the exit barrier, before ending with an error (default 30)",
+    )
     t.set_defaults(func=_cmd_train)
 
     fe = sub.add_parser(

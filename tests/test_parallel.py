@@ -90,6 +90,9 @@ def test_batch_rule_and_errors():
 
     with pytest.raises(ValueError, match="go together"):
         init_distributed("localhost:1234", None, None)
+    for bad in (0, -5, 2.5):
+        with pytest.raises(ValueError, match="positive whole number"):
+            init_distributed("localhost:1234", 2, 0, timeout_s=bad)
     apply_overrides(cfg, [])  # unchanged config still composes
 
 
@@ -128,19 +131,31 @@ def test_two_processes_match_one(tiny_data, tmp_path):
     one, two = str(tmp_path / "one"), str(tmp_path / "two")
     subprocess.run([*cmd, "--run-dir", one], check=True, capture_output=True)
     port = _free_port()
-    procs = [
-        subprocess.Popen(
-            [*cmd, "--run-dir", two, "--coordinator", f"localhost:{port}"]
-            + ["--num-processes", "2", "--process-id", str(i)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for i in range(2)
-    ]
+    # Each process writes to its own file: with pipes read one process after the other, a
+    # process whose unread output filled the pipe buffer would block while its peer waited
+    # for it in a collective. (Measured: process 1 writes about 350 bytes, so this is not what
+    # hung the test before; a failure now shows both processes' logs.)
+    logs = [tmp_path / f"process{i}.log" for i in range(2)]
+    procs = []
+    for i in range(2):
+        with open(logs[i], "w") as log:
+            procs.append(
+                subprocess.Popen(
+                    [*cmd, "--run-dir", two, "--coordinator", f"localhost:{port}"]
+                    + ["--num-processes", "2", "--process-id", str(i)],
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                )
+            )
+    try:
+        for p in procs:
+            p.wait(timeout=300)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
     for p in procs:
-        _, err = p.communicate(timeout=300)
-        assert p.returncode == 0, err[-2000:]
+        assert p.returncode == 0, "\n".join(f"{x.name}:\n{x.read_text()[-2000:]}" for x in logs)
 
     def losses(run):
         rows = [json.loads(x) for x in open(os.path.join(run, "flownet", "metrics.jsonl"))]
@@ -150,3 +165,42 @@ def test_two_processes_match_one(tiny_data, tmp_path):
     assert len(a) == len(b) == 8  # one log, written by process 0 only
     np.testing.assert_allclose(b[:2], a[:2], rtol=1e-6)
     np.testing.assert_allclose(b, a, rtol=3e-3)
+
+
+@pytest.mark.parametrize("killed", [1, 0])
+def test_a_peer_killed_at_start_up_ends_the_other_within_60_s(tmp_path, killed):
+    """Two processes of one multi-host run; one is killed before it can join. The other must
+    end non-zero, saying what it waited for, within 60 s (the default --dist-timeout is 30 s),
+    instead of waiting for ever."""
+    import time
+
+    from ffan_jax.train.parallel import DIST_TIMEOUT_S
+
+    cmd = [sys.executable, "-m", "ffan_jax.cli", "train", "--config", "test", "--stage", "flownet"]
+    cmd += ["--run-dir", str(tmp_path / "run"), "--coordinator", f"localhost:{_free_port()}"]
+    cmd += ["--num-processes", "2"]
+    procs = [
+        subprocess.Popen(
+            [*cmd, "--process-id", str(i)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    procs[killed].kill()  # at start-up: Python has not even imported JAX yet
+    t0 = time.monotonic()
+    survivor = procs[1 - killed]
+    try:
+        _, err = survivor.communicate(timeout=120)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    elapsed = time.monotonic() - t0
+    assert survivor.returncode != 0, err[-2000:]
+    assert elapsed < 60, f"the surviving process took {elapsed:.0f} s to give up"
+    assert f"joining process {1 - killed} of 2" in err
+    assert f"bounded to {DIST_TIMEOUT_S} s" in err  # the CLI's default is the library's
+    assert "Deadline Exceeded" in err or "fatal errors" in err, err[-2000:]
+    assert not (tmp_path / "run" / "flownet" / "checkpoints").exists()

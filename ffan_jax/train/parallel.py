@@ -25,6 +25,7 @@ batch order, then feeds only its own slice of each global batch
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 
 import jax
@@ -34,6 +35,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 __all__ = [
+    "DIST_TIMEOUT_S",
     "data_mesh",
     "data_parallel_grads",
     "init_distributed",
@@ -127,20 +129,52 @@ def scale_for_devices(cfg: dict, stages, devices: int) -> dict:
     return cfg
 
 
+DIST_TIMEOUT_S = 30  # default bound on each multi-host wait (join, heartbeat, shutdown)
+
+
 def init_distributed(
     coordinator: str | None = None,
     num_processes: int | None = None,
     process_id: int | None = None,
+    timeout_s: int = DIST_TIMEOUT_S,
 ) -> None:
     """`jax.distributed.initialize`, from explicit flags, or with none of them from the cluster
-    environment that JAX detects (SLURM, Open MPI, Kubernetes, Cloud TPU)."""
+    environment that JAX detects (SLURM, Open MPI, Kubernetes, Cloud TPU).
+
+    Every wait is bounded by `timeout_s`: joining the other processes, the heartbeat that
+    notices a peer that died later (during a collective, say), and the barrier at exit. A
+    process whose peers never come, or die, therefore ends non-zero within about `timeout_s`
+    with JAX's "JAX distributed service detected fatal errors" (or "Deadline Exceeded" at
+    the join), never hangs. JAX's own defaults are 300 s, 100 s and 300 s.
+    """
     given = [coordinator, num_processes, process_id]
     if any(v is not None for v in given) and not all(v is not None for v in given):
         raise ValueError("--coordinator, --num-processes and --process-id go together")
+    if not (isinstance(timeout_s, int) and timeout_s > 0):
+        raise ValueError(
+            f"the distributed timeout must be a positive whole number of seconds, got {timeout_s!r}"
+        )
     # CPU processes need a collectives backend for cross-process all-reduce (GPUs use NCCL,
     # TPUs their interconnect); it must be chosen before the backend starts.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    who = (
+        "from the cluster environment"
+        if coordinator is None
+        else f"process {process_id} of {num_processes} at {coordinator}"
+    )
+    # Printed first: when a peer never joins, JAX aborts the process from C++, and this line
+    # says what it was waiting for.
+    print(
+        f"jax.distributed: joining {who}; every wait is bounded to {timeout_s} s (--dist-timeout)",
+        file=sys.stderr,
+        flush=True,
+    )
+    timeouts = {
+        "initialization_timeout": timeout_s,
+        "heartbeat_timeout_seconds": timeout_s,
+        "shutdown_timeout_seconds": timeout_s,
+    }
     if coordinator is None:
-        jax.distributed.initialize()
+        jax.distributed.initialize(**timeouts)
     else:
-        jax.distributed.initialize(coordinator, num_processes, process_id)
+        jax.distributed.initialize(coordinator, num_processes, process_id, **timeouts)
