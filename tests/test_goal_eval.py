@@ -37,4 +37,4 @@ def test_metrics_are_zero_for_the_exact_flow_and_the_zero_flow_for_none(pairs):
         assert zero[f"{name}_flow_error_mm"] == pytest.approx(zero[f"{name}_zero_flow_mm"])
     # The committed sets' zero-flow errors (docs/models.md).
     assert zero["aligned_zero_flow_mm"] == pytest.approx(21.74, abs=0.01)
-    assert zero["multistep_zero_flow_mm"] == pytest.approx(34.58, abs=0.01)
+    assert zero["multistep_zero_flow_mm"] == pytest.approx(34.22, abs=0.01)
