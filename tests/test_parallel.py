@@ -90,7 +90,7 @@ def test_batch_rule_and_errors():
 
     with pytest.raises(ValueError, match="go together"):
         init_distributed("localhost:1234", None, None)
-    for bad in (0, -5, 2.5):
+    for bad in (0, -5, 2.5, True):
         with pytest.raises(ValueError, match="positive whole number"):
             init_distributed("localhost:1234", 2, 0, timeout_s=bad)
     apply_overrides(cfg, [])  # unchanged config still composes

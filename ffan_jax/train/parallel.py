@@ -150,7 +150,7 @@ def init_distributed(
     given = [coordinator, num_processes, process_id]
     if any(v is not None for v in given) and not all(v is not None for v in given):
         raise ValueError("--coordinator, --num-processes and --process-id go together")
-    if not (isinstance(timeout_s, int) and timeout_s > 0):
+    if isinstance(timeout_s, bool) or not (isinstance(timeout_s, int) and timeout_s > 0):
         raise ValueError(
             f"the distributed timeout must be a positive whole number of seconds, got {timeout_s!r}"
         )
