@@ -1,5 +1,7 @@
 """Simulator behaviour: folds land where asked, state round-trips, bad input raises."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -47,6 +49,8 @@ def test_half_fold_lands_corners(sim25):
     assert np.mean(x[folded, 0] > -0.01) > 0.95
     assert x[folded, 2].mean() > x[bottom, 2].mean() + 0.002
     assert x[:, 2].max() < 0.02 and x[:, 2].min() > -0.002
+    # min_z is the lowest vertex at any step, so never above the final lowest one.
+    assert -0.003 < res.min_z <= x[:, 2].min()
 
 
 def test_diagonal_fold(sim25):
@@ -259,3 +263,35 @@ def test_half_fold_fine_grid(grid):
     err = np.linalg.norm(x[pick] - flat[place], axis=1)
     assert np.all(err < 0.015), err
     assert x[:, 2].max() < 0.02
+
+
+SWEEP_937 = Path(__file__).parent / "data" / "sweep_action_937.npz"
+
+
+def _replay_937():
+    """The state before the 1,000-action sweep's action 937 (a uniform two-arm drag from the
+    third state of an episode) and that action, saved with get_state by the simulator revision
+    in which it diverged ("cloth went through the table (z=-10.6 mm) during hold")."""
+    d = np.load(SWEEP_937)
+    sim = ClothSim(ClothConfig(grid=int(d["grid"])))
+    sim.set_state(d["state"])
+    return sim, sim.pick_and_place(d["pick"], d["place"])
+
+
+def test_sweep_action_937_replays_without_diverging():
+    sim, res = _replay_937()
+    assert res.stable and list(res.grasped) == [618, 549]
+    assert np.isfinite(sim.positions()).all()
+    assert res.min_z > sim.cfg.min_z  # above the divergence guard at every step
+    sim.close()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: the replay dips to -3.25 mm while the stretched cloth springs back after "
+    "release, against issue 15's 3 mm (docs/simulator.md, Stability)",
+)
+def test_sweep_action_937_stays_within_3_mm_of_the_table():
+    sim, res = _replay_937()
+    sim.close()
+    assert res.min_z >= -0.003, res.min_z

@@ -126,6 +126,7 @@ class ActionResult:
     settled: bool  # True when the settle-speed threshold was reached before the step cap
     stable: bool  # always True on return: a diverged sim raises instead
     sim_time: float  # simulated seconds
+    min_z: float  # m, the lowest vertex height seen at any physics step of the action
 
 
 def _fmt(v) -> str:
@@ -210,6 +211,7 @@ class ClothSim:
         # restored run repeat bit for bit, since the solver starts from the saved accelerations.
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION | mujoco.mjtState.mjSTATE_WARMSTART
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._min_z = np.inf
         # Depth images show the cloth alone: the gripper markers (geom group 4) are hidden.
         self._cloth_only = mujoco.MjvOption()
         self._cloth_only.geomgroup[4] = 0
@@ -350,12 +352,17 @@ class ClothSim:
         for i, q in enumerate(path):
             d.mocap_pos[self._mocap] = q
             self._step(where)
+            self._track_min_z()
             if i % 10 == 9:
                 self._check_stable(where)
             if on_step is not None:
                 on_step(where, i, len(path))
         self._check_stable(where)
         return len(path)
+
+    def _track_min_z(self) -> None:
+        z = self.data.flexvert_xpos[self._vertadr : self._vertadr + self._nvert, 2]
+        self._min_z = min(self._min_z, float(z.min()))
 
     def _segment(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Synchronised straight-line gripper motion a->b (2, 3) at the configured speed."""
@@ -382,6 +389,7 @@ class ClothSim:
         active = pick_v >= 0
         if not active.any():
             raise ValueError("at least one arm must be active")
+        self._min_z = float(pos[:, 2].min())
         m, d = self.model, self.data
         for w in range(len(d.warning)):
             d.warning[w].number = 0
@@ -419,6 +427,7 @@ class ClothSim:
         settle, settled = 0, False
         while settle < cfg.settle_max_steps:
             self._step("settle")
+            self._track_min_z()
             settle += 1
             if settle % 5 == 0:
                 self._check_stable("settle")
@@ -431,6 +440,7 @@ class ClothSim:
         # this forward pass, the next action's pick and place points came from the stale
         # positions, and a run continued live drifted ~1 cm from one restored from get_state.
         mujoco.mj_forward(m, d)
+        self._track_min_z()
         steps += settle
         grasped = np.where(active, pick_v, -1)
         return ActionResult(
@@ -440,6 +450,7 @@ class ClothSim:
             settled=settled,
             stable=True,
             sim_time=steps * cfg.resolved_timestep,
+            min_z=self._min_z,
         )
 
     def _parse_action(self, pick, place, pos):

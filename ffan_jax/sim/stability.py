@@ -61,8 +61,9 @@ def _run_chunk(args):
         from_step = since_reset
         t0 = time.perf_counter()
         status, reason = "ok", ""
+        lowest = np.nan  # the lowest vertex at any physics step; known for completed actions
         try:
-            sim.pick_and_place(pick, place)
+            lowest = sim.pick_and_place(pick, place).min_z
         except SimulationDiverged as e:
             status, reason = "diverged", str(e)
             sim.set_state(before)
@@ -79,6 +80,7 @@ def _run_chunk(args):
                 "seconds": time.perf_counter() - t0,
                 "finite": bool(np.isfinite(after).all()),
                 "min_z": float(after[:, 2].min()),
+                "min_z_during": float(lowest),
                 "max_z": float(after[:, 2].max()),
             }
         )
@@ -134,6 +136,11 @@ def stability_sweep(
         "non_finite_states": sum(not r["finite"] for r in rows),
         "from_folded_state": sum(r["from_step"] > 0 for r in rows),
         "min_z": min(r["min_z"] for r in rows),
+        # The lowest vertex at any physics step of any completed action, in m (NaN if none
+        # completed); min_z above is the lowest after an action.
+        "min_z_during": float(np.nanmin([r["min_z_during"] for r in rows]))
+        if any(np.isfinite(r["min_z_during"]) for r in rows)
+        else float("nan"),
         "max_z": max(r["max_z"] for r in rows),
         "median_action_seconds": float(np.median([r["seconds"] for r in rows])),
         "wall_seconds": time.perf_counter() - t0,

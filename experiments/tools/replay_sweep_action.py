@@ -1,0 +1,78 @@
+"""Replay the stability sweep's action 937 (tests/data/sweep_action_937.npz) under simulator
+setting overrides, and fold a half fold from flat at several grid sides with the same settings.
+Prints one line per override set: the replay's lowest vertex at any step, its largest edge
+stretch (length / rest length) per phase, and the half folds' worst corner error.
+Used for docs/simulator.md, "Known limits" (issue 15, item 1):
+
+    python experiments/tools/replay_sweep_action.py
+    python experiments/tools/replay_sweep_action.py --set grasp_solref=0.04,1.0 \
+        --set grasp_solimp=0.9,0.95,0.001
+
+Usage: replay_sweep_action.py [--set FIELD=V[,V...]]... [--grids 25,32,40]
+"""
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ffan_jax.sim.bench import time_half_fold
+from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged
+
+FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "data" / "sweep_action_937.npz"
+
+
+def _overrides(items) -> dict:
+    fields = {f.name for f in dataclasses.fields(ClothConfig)}
+    out = {}
+    for item in items:
+        key, _, val = item.partition("=")
+        if key not in fields or not val:
+            raise SystemExit(f"--set wants FIELD=VALUE with a ClothConfig field, got {item!r}")
+        vals = [float(v) for v in val.split(",")]
+        out[key] = tuple(vals) if len(vals) > 1 else vals[0]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--set", action="append", default=[], dest="sets")
+    ap.add_argument("--grids", default="25,32,40")
+    args = ap.parse_args()
+    over = _overrides(args.sets)
+    d = np.load(FIXTURE)
+    sim = ClothSim(ClothConfig(grid=int(d["grid"]), **over))
+    sim.set_state(d["state"])
+    e = sim.edges
+    flat = sim.flat_positions
+    rest = np.linalg.norm(flat[e[:, 0]] - flat[e[:, 1]], axis=1)
+    stretch: dict[str, float] = {}
+
+    def on_step(phase, i, n):
+        p = sim.positions()
+        s = float((np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1) / rest).max())
+        stretch[phase] = round(max(stretch.get(phase, 0.0), s), 2)
+
+    row = {"overrides": over}
+    try:
+        res = sim.pick_and_place(d["pick"], d["place"], on_step=on_step)
+        p = sim.positions()
+        row["replay"] = "ok"
+        row["replay_min_z_mm"] = round(res.min_z * 1000, 2)
+        row["replay_final_stretch"] = round(
+            float((np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1) / rest).max()), 2
+        )
+    except SimulationDiverged as ex:
+        row["replay"] = f"diverged: {ex}"
+    row["replay_max_stretch_by_phase"] = stretch
+    sim.close()
+    for g in (int(x) for x in args.grids.split(",")):
+        r = time_half_fold(ClothConfig(grid=g, **over))
+        row[f"half_fold_{g}_corner_error_mm"] = round(max(r["corner_error_mm"]), 1)
+    print(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()
