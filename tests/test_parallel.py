@@ -120,6 +120,56 @@ def _free_port():
         return s.getsockname()[1]
 
 
+CHECK_CONFIG = """
+import sys
+from ffan_jax.train.config import load_config
+from ffan_jax.train.trainer import _check_run_config
+cfg = load_config("test")
+for _ in range(int(sys.argv[2])):
+    _check_run_config(sys.argv[1], cfg, "flownet", True)
+"""
+
+
+def test_concurrent_run_config_checks_never_read_a_partial_file(tmp_path):
+    """Three processes checking one run directory's config.json at once, as every process of a
+    multi-process run did at start-up: none may read the file half written. Against the code
+    before the fix (an in-place `open(path, "w")`) a reader raised JSONDecodeError."""
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", CHECK_CONFIG, str(tmp_path), "400"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+        )
+        for _ in range(3)
+    ]
+    outs = [p.communicate(timeout=240)[0].decode() for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], "\n".join(o[-1500:] for o in outs)
+    assert json.loads((tmp_path / "config.json").read_text())["flownet"]
+    assert [f.name for f in tmp_path.iterdir()] == ["config.json"]  # no temporary file left
+
+
+def test_only_the_first_process_checks_the_run_config(tmp_path, monkeypatch):
+    """A process other than the first neither reads nor writes RUN/config.json: it waits for
+    the first at a barrier (none here, in a one-process run). A file being written by the first
+    process is what the others used to read."""
+    from ffan_jax.train import trainer
+
+    (tmp_path / "config.json").write_text('{"seed": ')  # the first process is writing it
+    monkeypatch.setattr(jax, "process_index", lambda: 1)
+    trainer._check_run_config(str(tmp_path), load_config("test"), "flownet", resume=False)
+    assert (tmp_path / "config.json").read_text() == '{"seed": '
+    monkeypatch.setattr(jax, "process_index", lambda: 0)
+    with pytest.raises(json.JSONDecodeError):
+        trainer._check_run_config(str(tmp_path), load_config("test"), "flownet", resume=False)
+
+
+def _log_text(path, limit: int = 8000) -> str:
+    """A process log for a failure message: without the C++ stack-trace frames JAX prints when
+    it aborts, so that what the process did before (a Python traceback, say) is not cut off."""
+    lines = [x for x in path.read_text().splitlines() if not x.lstrip().startswith("@ 0x")]
+    return "\n".join(lines)[-limit:]
+
+
 @pytest.mark.slow
 def test_two_processes_match_one(tiny_data, tmp_path):
     """Multi-host on one machine: 2 processes joined by jax.distributed (gloo on CPU)."""
@@ -155,7 +205,7 @@ def test_two_processes_match_one(tiny_data, tmp_path):
             p.kill()
             p.wait()
     for p in procs:
-        assert p.returncode == 0, "\n".join(f"{x.name}:\n{x.read_text()[-2000:]}" for x in logs)
+        assert p.returncode == 0, "\n".join(f"{x.name}:\n{_log_text(x)}" for x in logs)
 
     def losses(run):
         rows = [json.loads(x) for x in open(os.path.join(run, "flownet", "metrics.jsonl"))]

@@ -349,6 +349,24 @@ def _stage_config(cfg: dict, stage: str) -> dict:
 
 
 def _check_run_config(run_dir: str, cfg: dict, stage: str, resume: bool) -> None:
+    """Check RUN/config.json against this config (or write it), on the first process only.
+
+    In a multi-process run every process used to do this. One could then read the file while
+    another was rewriting it (a JSONDecodeError), or find the checkpoints the first process had
+    just begun, and stop at start-up while its peer waited for it in the first collective until
+    the exit barrier timed out: the intermittent failure of
+    `tests/test_parallel.py::test_two_processes_match_one` (docs/scaling.md). Now the first
+    process checks and writes the file atomically, and the others wait for it at a barrier.
+    """
+    if jax.process_index() == 0:
+        _check_and_write_run_config(run_dir, cfg, stage, resume)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"ffan run config {stage}")
+
+
+def _check_and_write_run_config(run_dir: str, cfg: dict, stage: str, resume: bool) -> None:
     path = os.path.join(run_dir, "config.json")
     want = _stage_config(cfg, stage)
     if os.path.exists(path):
@@ -364,8 +382,10 @@ def _check_run_config(run_dir: str, cfg: dict, stage: str, resume: bool) -> None
         if not resume and os.path.isdir(os.path.join(run_dir, "checkpoints")):
             raise ValueError(f"{run_dir} already holds a run; pass --resume to continue it")
     os.makedirs(run_dir, exist_ok=True)
-    with open(path, "w") as f:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
         json.dump(want, f, indent=1, sort_keys=True)
+    os.replace(tmp, path)  # a reader sees the old file or the new one, never a part
 
 
 def load_trained(run_dir: str, stage: str, step: int | None = None):
@@ -539,6 +559,8 @@ class _Logger:
                 f.writelines(kept)
             os.replace(tmp, self.path)
         self.tb = None
+        if jax.process_index() != 0:  # one log per run, from the first process
+            return
         try:  # TensorBoard when installed; the JSONL log is always written
             from tensorboardX import SummaryWriter
 
