@@ -288,7 +288,7 @@ def test_sweep_action_937_replays_without_diverging():
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known: the replay dips to -3.25 mm while the stretched cloth springs back after "
+    reason="known: the replay dips to -3.24 mm while the stretched cloth springs back after "
     "release, against issue 15's 3 mm (docs/simulator.md, Known limits)",
 )
 def test_sweep_action_937_stays_within_3_mm_of_the_table():

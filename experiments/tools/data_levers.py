@@ -152,7 +152,11 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--levers", default=",".join(LEVERS), help="comma-separated lever names")
     args = ap.parse_args()
+    if args.episodes < 1:
+        raise SystemExit(f"--episodes must be at least 1, got {args.episodes}")
     names = [n.strip() for n in args.levers.split(",")]
+    if names[0] != "default":
+        raise SystemExit("--levers must start with 'default', the reference of the state change")
     unknown = [n for n in names if n not in LEVERS]
     if unknown:
         raise SystemExit(f"unknown levers {unknown}; choose from {list(LEVERS)}")

@@ -31,7 +31,10 @@ def _overrides(items) -> dict:
         key, _, val = item.partition("=")
         if key not in fields or not val:
             raise SystemExit(f"--set wants FIELD=VALUE with a ClothConfig field, got {item!r}")
-        vals = [float(v) for v in val.split(",")]
+        try:
+            vals = [float(v) for v in val.split(",")]
+        except ValueError:
+            raise SystemExit(f"--set {key}: numbers only (comma-separated), got {val!r}") from None
         out[key] = tuple(vals) if len(vals) > 1 else vals[0]
     return out
 
@@ -42,6 +45,10 @@ def main() -> None:
     ap.add_argument("--grids", default="25,32,40")
     args = ap.parse_args()
     over = _overrides(args.sets)
+    try:
+        grids = [int(x) for x in args.grids.split(",")]
+    except ValueError:
+        raise SystemExit(f"--grids wants comma-separated integers, got {args.grids!r}") from None
     d = np.load(FIXTURE)
     sim = ClothSim(ClothConfig(grid=int(d["grid"]), **over))
     sim.set_state(d["state"])
@@ -68,7 +75,7 @@ def main() -> None:
         row["replay"] = f"diverged: {ex}"
     row["replay_max_stretch_by_phase"] = stretch
     sim.close()
-    for g in (int(x) for x in args.grids.split(",")):
+    for g in grids:
         r = time_half_fold(ClothConfig(grid=g, **over))
         row[f"half_fold_{g}_corner_error_mm"] = round(max(r["corner_error_mm"]), 1)
     print(json.dumps(row))
