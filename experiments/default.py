@@ -1,11 +1,13 @@
-"""The default FFAN experiment (`make train`), sized for 2 h on a 2-core CPU (115 min
-on one machine, about 165 min projected on a slower one; docs/models.md, "The default run"):
+"""The default FFAN experiment (`make train`), sized for 2 h on a 2-core CPU (docs/models.md,
+"The default run"):
 
 1. a small simulator dataset in the cache (`data.dir: "cache"`, i.e.
    `$FFAN_HOME/datasets/folds-HASH`; 200 / 20 / 20 episodes of 3-5 random actions);
 2. FlowNet pretrained on procedural folds drawn inside the train step (no simulator data;
-   `flownet.procedural`), aligned goals, validated at every `eval_every` on the data's
-   validation split and on the committed goal sets' pairs;
+   `flownet.procedural`), aligned goals, with relative-position edge features in its GAT
+   encoder (`model.edge_features`; the paper's plain GAT is `experiments/plain_gat.py`),
+   validated at every `eval_every` on the data's validation split and on the committed goal
+   sets' pairs;
 3. the alignment's own FlowNet (`align_flownet`): that FlowNet fine-tuned on procedural folds
    whose goals are turned by up to 10 deg and moved by up to 5 cm, the poses the policy's
    rotation search gives it (docs/models.md, "Two FlowNets");
@@ -18,7 +20,15 @@ checkout loses neither the data nor the run, and `make train` resumes both.
 
 # transformer: "cross" (one cross-attention, the benchmark peer's architecture) or "dcp" (DCP's
 # Transformer: self-attention on each cloud, then cross-attention).
-MODEL = {"width": 64, "heads": 4, "query_block": 125, "transformer": "cross"}
+# edge_features: each GAT layer also sees its mesh edges' relative positions (docs/models.md,
+# "Relative-position edge features"); False is the paper's plain GAT.
+MODEL = {
+    "width": 64,
+    "heads": 4,
+    "query_block": 125,
+    "transformer": "cross",
+    "edge_features": True,
+}
 
 
 def get_config() -> dict:
@@ -36,7 +46,10 @@ def get_config() -> dict:
             "batch_size": 8,
             "lr": 1e-3,
             "warmup_steps": 200,
-            "steps": 24000,
+            # 16,000 steps (not the earlier 24,000) to fit 2 h with the data and PickNet on a
+            # slower 2-core machine; the edge features reach the plain GAT's 24,000-step error
+            # by then (docs/models.md, "The default run").
+            "steps": 16000,
             "pick_weight": 10.0,
             # Passes of Alg. 1 unrolled in training (the loss averages over them); 1 = none.
             "unroll": 1,
@@ -84,7 +97,9 @@ def get_config() -> dict:
             # (docs/models.md, "PickNet").
             "lr": 1e-4,
             "warmup_steps": 200,
-            "steps": 8000,
+            # 5,000 (earlier 8,000): the 8,000-step run's first pick was within one
+            # validation sample of its last by step 5,000 (docs/models.md, "PickNet").
+            "steps": 5000,
             "flow_input": "predicted",  # FFN trains PickNet on FlowNet's predicted flow; or "gt"
             "label_sigma": 0.01,
             "gaussian_sigma": 0.02,

@@ -1,21 +1,19 @@
-"""`make train`'s experiment (default.py) with relative-position edge features in FlowNet's GAT
-encoder (`flownet.model.edge_features`, both FlowNets), everything else the same: the full run
-behind the controlled 3,000-step A/B in docs/models.md ("Relative-position edge features").
-It shares default.py's cached dataset (the same data config, so the same hash):
+"""The full edge-feature run of 2026-12-17 (docs/models.md, "Relative-position edge
+features"): `make train`'s experiment (default.py) at the step counts it had then, 24,000
+FlowNet and 8,000 PickNet steps, with relative-position edge features in both FlowNets (which
+default.py now has). It shares default.py's cached dataset (the same data config, so the same
+hash):
 
     ffan train --config edge_features --resume --host-devices 2
 """
 
-import os
-
-from ffan_jax.train.config import load_config
+from ffan_jax.train.config import derive_config
 
 
 def get_config() -> dict:
-    here = os.path.dirname(os.path.abspath(__file__))
-    cfg = load_config(os.path.join(here, "default.py"))
-    cfg.pop("config_path")  # the loader records this file's own path instead
-    cfg["name"] = "edge_features"
+    cfg = derive_config(__file__, "default", "edge_features")
     for stage in ("flownet", "align_flownet"):
         cfg[stage]["model"]["edge_features"] = True
+    cfg["flownet"]["steps"] = 24000
+    cfg["picknet"]["steps"] = 8000
     return cfg

@@ -1,7 +1,8 @@
 """The FabricFlowNet baseline offered FFAN's data (issue: a fair comparison): FFN's FlowNet on
 the same procedural folds as `experiments/default.py`'s FlowNet, rasterised to depth images
-inside the train step (`ffn_flownet.procedural`), as many samples as FFAN's FlowNet saw
-(6,000 steps of batch 32 = 24,000 of batch 8); then FFN's PickNet on `default.py`'s cached
+inside the train step (`ffn_flownet.procedural`), 192,000 samples (6,000 steps of batch 32):
+as many as FFAN's FlowNet saw until 2026-12-18 (24,000 steps of 8), and more than its 16,000
+steps of 8 since; then FFN's PickNet on `default.py`'s cached
 simulator dataset, as FFAN's PickNet. The other FFN variant, `experiments/ffn.py`
 (`checkpoints/ffn`), trained on 2,511 simulator samples alone.
 

@@ -11,7 +11,7 @@ import importlib.util
 import json
 import os
 
-__all__ = ["apply_overrides", "load_config"]
+__all__ = ["apply_overrides", "derive_config", "load_config"]
 
 
 def load_config(path_or_name: str) -> dict:
@@ -28,6 +28,16 @@ def load_config(path_or_name: str) -> dict:
         raise ValueError(f"config {path} has no get_config()")
     cfg = mod.get_config()
     cfg.setdefault("config_path", path)
+    return cfg
+
+
+def derive_config(here: str, base: str, name: str) -> dict:
+    """`base`'s config (the file `base`.py beside the file `here`) renamed `name`, for an
+    experiment that changes a few of its fields; the loader records the deriving file's own
+    path."""
+    cfg = load_config(os.path.join(os.path.dirname(os.path.abspath(here)), f"{base}.py"))
+    cfg.pop("config_path")
+    cfg["name"] = name
     return cfg
 
 
