@@ -1,6 +1,8 @@
 """Print a training run's validation rows beside its training error: for each logged
 validation of STAGE_DIR/metrics.jsonl, the mean training flow error over the `--window` steps
-before it, the validation split's error, and the goal-set metrics (docs/models.md's tables).
+before it, the validation split's error, and the goal-set metrics (a PickNet stage: its loss
+and pick accuracies), then the minutes from the stage's first logged row to its last
+(docs/models.md's tables).
 
     python experiments/tools/run_rows.py RUN/flownet [RUN2/flownet ...] [--window 500]
 """
@@ -14,6 +16,11 @@ KEYS = (
     ("flow_error_mm", "val"),
     ("aligned_flow_error_mm", "aligned goal set"),
     ("multistep_flow_error_mm", "multi-step folded pairs"),
+)
+PICK_KEYS = (
+    ("loss", "loss %.3f"),
+    ("pick1_accuracy", "pick 1 %.1f%%"),
+    ("pick2_accuracy", "pick 2 %.1f%%"),
 )
 
 
@@ -30,7 +37,14 @@ def rows(stage_dir: str, window: int) -> list[str]:
         w = [r["flow_error_mm"] for r in train if s - window < r["step"] <= s]
         cells = [f"step {s}", "train %.2f" % (sum(w) / len(w)) if w else "train -"]
         cells += [f"{label} {v[k]:.2f}" for k, label in KEYS if k in v]
+        if "pick1_accuracy" in v:  # a PickNet stage
+            cells = [f"step {s}"] + [
+                fmt % (v[k] * (100 if "accuracy" in k else 1)) for k, fmt in PICK_KEYS if k in v
+            ]
         out.append(" | ".join(cells))
+    times = [r["time"] for r in log if "time" in r]
+    if times:
+        out.append("first to last row: %.1f min" % ((max(times) - min(times)) / 60))
     return out
 
 
