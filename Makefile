@@ -60,9 +60,10 @@ train: setup
 
 # The trained default run into the committed checkpoint. policy.json gets K chosen on the
 # validation flow error among 1-4 (the paper's method of choosing K = 3), and the alignment
-# (first pass, shape rounds) that recovers the most validation goals' rotations.
+# (first pass, shape rounds) that recovers the most validation goals' rotations, and the
+# identity check (a goal kept as given when that explains it as well; docs/alignment.md).
 bundle: setup
-	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4 --choose-alignment
+	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4 --choose-alignment --keep-identity
 
 goals: setup
 	$(BIN)/ffan goals build

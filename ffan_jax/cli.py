@@ -177,6 +177,8 @@ def _cmd_eval(args) -> None:
         overrides["shape_static"] = args.shape_static
     if args.search_score is not None:
         overrides["search_score"] = args.search_score
+    if args.keep_identity is not None:
+        overrides["keep_identity"] = args.keep_identity == "on"
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -262,8 +264,14 @@ def _cmd_bundle(args) -> None:
     ks = _int_list(args.choose_k, "--choose-k") if args.choose_k else None
     if args.choose_alignment and not ks:
         raise ValueError("--choose-alignment needs --choose-k (the alignment is chosen at that K)")
+    if args.keep_identity and not ks:
+        raise ValueError("--keep-identity needs --choose-k (it is written to policy.json)")
     steps = bundle_run(
-        args.run_dir, args.out, choose_k=ks, choose_alignment_too=args.choose_alignment
+        args.run_dir,
+        args.out,
+        choose_k=ks,
+        choose_alignment_too=args.choose_alignment,
+        keep_identity=args.keep_identity,
     )
     out = {"out": args.out, "steps": steps}
     if ks:
@@ -744,6 +752,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="policy.json also gets the first pass and shape rounds that recover the most "
         "validation goals' rotations (within 2 deg)",
     )
+    bu.add_argument(
+        "--keep-identity",
+        action="store_true",
+        help="policy.json also switches on keep_identity: a goal is kept as given when it "
+        "explains the predicted shape at least as well as the alignment",
+    )
     bu.set_defaults(func=_cmd_bundle)
 
     pt = sub.add_parser("plot-train", help="draw a run's loss curves to PNG")
@@ -782,6 +796,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="FFAN: shape rounds on the vertices whose predicted flow is under this (m); 0 = "
         "all (default: the checkpoint's, or 0)",
+    )
+    e.add_argument(
+        "--keep-identity",
+        choices=("on", "off"),
+        default=None,
+        help="FFAN: keep the goal as given when it explains the predicted shape at least as well "
+        "as the alignment (PolicyConfig.keep_identity; default: the checkpoint's, or off)",
     )
     e.add_argument(
         "--search-score",

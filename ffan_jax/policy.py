@@ -48,6 +48,7 @@ __all__ = [
     "PolicyConfig",
     "check_scene",
     "estimate_alignment",
+    "identity_check",
     "iterative_flow",
     "make_action",
     "make_policy",
@@ -111,6 +112,12 @@ class PolicyConfig:
     # the plane), the part of the cloth the fold leaves in place, whose predicted shape is
     # exact; the whole cloth when fewer than a tenth of the vertices are that still. 0: all.
     shape_static: float = 0.0
+    # True: after the estimated alignment, keep the goal as given instead when that explains
+    # it at least as well: the Chamfer distance of the predicted shape obs + flow to the goal
+    # as given is at most that to the goal aligned by the fit (`chamfer_distance`, the main
+    # FlowNet's flow to each). An aligned goal needs no alignment, and on a goal that a half
+    # turn leaves nearly the same shape the search may return the turn. Two FlowNet passes.
+    keep_identity: bool = False
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -328,6 +335,16 @@ def estimate_alignment(
     return res
 
 
+def identity_check(flow_fn, obs, goal, goal_aligned, flow, iterations: int):
+    """`PolicyConfig.keep_identity`'s test: is the goal as given explained at least as well as
+    the goal aligned by the fit? `flow` is the flow to `goal_aligned`. Returns (keep, the flow
+    to the goal as given): keep () bool when the Chamfer distance of the predicted shape
+    obs + flow to its goal is no larger for the goal as given."""
+    flow_id = iterative_flow(flow_fn, obs, goal, iterations)
+    keep = chamfer_distance(obs + flow_id, goal) <= chamfer_distance(obs + flow, goal_aligned)
+    return keep, flow_id
+
+
 def check_scene(obs, goal) -> None:
     """Raise ValueError/TypeError on clouds the policy cannot use.
 
@@ -400,6 +417,11 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
             flow = goal - obs
         else:
             flow = iterative_flow(flow_fn, obs, goal_aligned, cfg.iterations)  # (N, 3)
+        if cfg.flow != "gt" and cfg.align and cfg.correspondence != "gt" and cfg.keep_identity:
+            keep, flow_id = identity_check(flow_fn, obs, goal, goal_aligned, flow, cfg.iterations)
+            flow = jnp.where(keep, flow_id, flow)
+            rot = jnp.where(keep, jnp.eye(3), rot)
+            trans = jnp.where(keep, jnp.zeros(3), trans)
 
         l1 = picknets["picknet1"].logits(graph, picknet1_features(obs[None], flow[None]))[0]
         v1 = jnp.argmax(l1)

@@ -54,6 +54,35 @@ def test_factory_rejects_unknown():
         create_model("picknet1", {"transformer": "dcp"})
     with pytest.raises(ValueError, match="edge_features must be true or false"):
         create_model("flownet", {"edge_features": "yes"})
+    with pytest.raises(ValueError, match="global_context must be true or false"):
+        create_model("picknet2", {"global_context": 1})
+    with pytest.raises(ValueError, match="PickNet field"):
+        create_model("flownet", {"global_context": True})
+
+
+def test_picknet_global_context_sees_the_whole_cloth_and_ignores_padding(mesh):
+    """With global_context a node's logit moves when a far node's features change (beyond the
+    three GAT hops), without it it does not; padded nodes change nothing either way."""
+    flat, edges = mesh
+    n = GRID * GRID
+    obs, goal = _clouds(flat, 1)
+    x = np.concatenate([obs, goal - obs], -1)
+    far = x.copy()
+    far[0, n - 1, 3:] += 0.5  # the opposite corner's flow, 2 * (GRID - 1) hops from node 0
+    g = batch_graph(obs, edges)
+    for options, moves in (({}, False), ({"global_context": True}, True)):
+        m = create_model("picknet1", {"width": 16, "heads": 2, **options})
+        d = abs(float(m.logits(g, x)[0, 0]) - float(m.logits(g, far)[0, 0]))
+        assert (d > 1e-4) == moves, (options, d)
+    m = create_model("picknet1", {"width": 16, "heads": 2, "global_context": True})
+    base = np.asarray(m.logits(g, x))
+    # Padded: 4 extra nodes with large features and no edges, masked out.
+    xp = np.concatenate([x, 5.0 * np.ones((1, 4, 6), np.float32)], 1)
+    gp = batch_graph(np.zeros((1, n + 4, 3)), edges)
+    mask = np.concatenate([np.ones((1, n)), np.zeros((1, 4))], 1).astype(np.float32)
+    out = np.asarray(m.logits(gp, xp, jnp.asarray(mask)))
+    np.testing.assert_allclose(out[:, :n], base, atol=2e-5)
+    assert np.all(out[:, n:] <= -1e8)
 
 
 def test_dcp_transformer_shapes_and_context():
@@ -94,12 +123,16 @@ def test_flownet_permutation_equivariance(mesh, transformer, edge_features):
     np.testing.assert_allclose(out, base[:, perm], atol=2e-5)
 
 
-def test_picknet_permutation_equivariance(mesh):
+PICK_VARIANTS = [{}, {"edge_features": True}, {"global_context": True}]
+
+
+@pytest.mark.parametrize("options", PICK_VARIANTS)
+def test_picknet_permutation_equivariance(mesh, options):
     flat, edges = mesh
     n = GRID * GRID
     obs, goal = _clouds(flat, 2)
     x = np.concatenate([obs, goal - obs], -1)
-    m = create_model("picknet1", {"width": 16, "heads": 2})
+    m = create_model("picknet1", {"width": 16, "heads": 2, **options})
     base = np.asarray(m(batch_graph(obs, edges), x))
     perm = np.random.default_rng(2).permutation(n)
     out = np.asarray(m(batch_graph(obs, np.argsort(perm)[edges]), x[:, perm]))

@@ -229,6 +229,22 @@ def test_search_first_pass_in_the_policy(scene, nets):
     policy = jax.jit(make_policy(graphdefs, PolicyConfig(first_pass="search", search_angles=8)))
     act = policy(params, jnp.asarray(obs), jnp.asarray(goal), graph, jax.random.PRNGKey(0))
     assert act.rotation.shape == (3, 3) and np.isfinite(np.asarray(act.flow)).all()
+    # keep_identity: either the search's action unchanged, or the goal as given (identity, and
+    # the flow to the unmoved goal).
+    kept = jax.jit(
+        make_policy(
+            graphdefs, PolicyConfig(first_pass="search", search_angles=8, keep_identity=True)
+        )
+    )(params, jnp.asarray(obs), jnp.asarray(goal), graph, jax.random.PRNGKey(0))
+    _, _, flownet = nets
+    if np.allclose(np.asarray(kept.rotation), np.eye(3)):
+        one = lambda o, g: flownet(graph, o[None], g[None])[0]  # noqa: E731
+        want = iterative_flow(one, jnp.asarray(obs), jnp.asarray(goal), 3)  # the config's K
+        np.testing.assert_allclose(np.asarray(kept.flow), np.asarray(want), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(kept.translation), 0.0)
+    else:
+        np.testing.assert_allclose(np.asarray(kept.rotation), np.asarray(act.rotation), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(kept.flow), np.asarray(act.flow), atol=1e-6)
 
 
 def _turned(x, deg, t=(0.0, 0.0)):
@@ -295,6 +311,30 @@ def test_shape_refine_corrects_what_a_rotation_blind_flownet_cannot(scene):
     for bad in (dict(shape_rounds=-1), dict(shape_sigma=0.0), dict(shape_max_deg=0.0)):
         with pytest.raises(ValueError):
             PolicyConfig(**bad)
+
+
+def test_identity_check_keeps_an_aligned_goal_and_not_a_turned_one(scene):
+    """A rotation-blind oracle FlowNet (the flow to the unrotated goal shape, whatever goal it is
+    given): for the unrotated goal against a wrong half turn, the goal as given is kept; for a
+    goal turned by 25 deg against its correct alignment, it is not."""
+    from ffan_jax.policy import identity_check
+
+    obs, goal, _ = scene
+    obs, goal = jnp.asarray(obs), jnp.asarray(goal)
+
+    def blind(o, g):
+        return goal - o
+
+    check = jax.jit(lambda g, ga: identity_check(blind, obs, g, ga, blind(obs, ga), 1))
+    half_turn = jnp.asarray(_turned(goal, 180.0))
+    keep, flow_id = check(goal, half_turn)
+    assert bool(keep)
+    np.testing.assert_allclose(np.asarray(flow_id), np.asarray(goal - obs), atol=1e-6)
+    turned = jnp.asarray(_turned(goal, 25.0, (0.02, -0.01)))
+    keep, _ = check(turned, goal)  # the fit's aligned goal is the unrotated one
+    assert not bool(keep)
+    # In the policy: on by the config field, both ways jit-compatible.
+    assert PolicyConfig(keep_identity=True).keep_identity
 
 
 def test_shape_static_registers_the_part_the_fold_leaves_in_place(scene):

@@ -91,6 +91,7 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             "shape_max_deg",
             "shape_sigma",
             "shape_static",
+            "keep_identity",
         }
         if unknown:
             raise ValueError(f"{policy_json}: unknown policy fields {sorted(unknown)}")

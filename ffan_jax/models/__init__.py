@@ -42,15 +42,16 @@ def create_model(name: str, cfg: dict, *, seed: int = 0):
                 rngs=rngs,
             )
         raise ValueError(f"unknown model {name!r}; choose from {list(MODELS)}")
-    allowed = {"width", "heads", "query_block", "transformer", "edge_features"}
+    allowed = {"width", "heads", "query_block", "transformer", "edge_features", "global_context"}
     unknown = set(cfg) - allowed
     if unknown:
         raise ValueError(f"unknown model config fields {sorted(unknown)} for {name!r}")
     if name == "flownet":
+        if "global_context" in cfg:
+            raise ValueError("flownet: 'global_context' is a PickNet field; FlowNet has none")
         return FlowNet3D(rngs=rngs, **cfg)
-    for field in ("transformer", "edge_features"):
-        if field in cfg:
-            raise ValueError(f"{name}: {field!r} is a FlowNet field; PickNet has none")
+    if "transformer" in cfg:
+        raise ValueError(f"{name}: 'transformer' is a FlowNet field; PickNet has none")
     cfg.pop("query_block", None)
     if name == "picknet1":
         return PickNet3D(in_features=6, rngs=rngs, **cfg)

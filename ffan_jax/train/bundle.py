@@ -21,6 +21,11 @@ from ffan_jax.train.trainer import FLOW_STAGE, _manager, load_trained, save_para
 __all__ = ["bundle_run"]
 
 KEEP = ("config.json", "metrics.jsonl", "curves.png")
+KEEP_IDENTITY_WHY = (
+    "keep_identity: parameter-free (the goal as given against the fit, by the same Chamfer "
+    "distance of the predicted shape); measured on procedural folds and in closed loop on every "
+    "committed goal set before it was switched on (docs/alignment.md, 'Keeping the goal as given')"
+)
 
 
 def bundle_run(
@@ -28,6 +33,7 @@ def bundle_run(
     out_dir: str,
     choose_k: list[int] | None = None,
     choose_alignment_too: bool = False,
+    keep_identity: bool = False,
 ) -> dict:
     """Returns {stage: step} of the checkpoints copied.
 
@@ -35,8 +41,13 @@ def bundle_run(
     the lowest validation flow error (`choose_iterations`; on aligned goals alone for a FlowNet
     trained on aligned goals), measured on the run's validation split. choose_alignment_too:
     policy.json also gets the estimated alignment (first pass, shape rounds) that recovers the
-    most validation goals' rotations (`choose_alignment`).
+    most validation goals' rotations (`choose_alignment`). keep_identity (with choose_k):
+    policy.json also switches on `PolicyConfig.keep_identity`, the parameter-free check that
+    keeps a goal as given when it explains the predicted shape at least as well as the
+    alignment (docs/alignment.md).
     """
+    if keep_identity and not choose_k:
+        raise ValueError("keep_identity is written to policy.json, which needs choose_k")
     steps = {}
     pairs = [(f, p) for p, f in FLOW_STAGE.items() if os.path.isdir(os.path.join(run_dir, f))]
     if not pairs:
@@ -81,6 +92,9 @@ def bundle_run(
                     validation_alignment(flow_dir, policy["iterations"], align_dir=align_dir)
                 )
             )
+        if keep_identity:
+            policy["keep_identity"] = True
+            policy["_why_keep_identity"] = KEEP_IDENTITY_WHY
     stale = os.path.join(out_dir, "align_flownet")
     if "flownet" in found and "align_flownet" not in found and os.path.isdir(stale):
         shutil.rmtree(stale)  # the replaced bundle's: it belongs to another FlowNet

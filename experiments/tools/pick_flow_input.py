@@ -1,0 +1,71 @@
+"""PickNet's first pick on a dataset split with FlowNet's predicted flow as its input (what it
+is trained and validated on) and with the ground-truth flow instead: how much of the pick
+error is the flow's. The accuracy is the trainer's: the argmax within 2 cm of a true pick.
+
+Usage: python experiments/tools/pick_flow_input.py CKPT [--split val] [DATA_DIR]
+(CKPT holds flownet/ and picknet/; DATA_DIR defaults to the default config's cached dataset.)
+"""
+
+import argparse
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ffan_jax.data.loader import batch_graph, load_split
+from ffan_jax.models.picknet import picknet1_features
+from ffan_jax.train.trainer import flat_cloth_edges, load_trained
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("ckpt")
+    ap.add_argument("data_dir", nargs="?", default=None)
+    ap.add_argument("--split", default="val")
+    args = ap.parse_args()
+    data_dir = args.data_dir
+    if data_dir is None:
+        from ffan_jax import cache
+        from ffan_jax.train.config import load_config
+
+        data_dir = cache.resolve_data_dir(load_config("default"))["data"]["dir"]
+    flownet, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
+    picknets, _ = load_trained(os.path.join(args.ckpt, "picknet"), "picknet")
+    ds = load_split(data_dir, args.split)
+    obs, goal, flow, pv = (
+        np.asarray(ds.arrays[k], np.float32 if k != "pick_vertex" else np.int32)
+        for k in ("obs", "goal", "flow", "pick_vertex")
+    )
+    graph = batch_graph(obs[:1], flat_cloth_edges(ds.grid))
+
+    @jax.jit
+    def picks(o, g, f_gt):
+        f_pred = flownet(graph, o[None], g[None])[0]
+        out = []
+        for f in (f_pred, f_gt):
+            logits = picknets["picknet1"].logits(graph, picknet1_features(o[None], f[None]))[0]
+            out.append(o[jnp.argmax(logits)])
+        return jnp.stack(out)  # (2, 3): predicted-flow pick, ground-truth-flow pick
+
+    hits = np.zeros(2)
+    for i in range(len(obs)):
+        p = np.asarray(picks(obs[i], goal[i], flow[i]))
+        true = obs[i][pv[i][pv[i] >= 0]]  # (arms, 3)
+        hits += np.linalg.norm(p[:, None] - true[None], axis=-1).min(-1) < 0.02
+    n = len(obs)
+    print(
+        json.dumps(
+            {
+                "split": args.split,
+                "samples": n,
+                "pick1_within2cm_predicted_flow": hits[0] / n,
+                "pick1_within2cm_gt_flow": hits[1] / n,
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
