@@ -422,6 +422,7 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
             flow = jnp.where(keep, flow_id, flow)
             rot = jnp.where(keep, jnp.eye(3), rot)
             trans = jnp.where(keep, jnp.zeros(3), trans)
+            inl = jnp.where(keep, jnp.int32(n), inl)  # as for no alignment
 
         l1 = picknets["picknet1"].logits(graph, picknet1_features(obs[None], flow[None]))[0]
         v1 = jnp.argmax(l1)

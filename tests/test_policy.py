@@ -333,8 +333,6 @@ def test_identity_check_keeps_an_aligned_goal_and_not_a_turned_one(scene):
     turned = jnp.asarray(_turned(goal, 25.0, (0.02, -0.01)))
     keep, _ = check(turned, goal)  # the fit's aligned goal is the unrotated one
     assert not bool(keep)
-    # In the policy: on by the config field, both ways jit-compatible.
-    assert PolicyConfig(keep_identity=True).keep_identity
 
 
 def test_shape_static_registers_the_part_the_fold_leaves_in_place(scene):

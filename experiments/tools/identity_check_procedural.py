@@ -6,7 +6,7 @@ keeps a turned one (wrongly, when the turn is more than 2 deg off modulo 90), an
 goals' share within 2 deg with and without the check.
 
 Usage: python experiments/tools/identity_check_procedural.py CKPT [--samples 40] [--seed 7]
-(CKPT holds flownet/, align_flownet/ and policy.json, as checkpoints/ffan does.)
+(CKPT holds flownet/ and policy.json, and align_flownet/ when it has one, as checkpoints/ffan.)
 """
 
 import argparse
@@ -24,7 +24,14 @@ from ffan_jax.sim import ClothConfig, ClothSim
 from ffan_jax.train.goal_eval import RANSAC, angle_error_deg
 from ffan_jax.train.trainer import load_trained
 
-POLICY_FIELDS = ("first_pass", "shape_rounds", "search_place", "shape_static", "search_score")
+POLICY_FIELDS = (
+    "iterations",
+    "first_pass",
+    "shape_rounds",
+    "search_place",
+    "shape_static",
+    "search_score",
+)
 
 
 def main() -> None:
@@ -36,24 +43,30 @@ def main() -> None:
     args = ap.parse_args()
     if args.samples < 1:
         raise SystemExit(f"error: --samples must be >= 1, got {args.samples}")
+    for need in ("flownet", "policy.json"):
+        if not os.path.exists(os.path.join(args.ckpt, need)):
+            raise SystemExit(f"error: {args.ckpt} has no {need} (a bundle from `ffan bundle`)")
     with open(os.path.join(args.ckpt, "policy.json")) as f:
         bundled = {k: v for k, v in json.load(f).items() if k in POLICY_FIELDS}
-    cfg = PolicyConfig(iterations=1, ransac=RANSAC, **bundled)
+    cfg = PolicyConfig(ransac=RANSAC, **bundled)
+    n_iter = cfg.iterations
     model, mcfg = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
-    first, _ = load_trained(os.path.join(args.ckpt, "align_flownet"), "align_flownet")
+    align_dir = os.path.join(args.ckpt, "align_flownet")
+    first = load_trained(align_dir, "align_flownet")[0] if os.path.isdir(align_dir) else None
     grid = int(mcfg["data"]["grid"])
     sim = ClothSim(ClothConfig(grid=grid))
     flat, edges = jnp.asarray(sim.flat_positions, jnp.float32), sim.edges
     sim.close()
     g1 = single_graph(edges, grid * grid)
     flow_fn = lambda o, g: model(g1, o[None], g[None])[0]  # noqa: E731
-    first_fn = lambda o, g: first(g1, o[None], g[None])[0]  # noqa: E731
+    first_fn = None if first is None else (lambda o, g: first(g1, o[None], g[None])[0])
 
     @jax.jit
     def one(o, g, k):
         res = estimate_alignment(flow_fn, o, g, k, cfg, first_fn)
         aligned = (g - res.translation) @ res.rotation
-        keep, _ = identity_check(flow_fn, o, g, aligned, iterative_flow(flow_fn, o, aligned, 1), 1)
+        flow = iterative_flow(flow_fn, o, aligned, n_iter)
+        keep, _ = identity_check(flow_fn, o, g, aligned, flow, n_iter)
         return res.rotation, keep
 
     key = jax.random.PRNGKey(args.seed)

@@ -31,6 +31,9 @@ def main() -> None:
         from ffan_jax.train.config import load_config
 
         data_dir = cache.resolve_data_dir(load_config("default"))["data"]["dir"]
+    for stage in ("flownet", "picknet"):
+        if not os.path.isdir(os.path.join(args.ckpt, stage)):
+            raise SystemExit(f"error: {args.ckpt} has no {stage}/ (a bundle from `ffan bundle`)")
     flownet, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
     picknets, _ = load_trained(os.path.join(args.ckpt, "picknet"), "picknet")
     ds = load_split(data_dir, args.split)

@@ -23,8 +23,9 @@ __all__ = ["bundle_run"]
 KEEP = ("config.json", "metrics.jsonl", "curves.png")
 KEEP_IDENTITY_WHY = (
     "keep_identity: parameter-free (the goal as given against the fit, by the same Chamfer "
-    "distance of the predicted shape); measured on procedural folds and in closed loop on every "
-    "committed goal set before it was switched on (docs/alignment.md, 'Keeping the goal as given')"
+    "distance of the predicted shape), not chosen on validation; switched on by --keep-identity "
+    "after its measurements for the bundle of 2026-12-18, on procedural folds and in closed loop "
+    "(docs/alignment.md, 'Keeping the goal as given')"
 )
 
 
