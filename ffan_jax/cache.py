@@ -47,16 +47,33 @@ def config_hash(config) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
+# Keys of an experiment's `data` section that are not the generator's: where the data is, and
+# which part of it a stage reads.
+_NOT_GENERATOR = ("dir", "train_shards", "max_episode_step", "goals_dir")
+
+
 def data_config(data: dict):
     """The DataConfig an experiment's `data` section asks for (seed, grid, episodes,
-    episodes_per_shard, depth_size; the rest of the generator's defaults)."""
-    from ffan_jax.data.generate import DataConfig
+    episodes_per_shard, depth_size, action; the rest of the generator's defaults). A key that
+    is neither the generator's nor a stage's is refused: it would otherwise be ignored, and two
+    different datasets would share one cache directory."""
+    import dataclasses
 
-    kw = {
-        k: data[k]
-        for k in ("seed", "grid", "episodes", "episodes_per_shard", "depth_size")
-        if k in data
-    }
+    from ffan_jax.data.generate import ActionConfig, DataConfig
+
+    fields = {f.name for f in dataclasses.fields(DataConfig)}
+    unknown = sorted(set(data) - fields - set(_NOT_GENERATOR))
+    if unknown:
+        raise ValueError(
+            f"unknown data config keys {unknown}; the generator's are {sorted(fields)}"
+        )
+    kw = {k: data[k] for k in fields if k in data}
+    if "action" in kw:
+        afields = {f.name for f in dataclasses.fields(ActionConfig)}
+        bad = sorted(set(kw["action"]) - afields)
+        if bad:
+            raise ValueError(f"unknown data.action keys {bad}; choose from {sorted(afields)}")
+        kw["action"] = ActionConfig(**kw["action"])
     return DataConfig(**kw)
 
 

@@ -323,7 +323,10 @@ def _cmd_data(args) -> None:
         args.seed, args.grid = dcfg.seed, dcfg.grid
         args.train, args.val, args.test = (dcfg.episodes[k] for k in ("train", "val", "test"))
         args.episodes_per_shard, args.depth_size = dcfg.episodes_per_shard, dcfg.depth_size
+        action = dcfg.action
         print(f"ffan data: {args.config} dataset at {args.out}", file=sys.stderr)
+    else:
+        action = DataConfig().action
 
     if args.action == "validate":
         from ffan_jax.data.validate import validate_dataset
@@ -347,6 +350,7 @@ def _cmd_data(args) -> None:
         episodes={"train": args.train, "val": args.val, "test": args.test},
         episodes_per_shard=args.episodes_per_shard,
         depth_size=args.depth_size,
+        action=action,
     )
     splits = tuple(args.splits.split(","))
     t0 = time.perf_counter()

@@ -33,6 +33,22 @@ def test_hash_is_stable_and_keyed_by_content(monkeypatch, tmp_path):
     assert cache.run_dir(cfg) == cache.run_dir({**cfg, "config_path": "/elsewhere/x.py"})
 
 
+def test_the_data_sections_action_keys_the_dataset_and_unknown_keys_are_refused():
+    # data.action was once dropped on the way to the cache key, so a dataset drawn with other
+    # picks shared the default's directory. Now it keys the directory and reaches DataConfig.
+    base = {"grid": 25, "episodes": {"train": 10, "val": 2, "test": 0}}
+    mine = {**base, "action": {"corner_prob": 0.5}}
+    assert cache.dataset_dir(base) != cache.dataset_dir(mine)
+    assert cache.data_config(mine).action.corner_prob == 0.5
+    assert cache.data_config(base).action == DataConfig().action
+    assert cache.dataset_dir({**base, "action": {}}) == cache.dataset_dir(base)
+    with pytest.raises(ValueError, match=r"unknown data config keys \['epsiodes'\]"):
+        cache.data_config({**base, "epsiodes": 3})
+    with pytest.raises(ValueError, match=r"unknown data.action keys \['corner'\]"):
+        cache.data_config({**base, "action": {"corner": 0.5}})
+    cache.data_config({**base, "dir": "cache", "train_shards": 2, "max_episode_step": 1})
+
+
 def test_a_cache_made_with_another_config_is_refused_naming_both_hashes(tmp_path):
     d = str(tmp_path / "data")
     old, new = DataConfig(seed=1, grid=10), DataConfig(seed=2, grid=10)
@@ -99,3 +115,34 @@ def test_a_bundle_made_under_another_home_finds_its_dataset_here(monkeypatch, tm
     assert cache.locate_data_dir(elsewhere) == str(here)
     assert cache.locate_data_dir(str(tmp_path / "home")) == str(tmp_path / "home")
     assert cache.locate_data_dir("datasets/folds") == "datasets/folds"  # not a cache path
+
+
+def test_a_procedural_only_flownet_is_reused_across_datasets_and_nothing_else_is(
+    tiny_data, tmp_path
+):
+    """A FlowNet stage that drew every sample procedurally read the simulator data only for
+    validation, so a run on another dataset (same grid) may reuse it, and reused.json names the
+    dataset its rows were measured on. A stage that trained on the data, or another grid, is
+    refused."""
+    from ffan_jax.train.trainer import reuse_stage
+
+    proc = {"fraction": 1.0, "pretrain_steps": 0, "generator": {}}
+    cfg = apply_overrides(load_config(os.path.join(ROOT, "experiments", "test.py")), [])
+    cfg["data"]["dir"] = tiny_data
+    cfg["flownet"] = {**cfg["flownet"], "steps": 2, "procedural": proc}
+    src = str(tmp_path / "src" / "flownet")
+    train_stage(cfg, src, "flownet", progress=False)
+    other_data = {**cfg["data"], "dir": str(tmp_path / "folds-other"), "seed": 7}
+    other = {**cfg, "data": other_data}
+    assert reuse_stage(src, other, str(tmp_path / "r1"), "flownet") == 2
+    with open(tmp_path / "r1" / "reused.json") as f:
+        assert json.load(f)["validated_on_data"]["dir"] == tiny_data
+    with pytest.raises(ValueError, match=r"differs in \['data'\]"):
+        reuse_stage(
+            src, {**cfg, "data": {**other_data, "grid": 12}}, str(tmp_path / "r2"), "flownet"
+        )
+    trained_on_data = {**cfg["flownet"], "procedural": {**proc, "fraction": 0.5}}
+    src2 = str(tmp_path / "src2" / "flownet")
+    train_stage({**cfg, "flownet": trained_on_data}, src2, "flownet", progress=False)
+    with pytest.raises(ValueError, match=r"differs in \['data'\]"):
+        reuse_stage(src2, {**other, "flownet": trained_on_data}, str(tmp_path / "r3"), "flownet")

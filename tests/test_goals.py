@@ -11,6 +11,7 @@ from ffan_jax.data.goals import (
     ROTATION_RANGES,
     _execute,
     build_goal_sets,
+    goal_set_from_scripts,
     load_goal_set,
     rotated,
     scripted_goals,
@@ -115,3 +116,20 @@ def test_goals_show_writes_png(tmp_path):
     out = tmp_path / "goals.png"
     assert main(["goals", "show", "--set", "hard", "--out", str(out), "--dir", ROOT]) == 0
     assert out.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_goal_set_from_scripts_matches_the_committed_fold(tmp_path):
+    # A user's own script runs like the committed ones: the committed triangle, given as a
+    # script, gives the committed goal bit for bit, and the set round-trips through a file.
+    name = "triangle-x-y-"
+    gs = goal_set_from_scripts("mine", {name: scripted_goals(25)[name]})
+    ref = _load("aligned")
+    k = list(ref.names).index(name)
+    assert gs.names.tolist() == [name] and gs.num_steps.tolist() == [1]
+    np.testing.assert_array_equal(gs.pick_vertex[0, 0], ref.pick_vertex[k, 0])
+    np.testing.assert_allclose(gs.final_goals[0], ref.final_goals[k], atol=1e-6)
+    gs.save(str(tmp_path / "mine.npz"))
+    back = load_goal_set(str(tmp_path / "mine.npz"))
+    np.testing.assert_allclose(back.final_goals, gs.final_goals, atol=1e-6)
+    with pytest.raises(ValueError, match="no scripts"):
+        goal_set_from_scripts("empty", {})

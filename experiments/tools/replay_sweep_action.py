@@ -1,7 +1,9 @@
 """Replay the stability sweep's action 937 (tests/data/sweep_action_937.npz) under simulator
 setting overrides, and fold a half fold from flat at several grid sides with the same settings.
-Prints one line per override set: the replay's lowest vertex at any step, its largest edge
-stretch (length / rest length) per phase, and the half folds' worst corner error.
+Prints one line per override set: the replay's lowest vertex at any step, and where and when
+it was seen (phase, vertex, how many vertices lie on top of it, the fastest vertex's speed),
+its largest edge stretch (length / rest length) per phase, and the half folds' worst corner
+error.
 Used for docs/simulator.md, "Known limits" (issue 15, item 1):
 
     python experiments/tools/replay_sweep_action.py
@@ -56,6 +58,24 @@ def main() -> None:
     flat = sim.flat_positions
     rest = np.linalg.norm(flat[e[:, 0]] - flat[e[:, 1]], axis=1)
     stretch: dict[str, float] = {}
+    lowest = {"z_mm": np.inf}
+    step = sim._step  # every physics step, settle included (on_step sees lift to hold only)
+
+    def watched_step(where):
+        step(where)
+        p = sim.data.flexvert_xpos[sim._vertadr : sim._vertadr + sim._nvert]
+        v = int(np.argmin(p[:, 2]))
+        if p[v, 2] * 1000 < lowest["z_mm"]:
+            near = np.linalg.norm(p[:, :2] - p[v, :2], axis=1) < 0.01
+            lowest.update(
+                z_mm=round(float(p[v, 2]) * 1000, 2),
+                phase=where,
+                vertex=v,
+                vertices_above_within_1cm=int((near & (p[:, 2] > p[v, 2] + 0.002)).sum()),
+                fastest_vertex_m_s=round(float(np.abs(sim.data.qvel).max()), 2),
+            )
+
+    sim._step = watched_step
 
     def on_step(phase, i, n):
         p = sim.positions()
@@ -74,6 +94,7 @@ def main() -> None:
     except SimulationDiverged as ex:
         row["replay"] = f"diverged: {ex}"
     row["replay_max_stretch_by_phase"] = stretch
+    row["replay_lowest"] = lowest  # where and when the lowest vertex was seen
     sim.close()
     for g in grids:
         r = time_half_fold(ClothConfig(grid=g, **over))

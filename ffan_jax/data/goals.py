@@ -26,7 +26,14 @@ import numpy as np
 from ffan_jax.data.shards import ShardError, read_shard, write_shard
 from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
-__all__ = ["GOAL_SETS", "GoalSet", "build_goal_sets", "load_goal_set", "scripted_goals"]
+__all__ = [
+    "GOAL_SETS",
+    "GoalSet",
+    "build_goal_sets",
+    "goal_set_from_scripts",
+    "load_goal_set",
+    "scripted_goals",
+]
 
 GOAL_SETS = ("aligned", "easy", "medium", "hard", "multistep")
 ROTATION_RANGES = {"easy": (-5.0, 5.0), "medium": (-45.0, 45.0), "hard": (0.0, 360.0)}
@@ -232,6 +239,25 @@ def _assemble(name, scripts, sim, progress) -> GoalSet:
         out.goals[gi, k:] = goals[-1]
         out.pick[gi, :k], out.place[gi, :k], out.pick_vertex[gi, :k] = picks, places, verts
     return out
+
+
+def goal_set_from_scripts(
+    name: str,
+    scripts: dict[str, list[Action]],
+    grid: int = 25,
+    progress: Callable[[], None] | None = None,
+) -> GoalSet:
+    """A goal set of your own folds: each script (a list of actions, each a list of pick
+    vertices (i, j) and the matching place points (x, y) in metres, as `scripted_goals`) run
+    from flat in the default simulator at this grid. Used for goal sets beyond the committed
+    ones (`experiments/tools/other_fold_goals.py`)."""
+    if not scripts:
+        raise ValueError("no scripts given")
+    sim = ClothSim(ClothConfig(grid=grid))
+    try:
+        return _assemble(name, scripts, sim, progress)
+    finally:
+        sim.close()
 
 
 def rotated(aligned: GoalSet, name: str) -> GoalSet:

@@ -429,20 +429,39 @@ def _same_stage_config(have: dict, want: dict) -> bool:
     return norm(have) == norm(want)
 
 
+def _never_read_the_data(c: dict, stage: str) -> bool:
+    """A FlowNet stage config whose training drew every sample procedurally (and so did the
+    stage it started from): the simulator data was its validation split alone, so its
+    parameters do not depend on it. The grid still matters (the generator folds that mesh)."""
+    if stage not in FLOWNET_STAGES or not procedural_only(c.get(stage, {})):
+        return False
+    init = c[stage].get("init")
+    return init is None or _never_read_the_data(c, init)
+
+
 def reuse_stage(src: str, cfg: dict, run_dir: str, stage: str) -> int:
     """Put the finished stage at `src` (a bundle's or another run's stage directory) into
     `run_dir` as this config's `stage`, parameters only, so that `train_stage` (resuming) goes
     on to the next stages without training it again. Its config.json must equal this config's
     for the stage (`_stage_config`; the dataset by its cache name) and its checkpoint must be
-    the stage's last step. Returns that step."""
+    the stage's last step. A FlowNet stage trained on procedural folds alone may also come from
+    a run on another dataset of the same grid (`_never_read_the_data`); `reused.json` then
+    names the dataset its validation rows were measured on. Returns that step."""
     path = os.path.join(src, "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"no trained stage at {src} (missing config.json)")
     with open(path) as f:
         have = json.load(f)
     want = _stage_config(cfg, stage)
-    if not _same_stage_config(have, want):
-        diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+    diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+    data_only = (
+        not _same_stage_config(have, want)
+        and diff == ["data"]
+        and have["data"].get("grid") == want["data"].get("grid")
+    )
+    if data_only and _never_read_the_data(have, stage) and _never_read_the_data(want, stage):
+        pass  # the parameters cannot depend on the dataset; reused.json says which one it saw
+    elif not _same_stage_config(have, want):
         raise ValueError(
             f"{src} was trained with another {stage} config (hash {config_hash(have)}, this "
             f"config's is {config_hash(want)}; differs in {diff}): it cannot stand for this "
@@ -460,8 +479,11 @@ def reuse_stage(src: str, cfg: dict, run_dir: str, stage: str) -> int:
     for name in ("metrics.jsonl", "curves.png"):
         if os.path.exists(os.path.join(src, name)):
             shutil.copy2(os.path.join(src, name), os.path.join(run_dir, name))
+    note = {"from": os.path.abspath(src), "step": step}
+    if data_only:
+        note["validated_on_data"] = have["data"]  # its metrics.jsonl rows are on that dataset
     with open(os.path.join(run_dir, "reused.json"), "w") as f:
-        json.dump({"from": os.path.abspath(src), "step": step}, f, indent=1)
+        json.dump(note, f, indent=1)
     save_params(run_dir, step, nnx.split(model)[1])
     return step
 

@@ -1,0 +1,17 @@
+"""`make train`'s experiment (default.py) with the simulator data's picks drawn near a cloth
+corner half the time (`data.action.corner_prob` 0.5, FFN's protocol: 0.9), otherwise anywhere
+on the cloth. Everything else the same; one arm of the PickNet A/B in docs/models.md
+("PickNet"), trained beside the default's FlowNets (only the data and PickNet are new):
+
+    ffan train --config picknet_uniform_picks --resume --host-devices 1 --run-dir RUN \\
+        --reuse flownet=checkpoints/ffan/flownet \\
+        --reuse align_flownet=checkpoints/ffan/align_flownet
+"""
+
+from ffan_jax.train.config import derive_config
+
+
+def get_config() -> dict:
+    cfg = derive_config(__file__, "default", "picknet_uniform_picks")
+    cfg["data"]["action"] = {**cfg["data"].get("action", {}), "corner_prob": 0.5}
+    return cfg

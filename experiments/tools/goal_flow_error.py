@@ -1,0 +1,64 @@
+"""A bundle's FlowNet on a goal set's (start, final goal) pairs, per fold family: the flow
+error (mm, index-matched ground truth, flow = goal - start, one FlowNet pass as in
+`goal_eval.aligned_flow_error_mm`) next to zero flow's, on the committed aligned set or on any
+other (`other_fold_goals.py` writes one).
+
+Usage: python experiments/tools/goal_flow_error.py CKPT [--goals DIR] [--stage flownet]
+"""
+
+import argparse
+import json
+import os
+import re
+
+import numpy as np
+
+from ffan_jax.data.goals import load_goal_set
+from ffan_jax.eval.closed_loop import single_graph
+from ffan_jax.train.trainer import flat_cloth_edges, load_trained
+
+
+def family(name: str) -> str:
+    """A goal's family: its name without a trailing index or corner/side tag."""
+    return re.sub(r"(-\d+|-[xy][+-]([xy][+-])?)$", "", name)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("ckpt")
+    ap.add_argument("--goals", default="datasets/goals")
+    ap.add_argument("--stage", default="flownet", choices=("flownet", "align_flownet"))
+    args = ap.parse_args()
+    stage_dir = os.path.join(args.ckpt, args.stage)
+    if not os.path.isdir(stage_dir):
+        raise SystemExit(f"error: {stage_dir} not found (a bundle holds flownet/)")
+    model, _ = load_trained(stage_dir, args.stage)
+    gs = load_goal_set(os.path.join(args.goals, "aligned.npz"))
+    obs = np.asarray(gs.start, np.float32)
+    goal = np.asarray(gs.final_goals, np.float32)
+    graph = single_graph(flat_cloth_edges(gs.grid), obs.shape[1])
+    pred = np.stack(
+        [np.asarray(model(graph, o[None], g[None])[0]) for o, g in zip(obs, goal, strict=True)]
+    )
+    err = 1000 * np.linalg.norm(pred - (goal - obs), axis=-1).mean(-1)
+    zero = 1000 * np.linalg.norm(goal - obs, axis=-1).mean(-1)
+    fams = np.array([family(n) for n in gs.names])
+    for f in dict.fromkeys(fams):
+        m = fams == f
+        row = {"family": f, "goals": int(m.sum()), "flow_error_mm": round(float(err[m].mean()), 2)}
+        print(json.dumps({**row, "zero_flow_mm": round(float(zero[m].mean()), 2)}))
+    print(
+        json.dumps(
+            {
+                "goals_dir": args.goals,
+                "stage": args.stage,
+                "goals": len(err),
+                "flow_error_mm": round(float(err.mean()), 2),
+                "zero_flow_mm": round(float(zero.mean()), 2),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
