@@ -10,14 +10,21 @@ are drawn at random (seeded) from three other families, in equal shares:
 - `edge-point-NN`: one arm takes a vertex on a side (not within 3 cells of a corner) and
   places it at its reflection across a line at a uniform angle, 4-14 cm from it.
 
-Writes DIR/aligned.npz. Turn it as the committed hard set is, or about off-centre pivots, with
+Writes DIR/aligned.npz, and with `--multistep M` also DIR/multistep.npz: M folds of a folded
+cloth, a first action of each family in turn and then a second corner to a random point.
+Turn the single folds as the committed hard set is (or about off-centre pivots) with
 `heldout_goals.py --goals DIR`:
 
-    python experiments/tools/other_fold_goals.py --out DIR
-    python experiments/tools/heldout_goals.py --goals DIR --out DIR --pivot 0 --max-translation 0.02
-    ffan eval --set aligned,hard --goals-dir DIR --method ffan,ffan-gt,ffn --ckpt checkpoints/ffan
+    python experiments/tools/other_fold_goals.py --out DIR --multistep 12
+    python experiments/tools/heldout_goals.py --goals DIR --out DIR-hard --pivot 0 \
+        --max-translation 0.02
+    ffan eval --set aligned --goals-dir DIR --method ffan,ffan-gt,ffan-noalign,ffn \
+        --ckpt checkpoints/ffan
+    ffan eval --set multistep --goals-dir DIR --method ffan,ffan-gt,ffn --ckpt checkpoints/ffan
+    ffan eval --set hard --goals-dir DIR-hard --method ffan,ffan-gt,ffn --ckpt checkpoints/ffan
 
 Usage: python experiments/tools/other_fold_goals.py --out DIR [--goals 40] [--seed 505]
+    [--multistep 0]
 """
 
 import argparse
@@ -114,24 +121,65 @@ def scripts(count: int, seed: int, grid: int) -> dict:
     return out
 
 
+def two_step_scripts(count: int, seed: int, grid: int) -> dict:
+    """Folds of a folded cloth: a first action of each family in turn, then the corner
+    farthest (on the grid) from the first action's picks, likely still where it lay, to a
+    uniform point 8-25 cm from it. Its own random stream, so the single folds do not change."""
+    rng = np.random.default_rng([seed, 1])
+    r = grid - 1
+    corners = np.array([(0, 0), (0, r), (r, 0), (r, r)])
+    out = {}
+    for k in range(count):
+        fam = list(FAMILIES)[k % len(FAMILIES)]
+        first = FAMILIES[fam](rng, grid)
+        picks = np.array(first[0][0])
+        far = corners[np.argmax(np.abs(corners[:, None] - picks[None]).sum(-1).min(1))]
+        i, j = int(far[0]), int(far[1])
+        c = _grid_xy(grid)[i * grid + j]
+        while True:
+            p = rng.uniform(-HALF, HALF, 2)
+            if 0.08 <= np.linalg.norm(p - c) <= 0.25:
+                break
+        out[f"{fam}-then-corner-{k // len(FAMILIES):02d}"] = first + [([(i, j)], [tuple(p)])]
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
     ap.add_argument("--goals", type=int, default=40)
     ap.add_argument("--seed", type=int, default=505)
     ap.add_argument("--grid", type=int, default=25)
+    ap.add_argument(
+        "--multistep", type=int, default=0, help="also write this many two-action goals"
+    )
     args = ap.parse_args()
-    if args.goals < 1:
-        raise SystemExit("error: --goals must be at least 1")
+    if args.goals < 1 or args.multistep < 0:
+        raise SystemExit("error: --goals must be at least 1 and --multistep at least 0")
     sc = scripts(args.goals, args.seed, args.grid)
     with tqdm(total=len(sc), desc="folding goals", unit="goal") as bar:
         gs = goal_set_from_scripts("aligned", sc, args.grid, progress=bar.update)
     os.makedirs(args.out, exist_ok=True)
     gs.save(os.path.join(args.out, "aligned.npz"))
+    if args.multistep:
+        ms = two_step_scripts(args.multistep, args.seed, args.grid)
+        with tqdm(total=len(ms), desc="folding two-step goals", unit="goal") as bar:
+            mset = goal_set_from_scripts("multistep", ms, args.grid, progress=bar.update)
+        mset.save(os.path.join(args.out, "multistep.npz"))
+        sc = {**sc, **ms}
     with open(os.path.join(args.out, "other_folds.json"), "w") as f:
         json.dump({**vars(args), "scripts": sc}, f, indent=1)
-    arms = [len(s[0][0]) for s in sc.values()]
-    print(json.dumps({"out": args.out, "goals": len(sc), "two_arm": arms.count(2)}))
+    arms = [len(gs.pick_vertex[g, 0][gs.pick_vertex[g, 0] >= 0]) for g in range(len(gs.names))]
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "goals": len(gs.names),
+                "two_arm": arms.count(2),
+                "multistep": args.multistep,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":
