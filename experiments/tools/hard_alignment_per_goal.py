@@ -3,7 +3,7 @@
 angle is more than 2 deg off (modulo 90 deg) named.
 
 Usage: python experiments/tools/hard_alignment_per_goal.py CKPT_OR_RUN [--place edges] [--rounds 2]
-    [--score inliers|shape|chamfer] [--static M]
+    [--score inliers|shape|chamfer] [--static M] [--angles 24]
 (CKPT_OR_RUN holds flownet/ and, when trained, align_flownet/, which then runs the first pass.)
 """
 
@@ -30,6 +30,7 @@ def main() -> None:
     ap.add_argument("--goals", default="datasets/goals")
     ap.add_argument("--score", choices=SEARCH_SCORES, default="inliers", help="search_score")
     ap.add_argument("--static", type=float, default=0.0, help="PolicyConfig.shape_static (m)")
+    ap.add_argument("--angles", type=int, default=24, help="PolicyConfig.search_angles")
     args = ap.parse_args()
     model, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
     align_dir = os.path.join(args.ckpt, "align_flownet")
@@ -45,6 +46,7 @@ def main() -> None:
         search_place=args.place,
         shape_static=args.static,
         search_score=args.score,
+        search_angles=args.angles,
     )
     first_fn = None if first is None else (lambda o, g: first(g1, o[None], g[None])[0])
 
