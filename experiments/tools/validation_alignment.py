@@ -2,7 +2,8 @@
 validation split's goals turned by +-180 deg, the same keys and data as `ffan bundle
 --choose-alignment`) for the checkpoint's search with and without static-part shape rounds.
 
-Usage: python experiments/tools/validation_alignment.py CKPT [--static 0.01] [--max-episode-step 0]
+Usage: python experiments/tools/validation_alignment.py CKPT [--static 0.01] [--score chamfer]
+    [--rounds 2] [--max-episode-step 0]
 (CKPT holds flownet/ and, when trained, align_flownet/; the data is the flownet's config's.)
 """
 
@@ -26,6 +27,9 @@ def main(argv=None) -> int:
         help="compare this search_score with the inliers instead of the static part",
     )
     ap.add_argument(
+        "--rounds", type=int, default=2, help="shape_rounds of the second setting (2)"
+    )
+    ap.add_argument(
         "--max-episode-step", type=int, default=None, help="only samples up to this step (0: flat)"
     )
     args = ap.parse_args(argv)
@@ -42,9 +46,9 @@ def main(argv=None) -> int:
         1,
         candidates=[
             base,
-            {**base, "search_score": args.score}
+            {**base, "search_score": args.score, "shape_rounds": args.rounds}
             if args.score
-            else {**base, "shape_static": args.static},
+            else {**base, "shape_static": args.static, "shape_rounds": args.rounds},
         ],
         align_dir=align_dir if os.path.isdir(align_dir) else None,
         max_episode_step=args.max_episode_step,
