@@ -120,7 +120,8 @@ def test_goals_show_writes_png(tmp_path):
 
 def test_goal_set_from_scripts_matches_the_committed_fold(tmp_path):
     # A user's own script runs like the committed ones: the committed triangle, given as a
-    # script, gives the committed goal bit for bit, and the set round-trips through a file.
+    # script, gives the committed goal (to its float32 storage), and the set round-trips
+    # through a file. Bad scripts are refused before anything is simulated.
     name = "triangle-x-y-"
     gs = goal_set_from_scripts("mine", {name: scripted_goals(25)[name]})
     ref = _load("aligned")
@@ -133,3 +134,13 @@ def test_goal_set_from_scripts_matches_the_committed_fold(tmp_path):
     np.testing.assert_allclose(back.final_goals, gs.final_goals, atol=1e-6)
     with pytest.raises(ValueError, match="no scripts"):
         goal_set_from_scripts("empty", {})
+    with pytest.raises(ValueError, match="no actions"):
+        goal_set_from_scripts("x", {"g": []})
+    with pytest.raises(ValueError, match=r"must lie in \[0, 25\)"):
+        goal_set_from_scripts("x", {"g": [([(25, 0)], [(0.0, 0.0)])]})
+    with pytest.raises(ValueError, match=r"must lie in \[0, 25\)"):
+        goal_set_from_scripts("x", {"g": [([(-1, 0)], [(0.0, 0.0)])]})
+    with pytest.raises(ValueError, match="1 or 2 picks"):
+        goal_set_from_scripts("x", {"g": [([(0, 0), (0, 24)], [(0.0, 0.0)])]})
+    with pytest.raises(ValueError, match="finite"):
+        goal_set_from_scripts("x", {"g": [([(0, 0)], [(float("nan"), 0.0)])]})

@@ -56,6 +56,7 @@ def main(argv=None) -> int:
         model, _ = load_trained(d, stage)
         print(d)
         print("  pair | error mm (moving / still) | zero flow mm | moving vertices | reflection mm")
+        by_step: dict[str, list[tuple[float, float]]] = {}
         for name, obs, goal in rows:
             pred = np.asarray(model(graph, jnp.asarray(obs)[None], jnp.asarray(goal)[None])[0])
             true = goal - obs
@@ -67,6 +68,10 @@ def main(argv=None) -> int:
                 f"  {name} | {err.mean():.2f} ({err[mv].mean():.1f} / {err[~mv].mean():.1f}) | "
                 f"{zero:.2f} | {int(mv.sum())} | {refl:.1f}"
             )
+            by_step.setdefault(name.rsplit(" ", 1)[-1], []).append((err.mean(), zero))
+        for step, v in sorted(by_step.items()):
+            e, z = np.asarray(v).mean(0)
+            print(f"  mean of the {len(v)} step-{step} pairs | {e:.2f} | zero flow {z:.2f}")
     return 0
 
 

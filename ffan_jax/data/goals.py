@@ -253,6 +253,23 @@ def goal_set_from_scripts(
     ones (`experiments/tools/other_fold_goals.py`)."""
     if not scripts:
         raise ValueError("no scripts given")
+    for goal, script in scripts.items():
+        if not script:
+            raise ValueError(f"script {goal!r} has no actions")
+        for k, (picks, places) in enumerate(script):
+            if not 1 <= len(picks) <= 2 or len(picks) != len(places):
+                raise ValueError(
+                    f"script {goal!r}, action {k}: 1 or 2 picks with one place each, got "
+                    f"{len(picks)} picks and {len(places)} places"
+                )
+            ij = np.asarray(picks)
+            if ij.shape[-1] != 2 or np.any(ij < 0) or np.any(ij >= grid):
+                raise ValueError(
+                    f"script {goal!r}, action {k}: pick vertices (i, j) must lie in "
+                    f"[0, {grid}), got {np.asarray(picks).tolist()}"
+                )
+            if not np.all(np.isfinite(np.asarray(places, dtype=float))):
+                raise ValueError(f"script {goal!r}, action {k}: places must be finite")
     sim = ClothSim(ClothConfig(grid=grid))
     try:
         return _assemble(name, scripts, sim, progress)

@@ -454,14 +454,16 @@ def reuse_stage(src: str, cfg: dict, run_dir: str, stage: str) -> int:
         have = json.load(f)
     want = _stage_config(cfg, stage)
     diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
-    data_only = (
-        not _same_stage_config(have, want)
+    same = _same_stage_config(have, want)
+    # Another dataset of the same grid, for a stage whose parameters cannot depend on it.
+    other_data = (
+        not same
         and diff == ["data"]
         and have["data"].get("grid") == want["data"].get("grid")
+        and _never_read_the_data(have, stage)
+        and _never_read_the_data(want, stage)
     )
-    if data_only and _never_read_the_data(have, stage) and _never_read_the_data(want, stage):
-        pass  # the parameters cannot depend on the dataset; reused.json says which one it saw
-    elif not _same_stage_config(have, want):
+    if not (same or other_data):
         raise ValueError(
             f"{src} was trained with another {stage} config (hash {config_hash(have)}, this "
             f"config's is {config_hash(want)}; differs in {diff}): it cannot stand for this "
@@ -480,7 +482,7 @@ def reuse_stage(src: str, cfg: dict, run_dir: str, stage: str) -> int:
         if os.path.exists(os.path.join(src, name)):
             shutil.copy2(os.path.join(src, name), os.path.join(run_dir, name))
     note = {"from": os.path.abspath(src), "step": step}
-    if data_only:
+    if other_data:
         note["validated_on_data"] = have["data"]  # its metrics.jsonl rows are on that dataset
     with open(os.path.join(run_dir, "reused.json"), "w") as f:
         json.dump(note, f, indent=1)
