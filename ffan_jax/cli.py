@@ -179,6 +179,8 @@ def _cmd_eval(args) -> None:
         overrides["search_score"] = args.search_score
     if args.keep_identity is not None:
         overrides["keep_identity"] = args.keep_identity == "on"
+    if args.shape_guard is not None:
+        overrides["shape_guard"] = args.shape_guard == "on"
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -551,14 +553,21 @@ class _Parser(argparse.ArgumentParser):
 def _cmd_sim_sweep(args) -> None:
     from tqdm import tqdm
 
+    from ffan_jax.sim.cloth import config_overrides
     from ffan_jax.sim.stability import stability_sweep
 
     if args.actions < 1:
         raise ValueError(f"--actions must be >= 1, got {args.actions}")
+    overrides = config_overrides(args.sets)
     workers = args.workers or os.cpu_count() or 1
     with tqdm(total=args.actions, desc="sim-sweep", unit="action", file=sys.stderr) as bar:
         res = stability_sweep(
-            args.actions, grid=args.grid, seed=args.seed, workers=workers, progress=bar.update
+            args.actions,
+            grid=args.grid,
+            seed=args.seed,
+            workers=workers,
+            progress=bar.update,
+            sim_overrides=overrides,
         )
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
@@ -809,6 +818,13 @@ def build_parser() -> argparse.ArgumentParser:
         "as the alignment (PolicyConfig.keep_identity; default: the checkpoint's, or off)",
     )
     e.add_argument(
+        "--shape-guard",
+        choices=("on", "off"),
+        default=None,
+        help="FFAN: keep a shape round's fit only when its predicted shape lies closer to the "
+        "aligned goal (PolicyConfig.shape_guard; default: the checkpoint's, or off)",
+    )
+    e.add_argument(
         "--search-score",
         choices=SEARCH_SCORES,
         default=None,
@@ -852,6 +868,14 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--seed", type=int, default=0)
     sw.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     sw.add_argument("--out", default="results/stability.json", help="summary and per-action rows")
+    sw.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="sets",
+        metavar="FIELD=V[,V...]",
+        help="a ClothConfig override, e.g. --set solref=0.02,0.7 (repeatable)",
+    )
     sw.set_defaults(func=_cmd_sim_sweep)
 
     g = sub.add_parser("goals", help="evaluation goal sets: build them, or draw one")

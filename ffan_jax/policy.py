@@ -112,6 +112,12 @@ class PolicyConfig:
     # the plane), the part of the cloth the fold leaves in place, whose predicted shape is
     # exact; the whole cloth when fewer than a tenth of the vertices are that still. 0: all.
     shape_static: float = 0.0
+    # True: each shape round's result is kept only when it explains the goal better: the
+    # Chamfer distance of the predicted shape obs + flow to the goal aligned by the fit (the
+    # main FlowNet's flow to it, as `search_score="chamfer"` and `keep_identity` measure it)
+    # is lower than the best fit's so far, which is returned. A round can pull a fold whose
+    # predicted shape is poor further off; the guard undoes that. One more FlowNet pass.
+    shape_guard: bool = False
     # True: after the estimated alignment, keep the goal as given instead when that explains
     # it at least as well: the Chamfer distance of the predicted shape obs + flow to the goal
     # as given is at most that to the goal aligned by the fit (`chamfer_distance`, the main
@@ -294,12 +300,17 @@ def shape_refine(flow_fn, obs: jax.Array, goal: jax.Array, res, cfg: PolicyConfi
     """`res` (goal ~ R obs' + t for the cloth's goal shape obs') refined `cfg.shape_rounds`
     times: align the goal by the fit so far, estimate the flow to it, register the predicted
     shape obs + flow to the aligned goal (`shape_align_in_plane`: aligned ~ Rr (obs + flow) +
-    tr, no index correspondence) and compose: R <- R Rr, t <- R tr + t. Returns `res` with the
-    new rotation and translation."""
+    tr, no index correspondence) and compose: R <- R Rr, t <- R tr + t. With
+    `cfg.shape_guard` the fit returned is the one, of the first and each round's, whose
+    predicted shape lies closest to its aligned goal (Chamfer). Returns `res` with the new
+    rotation and translation."""
     rot, t = res.rotation, res.translation
+    best = None  # shape_guard: (Chamfer distance, rotation, translation) of the best fit so far
     for _ in range(cfg.shape_rounds):
         aligned = (goal - t) @ rot  # row-wise R^T (g - t)
         flow = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+        if cfg.shape_guard:
+            best = _better(best, chamfer_distance(obs + flow, aligned), rot, t)
         weights = None
         if cfg.shape_static > 0.0:
             still = (jnp.linalg.norm(flow[:, :2], axis=-1) < cfg.shape_static).astype(obs.dtype)
@@ -308,7 +319,20 @@ def shape_refine(flow_fn, obs: jax.Array, goal: jax.Array, res, cfg: PolicyConfi
             obs + flow, aligned, max_deg=cfg.shape_max_deg, sigma=cfg.shape_sigma, weights=weights
         )
         rot, t = rot @ r_r, rot @ t_r + t
+    if best is not None:
+        aligned = (goal - t) @ rot
+        flow = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+        _, rot, t = _better(best, chamfer_distance(obs + flow, aligned), rot, t)
     return res._replace(rotation=rot, translation=t)
+
+
+def _better(best, chamfer, rot, t):
+    """The lower-Chamfer of `best` ((chamfer, rot, t) or None) and (chamfer, rot, t); a tie
+    keeps `best`."""
+    if best is None:
+        return chamfer, rot, t
+    take = chamfer < best[0]
+    return tuple(jnp.where(take, a, b) for a, b in zip((chamfer, rot, t), best, strict=True))
 
 
 def estimate_alignment(

@@ -1,12 +1,15 @@
 """`ffan paper`: the paper's experiments run end to end on tiny checkpoints and goal sets."""
 
+import io
 import json
 import os
 import shutil
+import zipfile
 
+import numpy as np
 import pytest
 
-from ffan_jax.eval.paper import fingerprint, run_experiment
+from ffan_jax.eval.paper import file_fingerprint, fingerprint, run_experiment
 from ffan_jax.train.config import load_config
 
 
@@ -50,7 +53,9 @@ def test_paper_experiments_write_tables_and_plots(paper_cfg, tmp_path):
     # Shared evaluations are cached: fig5's aligned FFN run is table1's.
     s = json.load(open(os.path.join(out, "runs", "aligned-ffn", "summary.json")))
     ffn = paper_cfg["ffn_ckpt"]
-    assert s["paper_run"] == {"ckpt": ffn, "fingerprint": fingerprint(ffn), "limit": 1, "k": None}
+    goals = file_fingerprint(os.path.join(paper_cfg["goals_dir"], "aligned.npz"))
+    want = {"ckpt": ffn, "fingerprint": fingerprint(ffn), "goals": goals, "limit": 1, "k": None}
+    assert s["paper_run"] == want
     summary = os.path.join(out, "runs", "aligned-ffn", "summary.json")
     mtime = os.path.getmtime(summary)
     run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
@@ -67,6 +72,25 @@ def test_paper_experiments_write_tables_and_plots(paper_cfg, tmp_path):
     with open(os.path.join(copy, "policy.json"), "w") as f:
         json.dump({}, f)  # any other file changes the fingerprint
     assert fingerprint(copy) != fingerprint(ffn)
+    run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
+    assert os.path.getmtime(summary) > mtime
+    # So is a goal set rebuilt at the same path.
+    goal_copy = str(tmp_path / "goals_copy")
+    shutil.copytree(paper_cfg["goals_dir"], goal_copy)
+    paper_cfg["goals_dir"] = goal_copy
+    mtime = os.path.getmtime(summary)
+    run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
+    assert os.path.getmtime(summary) == mtime  # the same contents elsewhere: reused
+    path = os.path.join(goal_copy, "aligned.npz")
+    with zipfile.ZipFile(path) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    buf = io.BytesIO()
+    np.save(buf, np.load(io.BytesIO(members["goals.npy"])) + np.float32(1e-4))
+    members["goals.npy"] = buf.getvalue()  # a goal set rebuilt differently
+    with zipfile.ZipFile(path, "w") as z:
+        for n, data in members.items():
+            z.writestr(n, data)
+    assert file_fingerprint(path) != goals
     run_experiment("table1", paper_cfg, out, workers=1, limit=1, progress=False)
     assert os.path.getmtime(summary) > mtime
 

@@ -335,6 +335,17 @@ def test_identity_check_keeps_an_aligned_goal_and_not_a_turned_one(scene):
     assert not bool(keep)
 
 
+def _half_fold(obs):
+    """obs (N, 3) folded in half across its centroid's x: (centroid, the moved vertices'
+    mask, the folded cloud, its moved half lifted 4 mm)."""
+    c = obs.mean(0)
+    moved = obs[:, 0] > c[0]
+    fold = obs.copy()
+    fold[moved, 0] = 2 * c[0] - fold[moved, 0]
+    fold[moved, 2] += 0.004
+    return c, moved, fold
+
+
 def test_shape_static_registers_the_part_the_fold_leaves_in_place(scene):
     """A half fold whose predicted shape has its folded half turned 3 deg off (the bias of the
     big folds, docs/models.md): registering the whole predicted shape inherits part of that
@@ -344,11 +355,7 @@ def test_shape_static_registers_the_part_the_fold_leaves_in_place(scene):
     from ffan_jax.policy import shape_refine
 
     obs = jnp.asarray(scene[0])
-    c = np.asarray(obs).mean(0)
-    moved = np.asarray(obs)[:, 0] > c[0]
-    fold = np.asarray(obs).copy()
-    fold[moved, 0] = 2 * c[0] - fold[moved, 0]
-    fold[moved, 2] += 0.004
+    c, moved, fold = _half_fold(np.asarray(obs))
     # The predicted shape: the folded half turned by a further 3 deg about the fold line.
     pred = fold.copy()
     hinge = np.array([c[0], c[1], 0.0], np.float32)
@@ -375,6 +382,39 @@ def test_shape_static_registers_the_part_the_fold_leaves_in_place(scene):
     assert error(0.01) == pytest.approx(error(0.0), abs=1e-4)
     with pytest.raises(ValueError, match="shape_static"):
         PolicyConfig(shape_static=-0.01)
+
+
+def test_shape_guard_undoes_rounds_that_pull_a_correct_fit_off(scene):
+    """A FlowNet whose predicted shape is a half fold with its folded half turned 5 deg off,
+    and further off the further the goal it is given is turned from the true pose (as a real
+    FlowNet's shape degrades away from alignment). From a correct first fit, the unguarded
+    shape rounds follow the biased shape away; `shape_guard` sees the predicted shape's
+    Chamfer distance grow and returns the first fit."""
+    from ffan_jax.align.ransac import fit_rigid, ransac_align
+    from ffan_jax.policy import shape_refine
+
+    obs = jnp.asarray(scene[0])
+    _, moved, fold = _half_fold(np.asarray(obs))
+    fold_j, m = jnp.asarray(fold), jnp.asarray(moved)
+
+    def degrading(o, g):
+        r, _ = fit_rigid(fold_j, g, in_plane=True)  # how far g is turned from the true pose
+        a = jnp.radians(5.0 + 4.0 * jnp.abs(jnp.degrees(jnp.arctan2(r[1, 0], r[0, 0]))))
+        cm = jnp.sum(jnp.where(m[:, None], g, 0.0), 0) / jnp.sum(m)
+        rz = jnp.array([[jnp.cos(a), -jnp.sin(a), 0.0], [jnp.sin(a), jnp.cos(a), 0.0], [0, 0, 1]])
+        return jnp.where(m[:, None], (g - cm) @ rz.T + cm, g) - o
+
+    deg = 30.0
+    g = jnp.asarray(_turned(fold, deg, (0.01, 0.0)))
+    first = ransac_align(obs, g - obs, jax.random.PRNGKey(0), RansacConfig(in_plane=True))
+
+    def error(guard):
+        cfg = PolicyConfig(iterations=1, shape_rounds=2, shape_guard=guard)
+        r = np.asarray(jax.jit(lambda x: shape_refine(degrading, obs, g, x, cfg))(first).rotation)
+        return abs(np.degrees(np.arctan2(r[1, 0], r[0, 0])) - deg)
+
+    assert error(False) > 0.3, error(False)
+    assert error(True) < 0.05, error(True)
 
 
 def test_shape_rounds_in_the_policy(scene, nets):

@@ -17,6 +17,26 @@ def _check(res, n):
     assert res["diverged"] == 0, res["diverged_reasons"]
 
 
+def test_a_sweep_runs_under_simulator_overrides_and_bad_ones_are_refused():
+    from ffan_jax.sim.cloth import config_overrides
+
+    over = config_overrides(["solref=0.02,0.7", "speed=1.0"])
+    assert over == {"solref": (0.02, 0.7), "speed": 1.0}
+    res = stability_sweep(1, grid=25, workers=1, sim_overrides=over)
+    assert res["sim_overrides"] == over and res["actions"] == 1
+    assert res["rows"][0]["status"] in ("ok", "diverged", "invalid")
+    for bad, match in (
+        (["nofield=1"], "ClothConfig field"),
+        (["speed="], "ClothConfig field"),
+        (["speed=fast"], "numbers only"),
+        (["timestep=-1"], "timestep"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            config_overrides(bad)
+    with pytest.raises(ValueError, match="grid"):
+        stability_sweep(1, sim_overrides={"grid": 32})
+
+
 @pytest.mark.slow
 def test_short_sweep_default_resolution():
     _check(stability_sweep(6, grid=25, workers=1, actions_per_episode=3), 6)

@@ -3,7 +3,7 @@
 angle is more than 2 deg off (modulo 90 deg) named.
 
 Usage: python experiments/tools/hard_alignment_per_goal.py CKPT_OR_RUN [--place edges] [--rounds 2]
-    [--score inliers|shape|chamfer] [--static M] [--angles 24]
+    [--score inliers|shape|chamfer] [--static M] [--angles 24] [--guard]
 (CKPT_OR_RUN holds flownet/ and, when trained, align_flownet/, which then runs the first pass.)
 """
 
@@ -30,6 +30,7 @@ def main() -> None:
     ap.add_argument("--goals", default="datasets/goals")
     ap.add_argument("--score", choices=SEARCH_SCORES, default="inliers", help="search_score")
     ap.add_argument("--static", type=float, default=0.0, help="PolicyConfig.shape_static (m)")
+    ap.add_argument("--guard", action="store_true", help="PolicyConfig.shape_guard")
     ap.add_argument("--angles", type=int, default=24, help="PolicyConfig.search_angles")
     args = ap.parse_args()
     model, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
@@ -47,6 +48,7 @@ def main() -> None:
         shape_static=args.static,
         search_score=args.score,
         search_angles=args.angles,
+        shape_guard=args.guard,
     )
     first_fn = None if first is None else (lambda o, g: first(g1, o[None], g[None])[0])
 
@@ -63,6 +65,7 @@ def main() -> None:
     out = {
         "align_flownet": first is not None,
         "search_score": args.score,
+        "shape_guard": args.guard,
         "within2_pct": float(100.0 * np.mean(err <= 2.0)),
         "median_deg": float(np.median(err)),
         "off_by_more_than_2_deg": {

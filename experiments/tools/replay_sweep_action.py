@@ -14,31 +14,22 @@ Usage: replay_sweep_action.py [--set FIELD=V[,V...]]... [--grids 25,32,40]
 """
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 
 from ffan_jax.sim.bench import time_half_fold
-from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged
+from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged, config_overrides
 
 FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "data" / "sweep_action_937.npz"
 
 
 def _overrides(items) -> dict:
-    fields = {f.name for f in dataclasses.fields(ClothConfig)}
-    out = {}
-    for item in items:
-        key, _, val = item.partition("=")
-        if key not in fields or not val:
-            raise SystemExit(f"--set wants FIELD=VALUE with a ClothConfig field, got {item!r}")
-        try:
-            vals = [float(v) for v in val.split(",")]
-        except ValueError:
-            raise SystemExit(f"--set {key}: numbers only (comma-separated), got {val!r}") from None
-        out[key] = tuple(vals) if len(vals) > 1 else vals[0]
-    return out
+    try:
+        return config_overrides(items)
+    except (TypeError, ValueError) as e:
+        raise SystemExit(str(e)) from None
 
 
 def main() -> None:

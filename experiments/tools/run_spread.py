@@ -46,6 +46,14 @@ def main() -> None:
             "max_abs_diff": round(float(d.max()), 2),
             "identical": int((d == 0).sum()),
         }
+    # The alignment each run applied (its fitted rotation, deg): a near-identity fit that moves a
+    # goal by a few mm in closed loop is the closed loop's sensitivity, not the alignment's error.
+    for name, r in (("rotation_deg_a", a), ("rotation_deg_b", b)):
+        rot = np.abs([float(r[g]["est_rotation_deg"]) for g in goals])
+        out[name] = {
+            "median_abs": round(float(np.median(rot)), 4),
+            "max_abs": round(float(rot.max()), 4),
+        }
     print(json.dumps(out))
 
 

@@ -3,7 +3,9 @@ validation split's goals turned by +-180 deg, the same keys and data as `ffan bu
 --choose-alignment`) for the checkpoint's search with and without static-part shape rounds.
 
 Usage: python experiments/tools/validation_alignment.py CKPT [--static 0.01] [--score chamfer]
-    [--rounds 2] [--max-episode-step 0]
+    [--rounds 2] [--guard] [--max-episode-step 0]
+(--guard: the second setting is the static-part shape rounds with `shape_guard`, ranked by
+--score when given.)
 (CKPT holds flownet/ and, when trained, align_flownet/; the data is the flownet's config's.)
 """
 
@@ -26,8 +28,11 @@ def main(argv=None) -> int:
         default=None,
         help="compare this search_score with the inliers instead of the static part",
     )
+    ap.add_argument("--rounds", type=int, default=2, help="shape_rounds of the second setting (2)")
     ap.add_argument(
-        "--rounds", type=int, default=2, help="shape_rounds of the second setting (2)"
+        "--guard",
+        action="store_true",
+        help="the second setting: static-part shape rounds with shape_guard (and --score)",
     )
     ap.add_argument(
         "--max-episode-step", type=int, default=None, help="only samples up to this step (0: flat)"
@@ -40,16 +45,18 @@ def main(argv=None) -> int:
         print(f"error: --static must be > 0, got {args.static}", file=sys.stderr)
         return 1
     base = {"first_pass": "search", "shape_rounds": 2, "search_place": args.place}
+    if args.guard:
+        second = {**base, "shape_static": args.static, "shape_rounds": args.rounds}
+        second.update(shape_guard=True, **({"search_score": args.score} if args.score else {}))
+    elif args.score:
+        second = {**base, "search_score": args.score, "shape_rounds": args.rounds}
+    else:
+        second = {**base, "shape_static": args.static, "shape_rounds": args.rounds}
     align_dir = os.path.join(args.ckpt, "align_flownet")
     rows = validation_alignment(
         os.path.join(args.ckpt, "flownet"),
         1,
-        candidates=[
-            base,
-            {**base, "search_score": args.score, "shape_rounds": args.rounds}
-            if args.score
-            else {**base, "shape_static": args.static, "shape_rounds": args.rounds},
-        ],
+        candidates=[base, second],
         align_dir=align_dir if os.path.isdir(align_dir) else None,
         max_episode_step=args.max_episode_step,
     )

@@ -91,6 +91,7 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             "shape_max_deg",
             "shape_sigma",
             "shape_static",
+            "shape_guard",
             "keep_identity",
         }
         if unknown:

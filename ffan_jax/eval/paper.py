@@ -48,7 +48,14 @@ class _Runs:
         d = os.path.join(self.out, "runs", tag)
         spath = os.path.join(d, "summary.json")
         ckpt = self.ckpt(method)
-        want = {"ckpt": ckpt, "fingerprint": fingerprint(ckpt), "limit": self.limit, "k": k}
+        goals = os.path.join(self.cfg["goals_dir"], f"{set_name}.npz")
+        want = {
+            "ckpt": ckpt,
+            "fingerprint": fingerprint(ckpt),
+            "goals": file_fingerprint(goals) if os.path.exists(goals) else None,
+            "limit": self.limit,
+            "k": k,
+        }
         if not self.fresh and os.path.exists(spath):
             with open(spath) as f:
                 s = json.load(f)
@@ -116,6 +123,15 @@ def fingerprint(ckpt_dir: str) -> str:
             with open(path, "rb") as f:
                 h.update(f.read())
     return h.hexdigest()[:12]
+
+
+def file_fingerprint(path: str) -> str:
+    """12 hex digits of the SHA-256 of one file's contents: a cached evaluation is reused only
+    on the very goal set it ran, not on one rebuilt at the same path."""
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()[:12]
 
 
 def _load_run(d: str) -> dict:

@@ -21,6 +21,7 @@ __all__ = [
     "ClothConfig",
     "ClothSim",
     "SimulationDiverged",
+    "config_overrides",
 ]
 
 
@@ -114,6 +115,28 @@ class ClothConfig:
     @property
     def spacing(self) -> float:
         return self.side / (self.grid - 1)
+
+
+def config_overrides(items) -> dict:
+    """`ClothConfig` overrides from "FIELD=V[,V...]" strings (numbers only; several make a
+    tuple), as `ffan sim-sweep --set` and the replay tool take them. Raises ValueError naming
+    the item for an unknown field, a missing value or a non-number."""
+    fields = {f.name for f in dataclasses.fields(ClothConfig)}
+    out = {}
+    for item in items:
+        key, _, val = item.partition("=")
+        if key not in fields or not val:
+            raise ValueError(
+                f"--set wants FIELD=VALUE with a ClothConfig field, got {item!r}; fields: "
+                f"{', '.join(sorted(fields))}"
+            )
+        try:
+            vals = [float(v) for v in val.split(",")]
+        except ValueError:
+            raise ValueError(f"--set {key}: numbers only (comma-separated), got {val!r}") from None
+        out[key] = tuple(vals) if len(vals) > 1 else vals[0]
+    ClothConfig(**out)  # the config's own checks (e.g. a timestep must be positive)
+    return out
 
 
 @dataclasses.dataclass

@@ -38,11 +38,11 @@ def _uniform_action(rng, pos, workspace):
 
 
 def _run_chunk(args):
-    grid, seed, count, per_episode = args
+    grid, seed, count, per_episode, overrides = args
     from ffan_jax.data.generate import ActionConfig, sample_action
     from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged
 
-    sim = ClothSim(ClothConfig(grid=grid))
+    sim = ClothSim(ClothConfig(grid=grid, **overrides))
     rng = np.random.default_rng(seed)
     acfg = ActionConfig()
     rows = []
@@ -100,8 +100,11 @@ def stability_sweep(
     workers: int = 1,
     actions_per_episode: int = 5,
     progress=None,
+    sim_overrides: dict | None = None,
 ) -> dict:
-    """Run the sweep; returns a summary with per-action rows under "rows".
+    """Run the sweep; returns a summary with per-action rows under "rows". `sim_overrides`:
+    `ClothConfig` fields other than the grid, to measure a simulator setting on the sweep
+    (recorded in the summary).
 
     The actions are cut into tasks of CHUNK, each with its own seed, so the result does not
     depend on the number of workers. progress(n) is called as each task's n actions finish.
@@ -109,7 +112,12 @@ def stability_sweep(
     if actions < 1:
         raise ValueError(f"actions must be >= 1, got {actions}")
     sizes = [min(CHUNK, actions - k) for k in range(0, actions, CHUNK)]
-    tasks = [(grid, seed * 100_000 + i, n, actions_per_episode) for i, n in enumerate(sizes)]
+    overrides = dict(sim_overrides or {})
+    if "grid" in overrides:
+        raise ValueError("sim_overrides: the grid is the sweep's own argument")
+    tasks = [
+        (grid, seed * 100_000 + i, n, actions_per_episode, overrides) for i, n in enumerate(sizes)
+    ]
     workers = max(1, min(workers, len(tasks)))
     t0 = time.perf_counter()
     parts = []
@@ -130,6 +138,7 @@ def stability_sweep(
         "actions": len(rows),
         "grid": grid,
         "seed": seed,
+        "sim_overrides": overrides,
         "ok": statuses.count("ok"),
         "diverged": statuses.count("diverged"),
         "invalid": statuses.count("invalid"),

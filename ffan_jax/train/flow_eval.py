@@ -201,6 +201,8 @@ def _setting(row: dict) -> str:
         text += f", ranked by {row['search_score']}"
     if row.get("shape_static", 0.0) > 0.0:
         text += f", static part (under {100 * row['shape_static']:g} cm)"
+    if row.get("shape_guard", False):
+        text += ", guarded"
     return text + (f", top {row['search_top']}" if row.get("search_top", 1) > 1 else "")
 
 
@@ -222,6 +224,7 @@ def choose_alignment(rows: list[dict]) -> dict:
         "search_place",
         "search_score",
         "shape_static",
+        "shape_guard",
     )
     chosen = {k: r[k] for k in r if k in keys}
     return {
