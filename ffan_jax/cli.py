@@ -24,7 +24,9 @@ def _cmd_bench(args) -> None:
         from tqdm import tqdm
 
         from ffan_jax.sim.bench import bench_sim
+        from ffan_jax.sim.cloth import config_overrides
 
+        overrides = config_overrides(args.sets)
         grids = [int(g) for g in args.grids.split(",")]
         sc = {"on": (True,), "off": (False,), "both": (True, False)}[args.self_collision]
         total = len(grids) * len(sc) * (args.repeats + 1)
@@ -36,6 +38,7 @@ def _cmd_bench(args) -> None:
                 self_collision=sc,
                 reference=not args.no_reference,
                 progress=lambda: bar.update(1),
+                sim_overrides=overrides,
             ):
                 if args.json:
                     tqdm.write(json.dumps(row))
@@ -623,6 +626,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--workers", type=int, default=None, help="processes for folds/s (all cores)")
     b.add_argument("--self-collision", choices=["on", "off", "both"], default="on")
+    b.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        dest="sets",
+        metavar="FIELD=V[,V...]",
+        help="sim: a ClothConfig override for the folds measured, e.g. --set solref=0.02,0.7",
+    )
     b.add_argument("--no-reference", action="store_true", help="skip the reference/peer")
     b.add_argument(
         "--edge-features",

@@ -295,3 +295,18 @@ def test_sweep_action_937_stays_within_3_mm_of_the_table():
     sim, res = _replay_937()
     sim.close()
     assert res.min_z >= -0.003, res.min_z
+
+
+def test_bench_sim_measures_its_folds_under_overrides_and_records_them():
+    from ffan_jax.sim.bench import bench_sim
+
+    (row,) = bench_sim(
+        grids=(8,), repeats=1, workers=1, reference=False, sim_overrides={"speed": 1.0}
+    )
+    assert row["sim_overrides"] == {"speed": 1.0} and row["grid"] == 8
+    assert row["steps_per_fold"] > 0 and np.isfinite(row["corner_error_mm_max"])
+    (plain,) = bench_sim(grids=(8,), repeats=1, workers=1, reference=False)
+    assert "sim_overrides" not in plain
+    assert row["steps_per_fold"] < plain["steps_per_fold"]  # twice the gripper speed
+    with pytest.raises(ValueError, match="grid"):
+        next(bench_sim(grids=(8,), sim_overrides={"grid": 9}))

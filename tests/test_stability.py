@@ -24,6 +24,7 @@ def test_a_sweep_runs_under_simulator_overrides_and_bad_ones_are_refused():
     assert over == {"solref": (0.02, 0.7), "speed": 1.0}
     res = stability_sweep(1, grid=25, workers=1, sim_overrides=over)
     assert res["sim_overrides"] == over and res["actions"] == 1
+    assert res["completed"] + res["diverged"] + res["invalid"] == 1
     assert res["rows"][0]["status"] in ("ok", "diverged", "invalid")
     for bad, match in (
         (["nofield=1"], "ClothConfig field"),
@@ -37,6 +38,20 @@ def test_a_sweep_runs_under_simulator_overrides_and_bad_ones_are_refused():
         stability_sweep(1, sim_overrides={"grid": 32})
 
 
+def test_depth_counts_count_completed_actions_by_how_deep_they_went():
+    from ffan_jax.sim.stability import depth_counts
+
+    zs = [-0.001, -0.004, float("nan"), -0.012, -0.006, 0.0, -0.0031]
+    got = depth_counts([{"min_z_during": z} for z in zs])
+    assert got["completed"] == 6  # the NaN is an action that did not complete
+    assert (got["below_3mm_during"], got["below_5mm_during"], got["below_10mm_during"]) == (
+        4,
+        2,
+        1,
+    )
+    assert got["deepest_mm"] == [(3, -12.0), (4, -6.0), (1, -4.0), (6, -3.1), (0, -1.0)]
+
+
 @pytest.mark.slow
 def test_short_sweep_default_resolution():
     _check(stability_sweep(6, grid=25, workers=1, actions_per_episode=3), 6)
@@ -47,9 +62,12 @@ def test_short_sweep_default_resolution():
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="known: 1 of 1,000 actions diverges (a uniform drag from a folded state pushes the "
-    "cloth 10.6 mm through the table while the grippers hold at the place point); it is "
-    "reported as `diverged` and the state before the action is restored. README, Reliability.",
+    reason="known: 2 of 1,000 actions diverge (uniform drags from folded states push the cloth "
+    "11.7 and 23.3 mm through the table while lowering or holding; each is reported as "
+    "`diverged` and the state before it restored), and 312 completed actions take a vertex "
+    "more than 3 mm below the table at some step. README, Reliability.",
 )
 def test_thousand_random_actions_at_default_resolution():
-    _check(stability_sweep(1000, grid=25, workers=2), 1000)
+    res = stability_sweep(1000, grid=25, workers=2)
+    _check(res, 1000)
+    assert res["below_3mm_during"] == 0, res["deepest_mm"]  # issue 15: never 3 mm under

@@ -74,12 +74,17 @@ def bench_sim(
     self_collision=(True,),
     reference: bool = True,
     progress=None,
+    sim_overrides: dict | None = None,
 ):
-    """Yield one result dict per (grid, self_collision)."""
+    """Yield one result dict per (grid, self_collision). `sim_overrides`: other `ClothConfig`
+    fields for the folds measured (not the reference's), recorded in each row."""
     workers = workers or os.cpu_count() or 1
+    overrides = dict(sim_overrides or {})
+    if {"grid", "self_collision"} & set(overrides):
+        raise ValueError("sim_overrides: the grid and self_collision are the bench's own arguments")
     for grid in grids:
         for sc in self_collision:
-            cfg = ClothConfig(grid=grid, self_collision=sc)
+            cfg = ClothConfig(grid=grid, self_collision=sc, **overrides)
             sim = ClothSim(cfg)
             runs = []
             for _ in range(repeats):
@@ -92,6 +97,7 @@ def bench_sim(
             out = {
                 "grid": grid,
                 "self_collision": sc,
+                **({"sim_overrides": overrides} if overrides else {}),
                 "fold_seconds": statistics.median(secs),
                 "fold_seconds_all": [round(s, 3) for s in secs],
                 "steps_per_second": statistics.median(rates),

@@ -91,6 +91,25 @@ def _run_chunk(args):
 
 CHUNK = 20  # actions per task: each task starts flat with its own seed
 
+# How far below the table surface (m) a vertex may go at any physics step (issue 15's bound).
+DEPTH_LIMIT = 0.003
+
+
+def depth_counts(rows: list[dict]) -> dict:
+    """How deep the completed actions of a sweep went at any physics step (`min_z_during`):
+    how many went more than 3 (DEPTH_LIMIT), 5 and 10 mm below the table, and the deepest
+    five as (action index, mm)."""
+    z = np.array([r["min_z_during"] for r in rows], dtype=float)
+    done = np.isfinite(z)
+    order = [int(i) for i in np.argsort(np.where(done, z, np.inf))[:5] if done[i]]
+    return {
+        "completed": int(done.sum()),
+        "below_3mm_during": int((z[done] < -DEPTH_LIMIT).sum()),
+        "below_5mm_during": int((z[done] < -0.005).sum()),
+        "below_10mm_during": int((z[done] < -0.01).sum()),
+        "deepest_mm": [(i, round(float(z[i]) * 1000, 1)) for i in order],
+    }
+
 
 def stability_sweep(
     actions: int = 1000,
@@ -151,6 +170,7 @@ def stability_sweep(
         if any(np.isfinite(r["min_z_during"]) for r in rows)
         else float("nan"),
         "max_z": max(r["max_z"] for r in rows),
+        **depth_counts(rows),
         "median_action_seconds": float(np.median([r["seconds"] for r in rows])),
         "wall_seconds": time.perf_counter() - t0,
         "diverged_reasons": sorted({r["reason"] for r in rows if r["status"] == "diverged"}),

@@ -1,0 +1,39 @@
+"""How deep a saved stability sweep's completed actions went below the table at any physics
+step (`ffan_jax.sim.stability.depth_counts`), with its divergences, for sweeps saved before the
+summary had these counts.
+
+Usage: python experiments/tools/sweep_depths.py results/stability.json [MORE.json ...]
+"""
+
+import json
+import sys
+
+from ffan_jax.sim.stability import depth_counts
+
+
+def main(paths) -> int:
+    if not paths:
+        print(__doc__.strip().splitlines()[-1], file=sys.stderr)
+        return 2
+    for path in paths:
+        try:
+            with open(path) as f:
+                res = json.load(f)
+            rows = res["rows"]
+        except (OSError, ValueError, KeyError) as e:
+            print(f"error: {path}: not a saved sweep ({e})", file=sys.stderr)
+            return 1
+        out = {
+            "file": path,
+            "actions": len(rows),
+            "sim_overrides": res.get("sim_overrides", {}),
+            "diverged": res.get("diverged"),
+            "diverged_at": [i for i, r in enumerate(rows) if r["status"] == "diverged"],
+            **depth_counts(rows),
+        }
+        print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
