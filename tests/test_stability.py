@@ -20,16 +20,23 @@ def _check(res, n):
 def test_a_sweep_runs_under_simulator_overrides_and_bad_ones_are_refused():
     from ffan_jax.sim.cloth import config_overrides
 
-    over = config_overrides(["solref=0.02,0.7", "speed=1.0"])
-    assert over == {"solref": (0.02, 0.7), "speed": 1.0}
-    res = stability_sweep(1, grid=25, workers=1, sim_overrides=over)
-    assert res["sim_overrides"] == over and res["actions"] == 1
-    assert res["completed"] + res["diverged"] + res["invalid"] == 1
-    assert res["rows"][0]["status"] in ("ok", "diverged", "invalid")
+    over = config_overrides(["solref=0.02,0.7", "speed=1.0", "settle_max_steps=200"])
+    assert over == {"solref": (0.02, 0.7), "speed": 1.0, "settle_max_steps": 200}
+    assert isinstance(over["settle_max_steps"], int)
+    # The overrides reach the simulator: a table guard 5 cm above the table trips on a flat cloth.
+    res = stability_sweep(1, grid=25, workers=1, sim_overrides={"min_z": 0.05})
+    assert res["sim_overrides"] == {"min_z": 0.05} and res["actions"] == 1
+    assert res["diverged"] == 1 and "went through the table" in res["diverged_reasons"][0]
+    assert res["completed"] == 0
     for bad, match in (
-        (["nofield=1"], "ClothConfig field"),
-        (["speed="], "ClothConfig field"),
+        (["nofield=1"], "numeric ClothConfig field"),
+        (["cone=1"], "numeric ClothConfig field"),  # a string field
+        (["self_collision=0"], "numeric ClothConfig field"),  # a bool
+        (["speed="], "numeric ClothConfig field"),
         (["speed=fast"], "numbers only"),
+        (["solref=0.02"], "wants 2 value"),
+        (["speed=1,2"], "wants 1 value"),
+        (["settle_max_steps=2.5"], "integer"),
         (["timestep=-1"], "timestep"),
     ):
         with pytest.raises(ValueError, match=match):

@@ -20,17 +20,17 @@ def main(paths) -> int:
             with open(path) as f:
                 res = json.load(f)
             rows = res["rows"]
-        except (OSError, ValueError, KeyError) as e:
-            print(f"error: {path}: not a saved sweep ({e})", file=sys.stderr)
+            out = {
+                "file": path,
+                "actions": len(rows),
+                "sim_overrides": res.get("sim_overrides", {}),
+                "diverged": res.get("diverged"),
+                "diverged_at": [i for i, r in enumerate(rows) if r["status"] == "diverged"],
+                **depth_counts(rows),
+            }
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            print(f"error: {path}: not a saved sweep ({e!r})", file=sys.stderr)
             return 1
-        out = {
-            "file": path,
-            "actions": len(rows),
-            "sim_overrides": res.get("sim_overrides", {}),
-            "diverged": res.get("diverged"),
-            "diverged_at": [i for i, r in enumerate(rows) if r["status"] == "diverged"],
-            **depth_counts(rows),
-        }
         print(json.dumps(out))
     return 0
 

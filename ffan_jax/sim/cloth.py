@@ -118,23 +118,33 @@ class ClothConfig:
 
 
 def config_overrides(items) -> dict:
-    """`ClothConfig` overrides from "FIELD=V[,V...]" strings (numbers only; several make a
-    tuple), as `ffan sim-sweep --set` and the replay tool take them. Raises ValueError naming
-    the item for an unknown field, a missing value or a non-number."""
-    fields = {f.name for f in dataclasses.fields(ClothConfig)}
+    """`ClothConfig` overrides from "FIELD=V[,V...]" strings, as `ffan sim-sweep --set`,
+    `ffan bench sim --set` and the replay tool take them: numeric fields only, a tuple field
+    with as many values as it has, an int field with an integer. Raises ValueError naming the
+    item for an unknown or non-numeric field, a missing value, a non-number or a wrong count."""
+    fields = {f.name: f.type for f in dataclasses.fields(ClothConfig)}
     out = {}
     for item in items:
         key, _, val = item.partition("=")
-        if key not in fields or not val:
+        kind = str(fields.get(key, ""))
+        if not val or not ("float" in kind or "int" in kind):
+            numeric = sorted(k for k, t in fields.items() if "float" in str(t) or "int" in str(t))
             raise ValueError(
-                f"--set wants FIELD=VALUE with a ClothConfig field, got {item!r}; fields: "
-                f"{', '.join(sorted(fields))}"
+                f"--set wants FIELD=VALUE with a numeric ClothConfig field, got {item!r}; "
+                f"fields: {', '.join(numeric)}"
             )
         try:
             vals = [float(v) for v in val.split(",")]
         except ValueError:
             raise ValueError(f"--set {key}: numbers only (comma-separated), got {val!r}") from None
-        out[key] = tuple(vals) if len(vals) > 1 else vals[0]
+        want = kind.count("float") if kind.startswith("tuple") else 1
+        if len(vals) != want:
+            raise ValueError(f"--set {key}: wants {want} value(s), got {len(vals)} in {val!r}")
+        if kind == "int":
+            if not vals[0].is_integer():
+                raise ValueError(f"--set {key}: wants an integer, got {val!r}")
+            vals = [int(vals[0])]
+        out[key] = tuple(vals) if kind.startswith("tuple") else vals[0]
     ClothConfig(**out)  # the config's own checks (e.g. a timestep must be positive)
     return out
 
