@@ -16,7 +16,7 @@ from ffan_jax import cache
 # `PolicyConfig.search_place`'s and `search_score`'s values (kept here so that `ffan --help`
 # imports no JAX; a test checks that they match).
 SEARCH_PLACES = ("centroid", "box", "edges", "outline")
-SEARCH_SCORES = ("inliers", "shape", "chamfer")
+SEARCH_SCORES = ("inliers", "shape", "chamfer", "shape-chamfer")
 
 
 def _cmd_bench(args) -> None:

@@ -60,7 +60,7 @@ CORRESPONDENCES = ("estimated", "gt")
 FLOWS = ("predicted", "gt")
 FIRST_PASSES = ("flow", "search")
 SEARCH_PLACES = ("centroid", "box", "edges", "outline")
-SEARCH_SCORES = ("inliers", "shape", "chamfer")
+SEARCH_SCORES = ("inliers", "shape", "chamfer", "shape-chamfer")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,6 +259,12 @@ def rotation_search(
         # How well the predicted shape obs + f matches the candidate it was predicted for: a
         # FlowNet given a near-aligned goal predicts the goal's shape.
         score = jax.vmap(lambda f, c: kernel_correlation(obs + f, c, cfg.shape_sigma))(flows, cands)
+    elif cfg.search_score == "shape-chamfer":
+        # The Chamfer distance of the predicted shape obs + f to the candidate it was predicted
+        # for, the lowest kept: with a FlowNet that ignores a residual turn, RANSAC's inliers
+        # count the part it predicts still, right angle or not; the shape it predicts matches
+        # the candidate best near the right one. No extra FlowNet pass.
+        score = -jax.vmap(lambda f, c: chamfer_distance(obs + f, c))(flows, cands)
     elif cfg.search_score == "chamfer":
         check = flow_fn if check_flow_fn is None else check_flow_fn
         score = -jax.vmap(lambda r: _fit_chamfer(check, obs, goal, r, cfg))(fits)

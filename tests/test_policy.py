@@ -212,6 +212,48 @@ def test_rotation_search_recovers_the_pose_with_a_near_aligned_oracle(scene):
         assert still.mean() > 0.3 and np.abs(moved - g)[still].max() < 0.005, deg
 
 
+def _search_errors(flow_fn, obs, shape, field, values, degs):
+    """{value: [|angle error| deg]}: `rotation_search` with `flow_fn` and PolicyConfig field
+    `field` set to each value, on `shape` turned by each of `degs` and moved by (2, -1) cm."""
+    from ffan_jax.policy import rotation_search
+
+    base = PolicyConfig(iterations=1, first_pass="search", ransac=RansacConfig(in_plane=True))
+    errs = {}
+    for value in values:
+        cfg = dataclasses.replace(base, **{field: value})
+        search = jax.jit(lambda g, k, cfg=cfg: rotation_search(flow_fn, obs, g, k, cfg))
+        errs[value] = []
+        for deg in degs:
+            g = _turned(shape, deg, (0.02, -0.01))
+            r = np.asarray(search(jnp.asarray(g), jax.random.PRNGKey(1)).rotation)
+            est = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
+            errs[value].append(abs((est - deg + 180.0) % 360.0 - 180.0))
+    return errs
+
+
+def test_shape_chamfer_ranking_is_not_fooled_by_a_flownet_that_predicts_stillness(scene):
+    """A FlowNet right within 10 deg of alignment that predicts no motion beyond (one that gives
+    up on a goal turned wrong): RANSAC's inliers then count the whole cloth at every wrong angle
+    and only the part the fold leaves still at the right one, so the inlier ranking picks a
+    wrong angle. `search_score="shape-chamfer"` ranks by the Chamfer distance of the predicted
+    shape obs + flow to its candidate, which is lowest at the right angle."""
+    from ffan_jax.eval.metrics import planar_kabsch
+
+    obs, goal, _ = scene
+    obs, goal = jnp.asarray(obs), jnp.asarray(goal)
+
+    def still_beyond(o, g):
+        theta, _ = planar_kabsch(g, o)
+        return jnp.where(jnp.abs(theta) < jnp.deg2rad(10.0), g - o, jnp.zeros_like(o))
+
+    degs = (37.0, 100.0, 181.0, 265.0)
+    errs = _search_errors(
+        still_beyond, obs, goal, "search_score", ("inliers", "shape-chamfer"), degs
+    )
+    assert max(errs["shape-chamfer"]) < 0.1, errs
+    assert min(errs["inliers"]) > 5.0, errs
+
+
 def test_search_first_pass_in_the_policy(scene, nets):
     obs, goal, graph = scene
     graphdefs, params, _ = nets
@@ -436,7 +478,7 @@ def test_box_placement_finds_a_fold_that_moves_the_centroid(scene):
     the observation's never gets near, and one that also lines up the bounding boxes
     (`search_place="box"`) recovers the angle."""
     from ffan_jax.eval.metrics import planar_kabsch
-    from ffan_jax.policy import _placements, rotation_search
+    from ffan_jax.policy import _placements
 
     obs = jnp.asarray(scene[0])
     c = obs[:, :2].mean(0)
@@ -454,17 +496,8 @@ def test_box_placement_finds_a_fold_that_moves_the_centroid(scene):
         noise = 0.05 * jax.random.normal(jax.random.PRNGKey(0), o.shape)
         return jnp.where(near, g - o, noise)
 
-    base = PolicyConfig(iterations=1, first_pass="search", ransac=RansacConfig(in_plane=True))
-    errs = {}
-    for place in ("centroid", "box"):
-        cfg = dataclasses.replace(base, search_place=place)
-        search = jax.jit(lambda g, k, cfg=cfg: rotation_search(oracle, obs, g, k, cfg))
-        errs[place] = []
-        for deg in (0.0, 37.0, 100.0, 181.0, 265.0):
-            g = _turned(true, deg, (0.02, -0.01))
-            r = np.asarray(search(jnp.asarray(g), jax.random.PRNGKey(1)).rotation)
-            est = np.degrees(np.arctan2(r[1, 0], r[0, 0]))
-            errs[place].append(abs((est - deg + 180.0) % 360.0 - 180.0))
+    degs = (0.0, 37.0, 100.0, 181.0, 265.0)
+    errs = _search_errors(oracle, obs, true, "search_place", ("centroid", "box"), degs)
     assert max(errs["box"]) < 0.1, errs
     assert min(errs["centroid"]) > 1.0, errs
     # The placements: the centroid first, then the bounding-box ones.

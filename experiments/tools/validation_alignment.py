@@ -2,8 +2,11 @@
 validation split's goals turned by +-180 deg, the same keys and data as `ffan bundle
 --choose-alignment`) for the checkpoint's search with and without static-part shape rounds.
 
-Usage: python experiments/tools/validation_alignment.py CKPT [--static 0.01] [--score chamfer]
-    [--rounds 2] [--guard] [--max-episode-step 0]
+Usage: python experiments/tools/validation_alignment.py CKPT [--static 0.01]
+    [--score chamfer|shape|shape-chamfer] [--static-both] [--rounds 2] [--guard]
+    [--max-episode-step 0]
+(--static-both: both settings have the static-part shape rounds, so that --score is compared
+with the bundle's own setting.)
 (--guard: the second setting is the static-part shape rounds with `shape_guard`, ranked by
 --score when given.)
 (CKPT holds flownet/ and, when trained, align_flownet/; the data is the flownet's config's.)
@@ -14,6 +17,7 @@ import json
 import os
 import sys
 
+from ffan_jax.policy import SEARCH_SCORES
 from ffan_jax.train.flow_eval import validation_alignment
 
 
@@ -24,7 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--static", type=float, default=0.01, help="shape_static of the second (m)")
     ap.add_argument(
         "--score",
-        choices=("shape", "chamfer"),
+        choices=[s for s in SEARCH_SCORES if s != "inliers"],
         default=None,
         help="compare this search_score with the inliers instead of the static part",
     )
@@ -33,6 +37,11 @@ def main(argv=None) -> int:
         "--guard",
         action="store_true",
         help="the second setting: static-part shape rounds with shape_guard (and --score)",
+    )
+    ap.add_argument(
+        "--static-both",
+        action="store_true",
+        help="both settings with the static-part shape rounds (--static)",
     )
     ap.add_argument(
         "--max-episode-step", type=int, default=None, help="only samples up to this step (0: flat)"
@@ -45,6 +54,8 @@ def main(argv=None) -> int:
         print(f"error: --static must be > 0, got {args.static}", file=sys.stderr)
         return 1
     base = {"first_pass": "search", "shape_rounds": 2, "search_place": args.place}
+    if args.static_both:
+        base["shape_static"] = args.static
     if args.guard:
         second = {**base, "shape_static": args.static, "shape_rounds": args.rounds}
         second.update(shape_guard=True, **({"search_score": args.score} if args.score else {}))

@@ -113,6 +113,15 @@ ALIGNMENT_CANDIDATES = (
     # The shape rounds on the part of the cloth the fold leaves in place (1 cm: under a mesh
     # cell of predicted motion).
     {"first_pass": "search", "shape_rounds": 2, "search_place": "edges", "shape_static": 0.01},
+    # Ranked by the Chamfer distance of each candidate's predicted shape to the candidate, not by
+    # RANSAC's inliers (docs/alignment.md, "Ranking by the predicted shape's Chamfer distance").
+    {
+        "first_pass": "search",
+        "shape_rounds": 2,
+        "search_place": "edges",
+        "shape_static": 0.01,
+        "search_score": "shape-chamfer",
+    },
 )
 
 
