@@ -52,7 +52,9 @@ __all__ = [
     "iterative_flow",
     "make_action",
     "make_policy",
+    "SearchCandidates",
     "rotation_search",
+    "search_candidates",
     "shape_refine",
 ]
 
@@ -222,22 +224,29 @@ def _placements(turned: jax.Array, obs: jax.Array, mode: str) -> jax.Array:
     return jnp.concatenate([xy, jnp.zeros((xy.shape[0], 1), xy.dtype)], axis=-1)
 
 
-def rotation_search(
+class SearchCandidates(NamedTuple):
+    """`search_candidates`' output, one row per candidate j = (angle j // P, placement j % P)."""
+
+    angles: jax.Array  # (C,) rad: the goal turned back by this about its centroid
+    cands: jax.Array  # (C, N, 3): the candidate goals, placed on the observation
+    flows: jax.Array  # (C, N, 3): each candidate's flow from the observation
+    fits: object  # RansacResult with (C, ...) leaves: each fit, in the goal's frame
+    score: jax.Array  # (C,): by cfg.search_score, higher is better
+
+
+def search_candidates(
     flow_fn: Callable[[jax.Array, jax.Array], jax.Array],
     obs: jax.Array,
     goal: jax.Array,
     key: jax.Array,
     cfg: PolicyConfig,
     check_flow_fn: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
-):
-    """The goal's in-plane pose relative to the observation, by search: a FlowNet trained on
-    (nearly) aligned pairs gives good correspondences only near alignment, so try the goal
-    turned back by each of cfg.search_angles angles (about its centroid, then put on the
-    observation by each of `_placements(cfg.search_place)`), fit RANSAC to each candidate's
-    correspondences in the goal's own frame, and keep the fit with the most inliers; then
-    `search_refine` times align the goal by the fit so far, estimate the flow again and refit.
-    `check_flow_fn` (default `flow_fn`) is the FlowNet of `search_score="chamfer"`'s check.
-    Returns a RansacResult (goal ~ R obs + t)."""
+) -> SearchCandidates:
+    """`rotation_search`'s candidates before the choice: the goal turned back by each of
+    cfg.search_angles angles about its centroid and put on the observation by each of
+    `_placements(cfg.search_place)`, each one's flow, its RANSAC fit (goal ~ R obs + t, in the
+    goal's own frame) and its `cfg.search_score`. `check_flow_fn` (default `flow_fn`) is the
+    FlowNet of `search_score="chamfer"`'s check."""
     n_a = cfg.search_angles
     angles = jnp.arange(n_a, dtype=jnp.float32) * (2 * jnp.pi / n_a)
     cg = goal[:, :2].mean(0)
@@ -270,6 +279,28 @@ def rotation_search(
         score = -jax.vmap(lambda r: _fit_chamfer(check, obs, goal, r, cfg))(fits)
     else:
         score = fits.score
+    return SearchCandidates(angles, cands, flows, fits, score)
+
+
+def rotation_search(
+    flow_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    obs: jax.Array,
+    goal: jax.Array,
+    key: jax.Array,
+    cfg: PolicyConfig,
+    check_flow_fn: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
+):
+    """The goal's in-plane pose relative to the observation, by search: a FlowNet trained on
+    (nearly) aligned pairs gives good correspondences only near alignment, so try the goal
+    turned back by each of cfg.search_angles angles and placed on the observation
+    (`search_candidates`), fit RANSAC to each candidate's correspondences in the goal's own
+    frame, and keep the best fit by `cfg.search_score` (default: the most inliers); then
+    `search_refine` times align the goal by the fit so far, estimate the flow again and refit.
+    `check_flow_fn` (default `flow_fn`) is the FlowNet of `search_score="chamfer"`'s check.
+    Returns a RansacResult (goal ~ R obs + t)."""
+    found = search_candidates(flow_fn, obs, goal, key, cfg, check_flow_fn)
+    fits, score = found.fits, found.score
+    coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
     if cfg.search_top > 1:
         # The best few candidates each re-estimated once from the goal aligned by their own fit
         # (which moves it by the fit's translation too, not only onto the centroid), then ranked

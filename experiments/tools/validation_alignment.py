@@ -30,7 +30,7 @@ def main(argv=None) -> int:
         "--score",
         choices=[s for s in SEARCH_SCORES if s != "inliers"],
         default=None,
-        help="compare this search_score with the inliers instead of the static part",
+        help="compare this search_score with the inliers (--static-both: both on the static part)",
     )
     ap.add_argument("--rounds", type=int, default=2, help="shape_rounds of the second setting (2)")
     ap.add_argument(
