@@ -12,7 +12,7 @@ from flax import nnx
 from ffan_jax.data.loader import load_split
 from ffan_jax.models import create_model
 from ffan_jax.train.config import apply_overrides, load_config
-from ffan_jax.train.losses import pick_loss_permutation_min
+from ffan_jax.train.losses import flow_loss, pick_loss_permutation_min
 from ffan_jax.train.trainer import _graph_arrays, load_trained, train_stage
 
 
@@ -47,6 +47,26 @@ def test_every_experiment_config_composes():
     assert c["flownet"]["lr"] == 0.5 and c["picknet"]["flow_input"] == "gt"
     with pytest.raises(ValueError, match="unknown config field"):
         apply_overrides(c, ["flownet.lrr=1"])
+
+
+def test_flow_loss_weights_the_most_moved_vertices_of_a_sample_without_picks():
+    flow = jnp.zeros((2, 4, 3)).at[:, 0, 0].set(0.10).at[:, 1, 0].set(0.095).at[:, 2, 0].set(0.05)
+    err = jnp.zeros((2, 4, 3)).at[:, 0, 1].set(0.01)  # the pred misses vertex 0 alone
+    pred = flow + err
+    no_picks = jnp.full((2, 2), -1)
+    mask = jnp.ones(2)
+    plain = float(flow_loss(pred, flow, no_picks, mask, 10.0))
+    np.testing.assert_allclose(plain, 1e-4 / 4, rtol=1e-5)  # unweighted: the mean of 4
+    # Vertices 0 and 1 (flow >= 0.9 of the largest) weigh 10: 10 * 1e-4 / (10 + 10 + 1 + 1).
+    top = float(flow_loss(pred, flow, no_picks, mask, 10.0, top_flow=0.9))
+    np.testing.assert_allclose(top, 10 * 1e-4 / 22, rtol=1e-5)
+    # A sample with a pick vertex keeps its pick weighting (vertex 3 picked, 10 / 13 off it).
+    picked = jnp.array([[3, -1], [3, -1]])
+    np.testing.assert_allclose(
+        float(flow_loss(pred, flow, picked, mask, 10.0, top_flow=0.9)), 1e-4 / 13, rtol=1e-5
+    )
+    with pytest.raises(ValueError, match="top_flow"):
+        flow_loss(pred, flow, no_picks, mask, 10.0, top_flow=1.5)
 
 
 def test_permutation_min_pick_loss():

@@ -1,7 +1,9 @@
 """A bundle's FlowNet on a goal set's (start, final goal) pairs, per fold family: the flow
 error (mm, index-matched ground truth, flow = goal - start, one FlowNet pass as in
-`goal_eval.aligned_flow_error_mm`) next to zero flow's, on the committed aligned set or on any
-other (`other_fold_goals.py` writes one).
+`goal_eval.aligned_flow_error_mm`) next to zero flow's, and the same error at the goals'
+scripted pick vertices alone (`pick_flow_error_mm`: the place error of a policy that picks
+them, `goal_eval.aligned_pick_flow_error_mm`), on the committed aligned set or on any other
+(`other_fold_goals.py` writes one).
 
 Usage: python experiments/tools/goal_flow_error.py CKPT [--goals DIR] [--stage flownet]
 """
@@ -15,6 +17,7 @@ import numpy as np
 
 from ffan_jax.data.goals import load_goal_set
 from ffan_jax.eval.closed_loop import single_graph
+from ffan_jax.train.goal_eval import pick_epe_mm
 from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
 
@@ -42,11 +45,16 @@ def main() -> None:
     )
     err = 1000 * np.linalg.norm(pred - (goal - obs), axis=-1).mean(-1)
     zero = 1000 * np.linalg.norm(goal - obs, axis=-1).mean(-1)
+    picks = np.asarray(gs.pick_vertex[:, 0])
+    at_pick = pick_epe_mm(pred, goal - obs, picks)
+    zero_at_pick = pick_epe_mm(0.0 * pred, goal - obs, picks)
     fams = np.array([family(n) for n in gs.names])
     for f in dict.fromkeys(fams):
         m = fams == f
         row = {"family": f, "goals": int(m.sum()), "flow_error_mm": round(float(err[m].mean()), 2)}
-        print(json.dumps({**row, "zero_flow_mm": round(float(zero[m].mean()), 2)}))
+        row["zero_flow_mm"] = round(float(zero[m].mean()), 2)
+        row["pick_flow_error_mm"] = round(float(at_pick[m].mean()), 2)
+        print(json.dumps({**row, "pick_zero_flow_mm": round(float(zero_at_pick[m].mean()), 2)}))
     print(
         json.dumps(
             {
@@ -55,6 +63,8 @@ def main() -> None:
                 "goals": len(err),
                 "flow_error_mm": round(float(err.mean()), 2),
                 "zero_flow_mm": round(float(zero.mean()), 2),
+                "pick_flow_error_mm": round(float(at_pick.mean()), 2),
+                "pick_zero_flow_mm": round(float(zero_at_pick.mean()), 2),
             }
         )
     )

@@ -15,6 +15,7 @@ import sys
 KEYS = (
     ("flow_error_mm", "val"),
     ("aligned_flow_error_mm", "aligned goal set"),
+    ("aligned_pick_flow_error_mm", "at its picks"),
     ("multistep_flow_error_mm", "multi-step folded pairs"),
 )
 PICK_KEYS = (

@@ -5,6 +5,9 @@ whose FlowNet config differs from the one the PickNet saw. This tool builds such
 purpose, to measure what a new FlowNet alone changes in closed loop before PickNet is retrained
 on it: OUT/flownet is the run's latest FlowNet, OUT/picknet the bundle's, with its config's
 FlowNet section replaced and the swap recorded in OUT/bundle.json. Not for shipping.
+The bundle's alignment FlowNet (align_flownet/) and policy.json are copied when it has them,
+so the swap changes the second pass alone. RUN/flownet may be any FlowNet stage with the
+bundle FlowNet's model config (an `align_flownet` stage that fine-tuned it, for instance).
 
 Usage: python experiments/tools/swap_flownet.py RUN/flownet checkpoints/ffan OUT
 then:  ffan eval --set aligned --method ffan-noalign,ffan-gt --ckpt OUT --iterations 1
@@ -24,6 +27,10 @@ def main(flownet_dir: str, bundle: str, out: str) -> None:
     if os.path.exists(out):
         raise SystemExit(f"{out} exists; choose a new directory")
     shutil.copytree(os.path.join(bundle, "picknet"), os.path.join(out, "picknet"))
+    if os.path.isdir(os.path.join(bundle, "align_flownet")):
+        shutil.copytree(os.path.join(bundle, "align_flownet"), os.path.join(out, "align_flownet"))
+    if os.path.exists(os.path.join(bundle, "policy.json")):
+        shutil.copy2(os.path.join(bundle, "policy.json"), os.path.join(out, "policy.json"))
     step = _manager(flownet_dir).latest_step()
     model, cfg = load_trained(flownet_dir, "flownet", step)
     dst = os.path.join(out, "flownet")

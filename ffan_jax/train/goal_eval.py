@@ -6,6 +6,9 @@ truth, flow = goal - start:
 
 - `aligned_flow_error_mm`: the flow error on the aligned set (the policy's second pass, which
   sets every place point), next to `aligned_zero_flow_mm`;
+- `aligned_pick_flow_error_mm`: the same error at the goals' scripted pick vertices only, the
+  place error of a policy that picks them (place = pick + flow), next to
+  `aligned_pick_zero_flow_mm`;
 - `hard_gt_aligned_flow_error_mm`: the hard set's goals moved back by their ground-truth
   rotation and translation, then the same error (equal to the aligned figure up to float
   rounding, since the hard goals are the aligned ones rotated; logged to show it);
@@ -34,7 +37,7 @@ from ffan_jax.data.goals import load_goal_set
 from ffan_jax.data.loader import batch_graph
 from ffan_jax.data.symmetry import canonical_relabel
 
-__all__ = ["GoalPairs", "angle_error_deg", "goal_pair_metrics", "load_goal_pairs"]
+__all__ = ["GoalPairs", "angle_error_deg", "goal_pair_metrics", "load_goal_pairs", "pick_epe_mm"]
 
 RANSAC = RansacConfig(hypotheses=4096, eps=0.01, in_plane=True)
 
@@ -48,6 +51,7 @@ class GoalPairs:
         self.grid = aligned.grid
         self.obs = np.asarray(aligned.start, np.float32)  # (G, N, 3)
         self.goal = np.asarray(aligned.final_goals, np.float32)
+        self.pick_vertex = np.asarray(aligned.pick_vertex[:, 0])  # (G, 2), -1 off; one step each
         self.hard_obs = np.asarray(hard.start, np.float32)
         self.hard_goal = np.asarray(hard.final_goals, np.float32)
         self.hard_deg = np.asarray(hard.rotation_deg, np.float64)
@@ -110,6 +114,14 @@ def _epe_mm(pred, flow) -> float:
     return float(1000.0 * np.mean(np.linalg.norm(np.asarray(pred) - flow, axis=-1)))
 
 
+def pick_epe_mm(pred, flow, pick_vertex) -> np.ndarray:
+    """(G,) mean end-point error in mm at each pair's active pick vertices (G, 2; -1 off)."""
+    err = np.linalg.norm(np.asarray(pred) - flow, axis=-1)  # (G, N)
+    on = pick_vertex >= 0
+    at = np.take_along_axis(err, np.where(on, pick_vertex, 0), axis=1)  # (G, 2)
+    return 1000.0 * (at * on).sum(1) / np.maximum(on.sum(1), 1)
+
+
 def goal_pair_metrics(
     flow_fn: Callable, pairs: GoalPairs, edges: np.ndarray, seed: int = 0, ransac: bool = True
 ) -> dict:
@@ -125,6 +137,8 @@ def goal_pair_metrics(
     out = {
         "aligned_flow_error_mm": _epe_mm(aligned, flow),
         "aligned_zero_flow_mm": _epe_mm(0.0, flow),
+        "aligned_pick_flow_error_mm": float(pick_epe_mm(aligned, flow, pairs.pick_vertex).mean()),
+        "aligned_pick_zero_flow_mm": float(pick_epe_mm(0.0 * flow, flow, pairs.pick_vertex).mean()),
         "hard_gt_aligned_flow_error_mm": _epe_mm(gt_aligned, pairs.hard_unrotated - pairs.hard_obs),
         "hard_flow_error_mm": _epe_mm(first, hard_flow),
         "hard_zero_flow_mm": _epe_mm(0.0, hard_flow),

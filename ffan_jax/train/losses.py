@@ -14,13 +14,26 @@ def _pick_onehot(pick_vertex: jax.Array, n: int) -> jax.Array:
     return jnp.max(oh, axis=1)
 
 
-def flow_loss(pred, flow, pick_vertex, mask, pick_weight: float = 10.0):
+def flow_loss(pred, flow, pick_vertex, mask, pick_weight: float = 10.0, top_flow: float = 0.0):
     """Weighted L2 (paper III-A): sum_i w_i ||f_i - f^_i||^2 / sum_i w_i, w = pick_weight at the
     ground-truth pick vertices and 1 elsewhere; averaged over the valid samples of the batch.
 
+    A sample with no pick vertex (a procedural fold) has no grasp to weight. With `top_flow` in
+    (0, 1], its vertices whose ground-truth flow is at least `top_flow` times the sample's
+    largest get pick_weight instead: the far edge of the folded flap, which a grasp moves and
+    whose flow sets the place point. 0 leaves such samples unweighted.
+
     pred, flow (B, N, 3); pick_vertex (B, 2); mask (B,).
     """
-    w = 1.0 + (pick_weight - 1.0) * _pick_onehot(pick_vertex, pred.shape[1])  # (B, N)
+    if not 0.0 <= top_flow <= 1.0:
+        raise ValueError(f"top_flow must be in [0, 1], got {top_flow}")
+    picks = _pick_onehot(pick_vertex, pred.shape[1])  # (B, N)
+    if top_flow > 0.0:
+        mag = jnp.linalg.norm(flow, axis=-1)  # (B, N)
+        top = (mag >= top_flow * jnp.max(mag, -1, keepdims=True)) & (mag > 0.0)
+        no_pick = jnp.all(pick_vertex < 0, -1, keepdims=True)  # (B, 1)
+        picks = jnp.where(no_pick, top.astype(picks.dtype), picks)
+    w = 1.0 + (pick_weight - 1.0) * picks
     per = jnp.sum(w * jnp.sum((pred - flow) ** 2, -1), -1) / jnp.sum(w, -1)  # (B,)
     return jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 

@@ -175,6 +175,8 @@ def make_flownet_step(
     )
     if pcfg is not None and flat is None:
         raise ValueError("flownet.procedural needs the flat cloth (flat=)")
+    # Pick weighting for samples without a pick vertex (procedural folds): `flow_loss`.
+    top_flow = float(fcfg.get("top_flow_weight", 0.0))
 
     def loss_fn(params, graph, batch, keys):
         if pcfg is not None:
@@ -183,7 +185,7 @@ def make_flownet_step(
         model = nnx.merge(graphdef, params)
         preds = unrolled_flows(model, graph, batch["obs"], goal, fcfg.get("unroll", 1))
         losses = [
-            flow_loss(p, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"])
+            flow_loss(p, flow, batch["pick_vertex"], batch["mask"], fcfg["pick_weight"], top_flow)
             for p in preds
         ]
         loss = sum(losses) / len(losses)
