@@ -184,6 +184,8 @@ def _cmd_eval(args) -> None:
         overrides["keep_identity"] = args.keep_identity == "on"
     if args.shape_guard is not None:
         overrides["shape_guard"] = args.shape_guard == "on"
+    if args.turns is not None:
+        overrides["turns"] = args.turns
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -827,6 +829,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="FFAN: keep the goal as given when it explains the predicted shape at least as well "
         "as the alignment (PolicyConfig.keep_identity; default: the checkpoint's, or off)",
+    )
+    e.add_argument(
+        "--turns",
+        type=int,
+        default=None,
+        help="FFAN: average the second pass (flow and picks) over the scene turned by this "
+        "many evenly spaced angles (PolicyConfig.turns; default: the checkpoint's, or 1)",
     )
     e.add_argument(
         "--shape-guard",

@@ -126,10 +126,20 @@ class PolicyConfig:
     # FlowNet's flow to each). An aligned goal needs no alignment, and on a goal that a half
     # turn leaves nearly the same shape the search may return the turn. Two FlowNet passes.
     keep_identity: bool = False
+    # > 1: the second pass (the flow to the aligned goal and both PickNets' logits) is the
+    # mean over the scene turned in-plane by `turns` evenly spaced angles about the
+    # observation's centroid, each flow turned back (`turn_averaged`). Turning the whole scene
+    # changes nothing physical, so the mean is what the networks, which read absolute
+    # positions, would give were they equivariant to those turns; with 2, a goal aligned a
+    # half turn off (as good a goal for a flat cloth) gets the same action. `turns` times the
+    # second pass's networks. 1 = the paper's single pass.
+    turns: int = 1
 
     def __post_init__(self):
         if self.iterations < 1:
             raise ValueError(f"iterations (K) must be >= 1, got {self.iterations}")
+        if self.turns < 1:
+            raise ValueError(f"turns must be >= 1, got {self.turns}")
         if self.search_score not in SEARCH_SCORES:
             raise ValueError(
                 f"unknown search_score {self.search_score!r}; choose from {SEARCH_SCORES}"
@@ -200,6 +210,31 @@ def _turn(x, angle, centre):
     c, sn = jnp.cos(angle), jnp.sin(angle)
     rot = jnp.array([[c, -sn], [sn, c]])
     return jnp.concatenate([(x[:, :2] - centre) @ rot.T + centre, x[:, 2:]], axis=-1)
+
+
+def turn_averaged(fn: Callable, obs: jax.Array, turns: int) -> Callable:
+    """`PolicyConfig.turns`: fn(o, vectors, points) -> per-vertex output averaged over the
+    scene turned by 2 pi k / turns (k < turns) in-plane about obs's centroid.
+
+    The returned g(vectors, points) calls fn(turned obs, turned `vectors` (N, 3) flow-like
+    arrays, turned `points` (..., 3) positions) for each k; fn's output is (N,) logits (kept)
+    or (N, 3) flows (turned back by -2 pi k / turns), and their mean is returned. vectors and
+    points may be None (not passed on)."""
+    centre = jnp.mean(obs[:, :2], axis=0)
+    zero = jnp.zeros(2)
+
+    def g(vectors=None, points=None):
+        outs = []
+        for k in range(turns):
+            a = 2.0 * jnp.pi * k / turns
+            v = None if vectors is None else _turn(vectors, a, zero)
+            p = None if points is None else _turn(points.reshape(-1, 3), a, centre)
+            p = None if points is None else p.reshape(points.shape)
+            out = fn(_turn(obs, a, centre), v, p)
+            outs.append(out if out.ndim == 1 else _turn(out, -a, zero))
+        return sum(outs) / turns
+
+    return g
 
 
 def _placements(turned: jax.Array, obs: jax.Array, mode: str) -> jax.Array:
@@ -454,6 +489,11 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
         def flow_fn(o, g):
             return flownet(graph, o[None], g[None])[0]  # (N, 3)
 
+        def second_flow_fn(o, g):  # the second pass's flow, turn-averaged when cfg.turns > 1
+            if cfg.turns == 1:
+                return flow_fn(o, g)
+            return turn_averaged(lambda ot, _, gt: flow_fn(ot, gt), o, cfg.turns)(None, g)
+
         first_flow_fn = None
         if agd is not None:
             align_net = nnx.merge(agd, params["align_flownet"])
@@ -477,20 +517,25 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
         if cfg.flow == "gt":
             flow = goal - obs
         else:
-            flow = iterative_flow(flow_fn, obs, goal_aligned, cfg.iterations)  # (N, 3)
+            flow = iterative_flow(second_flow_fn, obs, goal_aligned, cfg.iterations)  # (N, 3)
         if cfg.flow != "gt" and cfg.align and cfg.correspondence != "gt" and cfg.keep_identity:
-            keep, flow_id = identity_check(flow_fn, obs, goal, goal_aligned, flow, cfg.iterations)
+            keep, flow_id = identity_check(
+                second_flow_fn, obs, goal, goal_aligned, flow, cfg.iterations
+            )
             flow = jnp.where(keep, flow_id, flow)
             rot = jnp.where(keep, jnp.eye(3), rot)
             trans = jnp.where(keep, jnp.zeros(3), trans)
             inl = jnp.where(keep, jnp.int32(n), inl)  # as for no alignment
 
-        l1 = picknets["picknet1"].logits(graph, picknet1_features(obs[None], flow[None]))[0]
-        v1 = jnp.argmax(l1)
-        p1 = obs[v1]
-        f2 = picknet2_features(obs[None], flow[None], p1[None], cfg.gaussian_sigma)
-        l2 = picknets["picknet2"].logits(graph, f2)[0]
-        v2 = jnp.argmax(l2)
+        def logits1(o, f, _):
+            return picknets["picknet1"].logits(graph, picknet1_features(o[None], f[None]))[0]
+
+        def logits2(o, f, p):
+            f2 = picknet2_features(o[None], f[None], p[None], cfg.gaussian_sigma)
+            return picknets["picknet2"].logits(graph, f2)[0]
+
+        v1 = jnp.argmax(turn_averaged(logits1, obs, cfg.turns)(flow))
+        v2 = jnp.argmax(turn_averaged(logits2, obs, cfg.turns)(flow, obs[v1]))
 
         verts = jnp.stack([v1, v2]).astype(jnp.int32)  # (2,)
         pick = obs[verts]  # (2, 3)

@@ -527,3 +527,34 @@ def test_policy_bench_times_the_single_call_alone_when_asked():
     for bad in ({"batch": -1}, {"repeats": 0}):
         with pytest.raises(ValueError, match="need batch"):
             bench_policy(hypotheses=64, **bad)
+
+
+def _turned_about(x, deg, centre):
+    """x (N, 3) turned by deg in-plane about centre (2,)."""
+    x = np.asarray(x, np.float32).copy()
+    x[:, :2] = (x[:, :2] - centre) @ _rot_z(deg)[:2, :2].T + centre
+    return x
+
+
+def test_turn_averaged_second_pass_is_equivariant_to_the_turns(scene, nets):
+    """With turns=2 the second pass gives the same picks, and the flow turned along, when the
+    whole scene is turned by a half turn; the single pass (turns=1) does not, for these
+    untrained networks (the test would pass vacuously if it did). turns=4: quarter turns too."""
+    obs, goal, graph = scene
+    gds, params, _ = nets
+    c = obs[:, :2].mean(0)
+    key = jax.random.key(0)
+    moved = {}
+    for turns in (1, 2, 4):
+        policy = jax.jit(make_policy(gds, PolicyConfig(align=False, iterations=1, turns=turns)))
+        a = policy(params, obs, goal, graph, key)
+        for deg in (180.0, 90.0):
+            b = policy(params, _turned_about(obs, deg, c), _turned_about(goal, deg, c), graph, key)
+            flow_back = np.asarray(b.flow) @ _rot_z(deg)  # rows turned by -deg
+            moved[turns, deg] = float(np.abs(flow_back - np.asarray(a.flow)).max())
+            if turns > 1 and (deg == 180.0 or turns == 4):
+                np.testing.assert_array_equal(np.asarray(b.pick_vertex), np.asarray(a.pick_vertex))
+                assert moved[turns, deg] < 1e-5
+    assert moved[1, 180.0] > 1e-3  # the networks alone are not equivariant
+    with pytest.raises(ValueError, match="turns"):
+        PolicyConfig(turns=0)

@@ -93,6 +93,7 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             "shape_static",
             "shape_guard",
             "keep_identity",
+            "turns",
         }
         if unknown:
             raise ValueError(f"{policy_json}: unknown policy fields {sorted(unknown)}")
