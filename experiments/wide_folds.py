@@ -1,0 +1,22 @@
+"""`make train`'s experiment (default.py) with the procedural folds of both FlowNet stages
+reaching 60% of the cloth (`fraction` and `corner_fraction` (0.1, 0.6) instead of (0.1, 0.5)),
+everything else the same: the full run behind the fine-tuning A/B of docs/models.md ("The
+largest fold"), whose widened arm took the aligned set from 5.22 to 4.98 aligned mm. It uses
+`make train`'s cached dataset (the data config is the same) and trains PickNet on its own
+FlowNet's flow:
+
+    ffan data generate --config default
+    ffan train --config wide_folds --resume --host-devices 2
+    ffan bundle runs/wide_folds --out OUT --choose-k 1,2,3,4 --choose-alignment --keep-identity
+"""
+
+from ffan_jax.train.config import derive_config
+
+WIDE = {"fraction": [0.1, 0.6], "corner_fraction": [0.1, 0.6]}
+
+
+def get_config() -> dict:
+    cfg = derive_config(__file__, "default", "wide_folds")
+    for stage in ("flownet", "align_flownet"):
+        cfg[stage]["procedural"]["generator"] = dict(WIDE)
+    return cfg
