@@ -219,7 +219,9 @@ def turn_averaged(fn: Callable, obs: jax.Array, turns: int) -> Callable:
     The returned g(vectors, points) calls fn(turned obs, turned `vectors` (N, 3) flow-like
     arrays, turned `points` (..., 3) positions) for each k; fn's output is (N,) logits (kept)
     or (N, 3) flows (turned back by -2 pi k / turns), and their mean is returned. vectors and
-    points may be None (not passed on)."""
+    points may be None (not passed on). turns = 1 is fn itself, untouched by float rounding."""
+    if turns == 1:
+        return lambda vectors=None, points=None: fn(obs, vectors, points)
     centre = jnp.mean(obs[:, :2], axis=0)
     zero = jnp.zeros(2)
 
@@ -490,8 +492,6 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
             return flownet(graph, o[None], g[None])[0]  # (N, 3)
 
         def second_flow_fn(o, g):  # the second pass's flow, turn-averaged when cfg.turns > 1
-            if cfg.turns == 1:
-                return flow_fn(o, g)
             return turn_averaged(lambda ot, _, gt: flow_fn(ot, gt), o, cfg.turns)(None, g)
 
         first_flow_fn = None
