@@ -13,7 +13,7 @@ from ffan_jax.data.loader import load_split
 from ffan_jax.models import create_model
 from ffan_jax.train.config import apply_overrides, load_config
 from ffan_jax.train.losses import flow_loss, pick_loss_permutation_min
-from ffan_jax.train.trainer import _graph_arrays, load_trained, train_stage
+from ffan_jax.train.trainer import _graph_arrays, load_trained, train_stage, turn_scenes
 
 
 @pytest.fixture(scope="module")
@@ -87,6 +87,37 @@ def test_permutation_min_pick_loss():
     )
     only2 = pick_loss_permutation_min(l1, la, lb, obs, pv, arms, jnp.array([0.0, 1.0]), 0.02, 10.0)
     np.testing.assert_allclose(float(only), float(only2), rtol=1e-6)
+
+
+def test_turn_scenes_turns_each_sample_rigidly_about_its_own_centroid():
+    rng = np.random.default_rng(1)
+    obs = jnp.asarray(rng.uniform(-0.1, 0.1, (3, 30, 3)), jnp.float32)
+    goal = obs + jnp.asarray(rng.uniform(-0.05, 0.05, (3, 30, 3)), jnp.float32)
+    batch = {"obs": obs, "goal": goal, "flow": goal - obs, "pick_vertex": jnp.zeros((3, 2), int)}
+    keys = jax.random.split(jax.random.key(0), 3)
+    out = turn_scenes(batch, keys, 180.0)
+    np.testing.assert_allclose(out["flow"], out["goal"] - out["obs"], atol=1e-6)
+    assert out["pick_vertex"] is batch["pick_vertex"]
+    np.testing.assert_allclose(out["obs"][..., 2], obs[..., 2])  # in-plane only
+    for b in range(3):  # rigid: pairwise distances across obs and goal kept
+        x, y = np.concatenate([obs[b], goal[b]]), np.concatenate([out["obs"][b], out["goal"][b]])
+        dx = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        np.testing.assert_allclose(np.linalg.norm(y[:, None] - y[None], axis=-1), dx, atol=1e-5)
+        np.testing.assert_allclose(out["obs"][b, :, :2].mean(0), obs[b, :, :2].mean(0), atol=1e-6)
+    # Each sample gets its own angle, and the same key the same turn; 0 degrees is the identity.
+    ang = [
+        np.arctan2(
+            *np.linalg.lstsq(
+                obs[b, :, :2] - obs[b, :, :2].mean(0),
+                out["obs"][b, :, :2] - obs[b, :, :2].mean(0),
+                rcond=None,
+            )[0][0, ::-1]
+        )
+        for b in range(3)
+    ]
+    assert len({round(a, 3) for a in ang}) == 3
+    np.testing.assert_array_equal(turn_scenes(batch, keys, 180.0)["goal"], out["goal"])
+    np.testing.assert_allclose(turn_scenes(batch, keys, 0.0)["obs"], obs, atol=1e-7)
 
 
 def test_train_resume_and_round_trip(cfg, tmp_path):

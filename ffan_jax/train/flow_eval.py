@@ -8,9 +8,12 @@ checkpoint's K is chosen.
 
 from __future__ import annotations
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from ffan_jax.cache import locate_data_dir
 from ffan_jax.data.loader import batch_graph, load_split
@@ -155,7 +158,7 @@ def validation_alignment(
         val = val.up_to_step(max_episode_step)
     n = len(val) if max_samples is None else min(max_samples, len(val))
     rows = []
-    for cand in candidates:
+    for cand in tqdm(candidates, desc="alignment settings", unit="setting", file=sys.stderr):
         pcfg = PolicyConfig(iterations=iterations, ransac=RansacConfig(in_plane=True), **cand)
 
         @jax.jit

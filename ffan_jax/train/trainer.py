@@ -55,6 +55,7 @@ __all__ = [
     "reuse_stage",
     "save_params",
     "train_stage",
+    "turn_scenes",
 ]
 
 # FFAN's two stages, then the FabricFlowNet baseline's (`ffan_jax.train.ffn`).
@@ -228,6 +229,31 @@ def make_flownet_eval(graphdef, cfg: dict, grid: int, stage: str = "flownet") ->
     return evaluate
 
 
+def turn_scenes(batch: dict, keys: jax.Array, max_angle_deg: float) -> dict:
+    """`batch` with each sample's scene turned in-plane by a uniform angle in +-max_angle_deg
+    about its observation's centroid (xy): obs and goal as points, flow as vectors. keys (B, 2)
+    one PRNG key per sample. Picks are vertex indices, so the labels need no change."""
+    angle = jax.vmap(
+        lambda k: jnp.deg2rad(
+            jax.random.uniform(k, (), minval=-max_angle_deg, maxval=max_angle_deg)
+        )
+    )(keys)
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)  # (B, 2, 2)
+    centre = jnp.mean(batch["obs"][..., :2], axis=1, keepdims=True)  # (B, 1, 2)
+
+    def points(x):
+        xy = jnp.einsum("bij,bnj->bni", rot, x[..., :2] - centre) + centre
+        return jnp.concatenate([xy, x[..., 2:]], axis=-1)
+
+    out = dict(batch)
+    out["obs"], out["goal"] = points(batch["obs"]), points(batch["goal"])
+    if "flow" in batch:
+        f = batch["flow"]
+        out["flow"] = jnp.concatenate([jnp.einsum("bij,bnj->bni", rot, f[..., :2]), f[..., 2:]], -1)
+    return out
+
+
 def make_picknet_step(
     graphdef, tx, cfg: dict, flow_fn: Callable | None, mesh: Mesh | None = None
 ) -> Callable:
@@ -251,7 +277,9 @@ def make_picknet_step(
         l2b = nets["picknet2"].logits(graph, picknet2_features(obs, flow, p1, sg))
         return l1, l2a, l2b, flow
 
-    def loss_fn(params, graph, batch):
+    def loss_fn(params, graph, batch, keys=None):
+        if keys is not None and pcfg.get("scene_turn_deg", 0.0) > 0.0:
+            batch = turn_scenes(batch, keys, pcfg["scene_turn_deg"])
         l1, l2a, l2b, _ = forward(params, graph, batch)
         loss = pick_loss_permutation_min(
             l1,
@@ -266,11 +294,11 @@ def make_picknet_step(
         )
         return loss, {"loss": loss}
 
-    # PickNet trains on unaugmented samples: the per-sample keys go unused.
-    step = make_sgd_step(
-        data_parallel_grads(lambda params, graph, batch, keys: loss_fn(params, graph, batch), mesh),
-        tx,
-    )
+    # `scene_turn_deg` > 0: each training sample's whole scene (observation, goal and true
+    # flow) is turned in-plane about the observation's centroid by a uniform angle in +-that
+    # many degrees, a symmetry of the task (the pick labels are vertex indices); validation is
+    # unturned. 0 (the default): PickNet trains on the samples as stored.
+    step = make_sgd_step(data_parallel_grads(loss_fn, mesh), tx)
 
     @jax.jit
     def evaluate(params, graph, batch, key):
