@@ -35,6 +35,7 @@ def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> l
     model, cfg = load_trained(run_dir, "flownet")
     val = load_split(locate_data_dir(cfg["data"]["dir"]), "val")
     rows = []
+    bar = tqdm(total=2 * len(ks), desc="validation flow error", unit="K", file=sys.stderr)
     for rotate in (False, True):
         aug = dict(cfg["flownet"]["augment"], rotate=rotate, aligned_fraction=0.0)
         for k in ks:
@@ -63,6 +64,8 @@ def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> l
                     "samples": int(weight),
                 }
             )
+            bar.update(1)
+    bar.close()
     return rows
 
 
