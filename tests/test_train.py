@@ -13,7 +13,13 @@ from ffan_jax.data.loader import load_split
 from ffan_jax.models import create_model
 from ffan_jax.train.config import apply_overrides, load_config
 from ffan_jax.train.losses import flow_loss, pick_loss_permutation_min
-from ffan_jax.train.trainer import _graph_arrays, load_trained, train_stage, turn_scenes
+from ffan_jax.train.trainer import (
+    _graph_arrays,
+    load_trained,
+    make_picknet_step,
+    train_stage,
+    turn_scenes,
+)
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +124,10 @@ def test_turn_scenes_turns_each_sample_rigidly_about_its_own_centroid():
     assert len({round(a, 3) for a in ang}) == 3
     np.testing.assert_array_equal(turn_scenes(batch, keys, 180.0)["goal"], out["goal"])
     np.testing.assert_allclose(turn_scenes(batch, keys, 0.0)["obs"], obs, atol=1e-7)
+    # A config asking for a negative, NaN or over-half-turn angle is refused before training.
+    for bad in (-1.0, float("nan"), 200.0, "90"):
+        with pytest.raises(ValueError, match="scene_turn_deg"):
+            make_picknet_step(None, None, {"picknet": {"scene_turn_deg": bad}}, None)
 
 
 def test_train_resume_and_round_trip(cfg, tmp_path):

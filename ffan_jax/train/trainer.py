@@ -32,6 +32,7 @@ from ffan_jax.data.loader import augment_goal, batch_graph, load_split
 from ffan_jax.data.procedural import ProceduralConfig, procedural_config, procedural_samples
 from ffan_jax.models import create_model
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
+from ffan_jax.policy import _turn
 from ffan_jax.train.ffn import (
     camera_for,
     cloth_spacing,
@@ -231,26 +232,20 @@ def make_flownet_eval(graphdef, cfg: dict, grid: int, stage: str = "flownet") ->
 
 def turn_scenes(batch: dict, keys: jax.Array, max_angle_deg: float) -> dict:
     """`batch` with each sample's scene turned in-plane by a uniform angle in +-max_angle_deg
-    about its observation's centroid (xy): obs and goal as points, flow as vectors. keys (B, 2)
-    one PRNG key per sample. Picks are vertex indices, so the labels need no change."""
-    angle = jax.vmap(
-        lambda k: jnp.deg2rad(
-            jax.random.uniform(k, (), minval=-max_angle_deg, maxval=max_angle_deg)
-        )
-    )(keys)
-    c, s = jnp.cos(angle), jnp.sin(angle)
-    rot = jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)  # (B, 2, 2)
-    centre = jnp.mean(batch["obs"][..., :2], axis=1, keepdims=True)  # (B, 1, 2)
+    about its observation's centroid (xy): obs and goal as points, flow as vectors
+    (`ffan_jax.policy`'s turn, the one `PolicyConfig.turns` uses). keys (B, 2) one PRNG key per
+    sample. Picks are vertex indices, so the labels need no change."""
 
-    def points(x):
-        xy = jnp.einsum("bij,bnj->bni", rot, x[..., :2] - centre) + centre
-        return jnp.concatenate([xy, x[..., 2:]], axis=-1)
+    def one(key, obs, goal, flow):
+        a = jnp.deg2rad(jax.random.uniform(key, (), minval=-max_angle_deg, maxval=max_angle_deg))
+        centre = jnp.mean(obs[:, :2], axis=0)
+        return _turn(obs, a, centre), _turn(goal, a, centre), _turn(flow, a, jnp.zeros(2))
 
-    out = dict(batch)
-    out["obs"], out["goal"] = points(batch["obs"]), points(batch["goal"])
+    flow = batch.get("flow", batch["goal"] - batch["obs"])
+    obs, goal, flow = jax.vmap(one)(keys, batch["obs"], batch["goal"], flow)
+    out = dict(batch, obs=obs, goal=goal)
     if "flow" in batch:
-        f = batch["flow"]
-        out["flow"] = jnp.concatenate([jnp.einsum("bij,bnj->bni", rot, f[..., :2]), f[..., 2:]], -1)
+        out["flow"] = flow
     return out
 
 
@@ -259,6 +254,9 @@ def make_picknet_step(
 ) -> Callable:
     """flow_fn(graph, obs, goal) -> flow (frozen FlowNet), or None to train on ground truth."""
     pcfg = cfg["picknet"]
+    turn = pcfg.get("scene_turn_deg", 0.0)
+    if not (isinstance(turn, (int, float)) and 0.0 <= turn <= 180.0):
+        raise ValueError(f"picknet.scene_turn_deg must be a number in [0, 180], got {turn!r}")
 
     def forward(params, graph, batch):
         nets = nnx.merge(graphdef, params)
@@ -278,8 +276,8 @@ def make_picknet_step(
         return l1, l2a, l2b, flow
 
     def loss_fn(params, graph, batch, keys=None):
-        if keys is not None and pcfg.get("scene_turn_deg", 0.0) > 0.0:
-            batch = turn_scenes(batch, keys, pcfg["scene_turn_deg"])
+        if keys is not None and turn > 0.0:
+            batch = turn_scenes(batch, keys, turn)
         l1, l2a, l2b, _ = forward(params, graph, batch)
         loss = pick_loss_permutation_min(
             l1,
