@@ -4,10 +4,10 @@
 1. a small simulator dataset in the cache (`data.dir: "cache"`, i.e.
    `$FFAN_HOME/datasets/folds-HASH`; 200 / 20 / 20 episodes of 3-5 random actions);
 2. FlowNet pretrained on procedural folds drawn inside the train step (no simulator data;
-   `flownet.procedural`), aligned goals, with relative-position edge features in its GAT
-   encoder (`model.edge_features`; the paper's plain GAT is `experiments/plain_gat.py`),
-   validated at every `eval_every` on the data's validation split and on the committed goal
-   sets' pairs;
+   `flownet.procedural`; folds of 10-60% of the cloth since 2026-12-21, `WIDE`), aligned
+   goals, with relative-position edge features in its GAT encoder (`model.edge_features`;
+   the paper's plain GAT is `experiments/plain_gat.py`), validated at every `eval_every` on
+   the data's validation split and on the committed goal sets' pairs;
 3. the alignment's own FlowNet (`align_flownet`): that FlowNet fine-tuned on procedural folds
    whose goals are turned by up to 10 deg and moved by up to 5 cm, the poses the policy's
    rotation search gives it (docs/models.md, "Two FlowNets");
@@ -29,6 +29,11 @@ MODEL = {
     "transformer": "cross",
     "edge_features": True,
 }
+
+# The procedural folds of both FlowNet stages: a fold (and a corner fold) moves 10-60% of the
+# cloth's vertices. The generator's own default is 10-50%, the range of every run recorded
+# before it (experiments/narrow_folds.py).
+WIDE = {"fraction": [0.1, 0.6], "corner_fraction": [0.1, 0.6]}
 
 
 def get_config() -> dict:
@@ -58,8 +63,10 @@ def get_config() -> dict:
             "augment": {"rotate": False, "max_angle_deg": 180.0, "max_translation": 0.02},
             # Every sample a fresh procedural fold (fraction 1). A fraction below 1 after
             # `pretrain_steps` mixes in simulator samples (fine-tuning); `generator` holds
-            # ProceduralConfig fields ({} = its defaults).
-            "procedural": {"fraction": 1.0, "pretrain_steps": 0, "generator": {}},
+            # ProceduralConfig fields ({} = its defaults). WIDE: folds up to 60% of the cloth,
+            # not the generator's 50% (experiments/narrow_folds.py; docs/models.md, "The
+            # largest fold").
+            "procedural": {"fraction": 1.0, "pretrain_steps": 0, "generator": dict(WIDE)},
             "eval_every": 1000,
             "ckpt_every": 1000,
             "log_every": 50,
@@ -84,7 +91,7 @@ def get_config() -> dict:
                 "relabel": False,
                 "aligned_fraction": 0.0,
             },
-            "procedural": {"fraction": 1.0, "pretrain_steps": 0, "generator": {}},
+            "procedural": {"fraction": 1.0, "pretrain_steps": 0, "generator": dict(WIDE)},
             "eval_every": 500,
             "ckpt_every": 500,
             "log_every": 50,
