@@ -3,8 +3,8 @@ of 10-50% of the cloth) with the procedural folds of both FlowNet stages reachin
 cloth (`fraction` and `corner_fraction` (0.1, 0.6)), everything else the same: the full run
 behind the fine-tuning A/B of docs/models.md ("The largest fold"), whose widened arm took the
 aligned set from 5.22 to 4.98 aligned mm. Since 2026-12-21 default.py has this range, so the
-two configs differ in their names alone (and their cached runs in their hashes); its run
-reproduced bit for bit by `make train`'s. It uses `make train`'s cached dataset and trains
+two configs differ in their names alone (and their cached runs in their hashes), and `make
+train`'s run reproduced this one's rows to the digit. It uses `make train`'s cached dataset and trains
 PickNet on its own FlowNet's flow:
 
     ffan data generate --config default
