@@ -45,8 +45,8 @@ data: setup
 	$(BIN)/ffan data generate --out datasets/folds
 	$(BIN)/ffan data validate --out datasets/folds
 
-# The default experiment (experiments/default.py), within 2 h on 2 cores (96 min 44 s from an
-# empty cache on a 2-core AMD EPYC, docs/models.md "The default run"): its small simulator
+# The default experiment (experiments/default.py), within 2 h on 2 cores (91 min 46 s from a
+# fresh clone and an empty cache on a 2-core AMD EPYC, docs/models.md "The run of 2026-12-21"): its small simulator
 # dataset, FlowNet pretrained on procedural folds, the alignment's FlowNet fine-tuned from it on
 # near-aligned goals, then PickNet on FlowNet's flow. Data and run
 # live in FFAN_HOME (default ~/.cache/ffan_jax), keyed by a hash of their config; runs/default

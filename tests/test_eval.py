@@ -272,6 +272,53 @@ def test_flow_validation_tool_runs_for_each_k(tiny_ckpt, capsys):
     assert all(np.isfinite(r["flow_error_mm"]) and r["samples"] > 0 for r in rows)
 
 
+def test_compare_runs_tool_finds_a_changed_shard_and_parameter(tiny_ckpt, tiny_data, tmp_path):
+    """experiments/tools/compare_runs.py: copies compare identical; one moved value is found."""
+    import glob
+    import importlib.util
+
+    import jax
+    from flax import nnx
+
+    from ffan_jax.data.shards import read_shard, write_shard
+    from ffan_jax.train.trainer import load_trained, save_params
+
+    spec = importlib.util.spec_from_file_location(
+        "compare_runs", "experiments/tools/compare_runs.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    copy = str(tmp_path / "data")
+    shutil.copytree(tiny_data, copy)
+    assert all(r["identical"] == r["arrays"] > 0 for r in mod.compare_data(tiny_data, copy))
+    path = sorted(glob.glob(os.path.join(copy, "train-*.npz")))[0]
+    arrays, meta = read_shard(path)
+    arrays["obs"] = arrays["obs"].copy()
+    arrays["obs"][0, 0, 0] += 1e-3
+    write_shard(path, arrays, meta)
+    changed = [r for r in mod.compare_data(tiny_data, copy) if r["identical"] < r["arrays"]]
+    assert [r["shard"] for r in changed] == [os.path.basename(path)]
+    assert changed[0]["identical"] == changed[0]["arrays"] - 1
+    assert changed[0]["max_abs_diff"] == pytest.approx(1e-3, rel=1e-3)
+
+    same = mod.compare_runs(tiny_ckpt, tiny_ckpt, ["flownet", "picknet"])
+    assert [r["stage"] for r in same] == ["flownet", "picknet"]
+    assert all(r["identical"] == r["arrays"] > 0 and r["max_abs_diff"] == 0.0 for r in same)
+    other = str(tmp_path / "run")
+    model, _ = load_trained(os.path.join(tiny_ckpt, "flownet"), "flownet")
+    params = nnx.split(model)[1]
+    leaves, tree = jax.tree.flatten(params)
+    leaves[0] = leaves[0] + 0.5
+    os.makedirs(os.path.join(other, "flownet"))
+    shutil.copy2(os.path.join(tiny_ckpt, "flownet", "config.json"), os.path.join(other, "flownet"))
+    save_params(os.path.join(other, "flownet"), 6, jax.tree.unflatten(tree, leaves))
+    (row,) = mod.compare_runs(tiny_ckpt, other, ["flownet"])
+    assert row["identical"] == row["arrays"] - 1
+    assert row["max_abs_diff"] == pytest.approx(0.5, rel=1e-5)
+    assert mod.compare_runs(tiny_ckpt, other, ["picknet"])[0]["missing"] == [other]
+
+
 def test_sharded_evaluation_merges_to_the_whole(tiny_ckpt, tiny_goals, tmp_path):
     from ffan_jax.cli import main
 
