@@ -317,6 +317,14 @@ def test_compare_runs_tool_finds_a_changed_shard_and_parameter(tiny_ckpt, tiny_d
     assert row["identical"] == row["arrays"] - 1
     assert row["max_abs_diff"] == pytest.approx(0.5, rel=1e-5)
     assert mod.compare_runs(tiny_ckpt, other, ["picknet"])[0]["missing"] == [other]
+    # The command: exit 0 only when all is identical; a wrong directory is one clear line.
+    assert mod.main(["--runs", tiny_ckpt, tiny_ckpt, "--stages", "flownet"]) == 0
+    assert mod.main(["--runs", tiny_ckpt, other, "--stages", "flownet"]) == 1
+    assert mod.main(["--data", tiny_data, copy]) == 1
+    with pytest.raises(SystemExit, match="no run or bundle directory"):
+        mod.main(["--runs", tiny_ckpt, str(tmp_path / "nowhere")])
+    with pytest.raises(SystemExit, match="no shards"):
+        mod.main(["--data", tiny_data, str(tmp_path)])
 
 
 def test_sharded_evaluation_merges_to_the_whole(tiny_ckpt, tiny_goals, tmp_path):

@@ -9,7 +9,8 @@ digits (docs/models.md, "The default run"). This prints which.
     python experiments/tools/compare_runs.py --runs RUN_A RUN_B [--stages flownet,picknet]
 
 (DATA: a `folds-HASH` directory; RUN: a `runs/NAME-HASH` directory or a bundle such as
-checkpoints/ffan.) One JSON line per shard or stage, then a summary line.
+checkpoints/ffan.) One JSON line per shard or stage, then a summary line; the exit status is 0
+when everything compared is identical and nothing is missing, 1 otherwise.
 """
 
 import argparse
@@ -24,29 +25,36 @@ import numpy as np
 def compare_data(a: str, b: str) -> list[dict]:
     from ffan_jax.data.shards import read_shard
 
-    names_a = {os.path.basename(p) for p in glob.glob(os.path.join(a, "*.npz"))}
-    names_b = {os.path.basename(p) for p in glob.glob(os.path.join(b, "*.npz"))}
+    names = {}
+    for d in (a, b):
+        if not os.path.isdir(d):
+            raise FileNotFoundError(f"no dataset directory {d}")
+        names[d] = {os.path.basename(p) for p in glob.glob(os.path.join(d, "*.npz"))}
+        if not names[d]:
+            raise FileNotFoundError(f"no shards (*.npz) in {d}")
     out = []
-    for name in sorted(names_a | names_b):
-        if name not in names_a or name not in names_b:
-            out.append({"shard": name, "missing_in": "A" if name not in names_a else "B"})
+    for name in sorted(names[a] | names[b]):
+        if name not in names[a] or name not in names[b]:
+            out.append({"shard": name, "missing_in": "A" if name not in names[a] else "B"})
             continue
         xa, _ = read_shard(os.path.join(a, name))
         xb, _ = read_shard(os.path.join(b, name))
-        same, worst = 0, 0.0
+        same, worst, unlike = 0, 0.0, []
         for k in sorted(set(xa) | set(xb)):
             if k not in xa or k not in xb or xa[k].shape != xb[k].shape:
-                worst = float("inf")
-                continue
-            if np.array_equal(xa[k], xb[k], equal_nan=xa[k].dtype.kind == "f"):
+                unlike.append(k)  # in one shard only, or of another shape
+            elif np.array_equal(xa[k], xb[k], equal_nan=xa[k].dtype.kind == "f"):
                 same += 1
-            elif xa[k].dtype.kind in "fiu":
+            elif xa[k].dtype.kind in "fiub":
                 d = np.abs(xa[k].astype(np.float64) - xb[k].astype(np.float64))
                 worst = max(worst, float(np.nanmax(d)))
             else:
-                worst = float("inf")
-        keys = len(set(xa) | set(xb))
-        out.append({"shard": name, "arrays": keys, "identical": same, "max_abs_diff": worst})
+                unlike.append(k)
+        row = {"shard": name, "arrays": len(set(xa) | set(xb)), "identical": same}
+        row["max_abs_diff"] = worst
+        if unlike:
+            row["not_comparable"] = unlike
+        out.append(row)
     return out
 
 
@@ -61,24 +69,37 @@ def _leaves(run: str, stage: str) -> list[np.ndarray]:
 
 
 def compare_runs(a: str, b: str, stages: list[str]) -> list[dict]:
+    for r in (a, b):
+        if not os.path.isdir(r):
+            raise FileNotFoundError(f"no run or bundle directory {r}")
     out = []
     for stage in stages:
-        if not all(os.path.isdir(os.path.join(r, stage)) for r in (a, b)):
-            out.append(
-                {
-                    "stage": stage,
-                    "missing": [r for r in (a, b) if not os.path.isdir(os.path.join(r, stage))],
-                }
-            )
+        missing = [r for r in (a, b) if not os.path.isdir(os.path.join(r, stage))]
+        if missing:
+            out.append({"stage": stage, "missing": missing})
             continue
         la, lb = _leaves(a, stage), _leaves(b, stage)
         if len(la) != len(lb) or any(x.shape != y.shape for x, y in zip(la, lb, strict=True)):
-            out.append({"stage": stage, "same_structure": False})
+            out.append({"stage": stage, "arrays": len(la), "identical": 0, "same_structure": False})
             continue
         same = sum(np.array_equal(x, y) for x, y in zip(la, lb, strict=True))
         worst = max(float(np.max(np.abs(x - y))) for x, y in zip(la, lb, strict=True))
         out.append({"stage": stage, "arrays": len(la), "identical": same, "max_abs_diff": worst})
     return out
+
+
+def summary(rows: list[dict]) -> dict:
+    """The last line: how many rows compared, how many were missing on one side, and whether
+    every compared array is identical (false when anything is missing or not comparable)."""
+    complete = [r for r in rows if "identical" in r]
+    return {
+        "compared": len(complete),
+        "missing": len(rows) - len(complete),
+        "all_identical": bool(complete)
+        and len(complete) == len(rows)
+        and all(r["identical"] == r["arrays"] and "not_comparable" not in r for r in complete),
+        "max_abs_diff": max((r.get("max_abs_diff", 0.0) for r in complete), default=None),
+    }
 
 
 def main(argv=None) -> int:
@@ -88,29 +109,18 @@ def main(argv=None) -> int:
     g.add_argument("--runs", nargs=2, metavar=("A", "B"))
     ap.add_argument("--stages", default="flownet,align_flownet,picknet")
     args = ap.parse_args(argv)
-    if args.data:
-        for d in args.data:
-            if not os.path.isdir(d):
-                raise SystemExit(f"no dataset directory {d}")
-        rows = compare_data(*args.data)
-    else:
-        rows = compare_runs(*args.runs, [s for s in args.stages.split(",") if s])
+    try:
+        if args.data:
+            rows = compare_data(*args.data)
+        else:
+            rows = compare_runs(*args.runs, [s for s in args.stages.split(",") if s])
+    except (FileNotFoundError, ValueError) as e:  # a wrong directory or a bad shard: one line
+        raise SystemExit(f"error: {e}") from None
     for r in rows:
         print(json.dumps(r))
-    complete = [r for r in rows if "identical" in r]
-    print(
-        json.dumps(
-            {
-                "compared": len(complete),
-                "missing": len(rows) - len(complete),
-                "all_identical": bool(complete)
-                and len(complete) == len(rows)
-                and all(r["identical"] == r["arrays"] for r in complete),
-                "max_abs_diff": max((r["max_abs_diff"] for r in complete), default=None),
-            }
-        )
-    )
-    return 0
+    last = summary(rows)
+    print(json.dumps(last))
+    return 0 if last["all_identical"] else 1
 
 
 if __name__ == "__main__":
