@@ -59,11 +59,13 @@ train: setup
 	$(BIN)/ffan plot-train runs/default
 
 # The trained default run into the committed checkpoint. policy.json gets K chosen on the
-# validation flow error among 1-4 (the paper's method of choosing K = 3), and the alignment
-# (first pass, shape rounds) that recovers the most validation goals' rotations, and the
+# validation flow error among 1-4 (the paper's method of choosing K = 3) together with the flow
+# average over the mesh's symmetries (none, half-turn, mesh), the alignment (first pass, shape
+# rounds) that recovers the most validation goals' rotations with that average, and the
 # identity check (a goal kept as given when that explains it as well; docs/alignment.md).
+# `ffan bundle checkpoints/ffan --out checkpoints/ffan ...` re-chooses a bundle's policy.json.
 bundle: setup
-	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4 --choose-alignment --keep-identity
+	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4 --choose-flow-average --choose-alignment --keep-identity
 
 goals: setup
 	$(BIN)/ffan goals build

@@ -186,6 +186,8 @@ def _cmd_eval(args) -> None:
         overrides["shape_guard"] = args.shape_guard == "on"
     if args.turns is not None:
         overrides["turns"] = args.turns
+    if args.flow_average is not None:
+        overrides["flow_average"] = args.flow_average
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -273,12 +275,15 @@ def _cmd_bundle(args) -> None:
         raise ValueError("--choose-alignment needs --choose-k (the alignment is chosen at that K)")
     if args.keep_identity and not ks:
         raise ValueError("--keep-identity needs --choose-k (it is written to policy.json)")
+    if args.choose_flow_average and not ks:
+        raise ValueError("--choose-flow-average needs --choose-k (it is chosen with K)")
     steps = bundle_run(
         args.run_dir,
         args.out,
         choose_k=ks,
         choose_alignment_too=args.choose_alignment,
         keep_identity=args.keep_identity,
+        choose_flow_average=args.choose_flow_average,
     )
     out = {"out": args.out, "steps": steps}
     if ks:
@@ -476,6 +481,7 @@ def _cmd_flow_eval(args) -> None:
         shape_rounds=args.shape_rounds,
         search_place=args.search_place,
         align_dir=_align_flownet_dir(args.run_dir, args.align_flownet),
+        flow_average=args.flow_average,
     )
     for row in rows:
         print(json.dumps(row), flush=True)
@@ -761,9 +767,19 @@ def build_parser() -> argparse.ArgumentParser:
         "'auto' (the default: RUN_DIR's sibling align_flownet/ when there is one, as the "
         "policy uses a bundle's)",
     )
+    fe.add_argument(
+        "--flow-average",
+        choices=("none", "half-turn", "mesh"),  # policy.FLOW_AVERAGES
+        default="none",
+        help="each pass's flow averaged over the mesh's symmetries (PolicyConfig.flow_average)",
+    )
     fe.set_defaults(func=_cmd_flow_eval)
 
-    bu = sub.add_parser("bundle", help="copy a run's final checkpoints to a small bundle")
+    bu = sub.add_parser(
+        "bundle",
+        help="copy a run's final checkpoints to a small bundle (RUN = --out: re-choose its "
+        "policy.json only)",
+    )
     bu.add_argument("run_dir", help="holds flownet/ and picknet/")
     bu.add_argument("--out", default="checkpoints/ffan")
     bu.add_argument(
@@ -783,6 +799,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="policy.json also switches on keep_identity: a goal is kept as given when it "
         "explains the predicted shape at least as well as the alignment",
+    )
+    bu.add_argument(
+        "--choose-flow-average",
+        action="store_true",
+        help="choose K together with the second pass's flow average (none, half-turn, mesh: "
+        "PolicyConfig.flow_average) on the same validation flow error",
     )
     bu.set_defaults(func=_cmd_bundle)
 
@@ -836,6 +858,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="FFAN: average the second pass (flow and picks) over the scene turned by this "
         "many evenly spaced angles (PolicyConfig.turns; default: the checkpoint's, or 1)",
+    )
+    e.add_argument(
+        "--flow-average",
+        choices=("none", "half-turn", "mesh"),  # policy.FLOW_AVERAGES (not imported: jax)
+        default=None,
+        help="FFAN: average the second pass's flow over the cloth mesh's symmetries, 'mesh' "
+        "(4 maps) or 'half-turn' (2) (PolicyConfig.flow_average; default: the checkpoint's, "
+        "or none)",
     )
     e.add_argument(
         "--shape-guard",

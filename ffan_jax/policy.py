@@ -48,6 +48,8 @@ __all__ = [
     "PolicyConfig",
     "check_scene",
     "estimate_alignment",
+    "flow_averaged",
+    "FLOW_AVERAGES",
     "identity_check",
     "iterative_flow",
     "make_action",
@@ -55,6 +57,7 @@ __all__ = [
     "SearchCandidates",
     "rotation_search",
     "search_candidates",
+    "second_pass_maps",
     "shape_refine",
 ]
 
@@ -63,6 +66,22 @@ FLOWS = ("predicted", "gt")
 FIRST_PASSES = ("flow", "search")
 SEARCH_PLACES = ("centroid", "box", "edges", "outline")
 SEARCH_SCORES = ("inliers", "shape", "chamfer", "shape-chamfer")
+# `PolicyConfig.flow_average`: the in-plane linear maps (about the observation's centroid) whose
+# flows the shape rounds and the second pass average. "mesh": the symmetries of the simulator's
+# triangulated square grid that keep its diagonal edges diagonal in the same direction: the
+# identity, the half turn and the reflections across the lines x = y and x = -y (a quarter turn
+# or a reflection across an axis flips the diagonals, which the edge features see, and gives a
+# scene no FlowNet was trained on). "half-turn": the first two.
+FLOW_AVERAGES = {
+    "none": (((1.0, 0.0), (0.0, 1.0)),),
+    "half-turn": (((1.0, 0.0), (0.0, 1.0)), ((-1.0, 0.0), (0.0, -1.0))),
+    "mesh": (
+        ((1.0, 0.0), (0.0, 1.0)),
+        ((-1.0, 0.0), (0.0, -1.0)),
+        ((0.0, 1.0), (1.0, 0.0)),
+        ((0.0, -1.0), (-1.0, 0.0)),
+    ),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,6 +153,13 @@ class PolicyConfig:
     # half turn off (as good a goal for a flat cloth) gets the same action. `turns` times the
     # second pass's networks. 1 = the paper's single pass.
     turns: int = 1
+    # The main FlowNet's flow at (near) alignment, in the shape rounds and the second pass (so
+    # the places and PickNet's input; not PickNet's logits, nor the search's per-candidate
+    # checks), averaged over the scene mapped by each of `FLOW_AVERAGES[flow_average]`, each
+    # flow mapped back: the mean is what the FlowNet, which reads absolute positions, would give
+    # were it equivariant to the cloth mesh's symmetries. len(maps) times those passes.
+    # "none" = the paper's single pass.
+    flow_average: str = "none"
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -163,6 +189,10 @@ class PolicyConfig:
             raise ValueError(
                 "shape_rounds must be >= 0 and shape_max_deg, shape_sigma > 0, got "
                 f"{self.shape_rounds}, {self.shape_max_deg}, {self.shape_sigma}"
+            )
+        if self.flow_average not in FLOW_AVERAGES:
+            raise ValueError(
+                f"unknown flow_average {self.flow_average!r}; choose from {tuple(FLOW_AVERAGES)}"
             )
         if self.flow not in FLOWS:
             raise ValueError(f"unknown flow {self.flow!r}; choose from {FLOWS}")
@@ -213,30 +243,70 @@ def _turn(x, angle, centre):
 
 
 def turn_averaged(fn: Callable, obs: jax.Array, turns: int) -> Callable:
-    """`PolicyConfig.turns`: fn(o, vectors, points) -> per-vertex output averaged over the
-    scene turned by 2 pi k / turns (k < turns) in-plane about obs's centroid.
+    """`PolicyConfig.turns`: `map_averaged` over the scene turned by 2 pi k / turns (k < turns)
+    in-plane about obs's centroid. turns = 1 is fn itself, untouched by float rounding."""
+    angles = [2.0 * np.pi * k / turns for k in range(turns)]
+    maps = [((np.cos(a), -np.sin(a)), (np.sin(a), np.cos(a))) for a in angles]
+    return map_averaged(fn, obs, maps)
 
-    The returned g(vectors, points) calls fn(turned obs, turned `vectors` (N, 3) flow-like
-    arrays, turned `points` (..., 3) positions) for each k; fn's output is (N,) logits (kept)
-    or (N, 3) flows (turned back by -2 pi k / turns), and their mean is returned. vectors and
-    points may be None (not passed on). turns = 1 is fn itself, untouched by float rounding."""
-    if turns == 1:
+
+def map_averaged(fn: Callable, obs: jax.Array, maps) -> Callable:
+    """fn(o, vectors, points) -> per-vertex output averaged over the scene mapped in-plane by
+    each orthogonal 2 x 2 matrix M of `maps` (x -> M (x - c) + c, c obs's xy centroid).
+
+    The returned g(vectors, points) calls fn(mapped obs, mapped `vectors` (N, 3) flow-like
+    arrays (x -> M x), mapped `points` (..., 3) positions) for each map; fn's output is (N,)
+    logits (kept) or (N, 3) flows (mapped back by M^T), and their mean is returned. vectors and
+    points may be None (not passed on). A single identity map is fn itself."""
+    maps = [np.asarray(m, np.float32) for m in maps]
+    if len(maps) == 1 and np.array_equal(maps[0], np.eye(2)):
         return lambda vectors=None, points=None: fn(obs, vectors, points)
     centre = jnp.mean(obs[:, :2], axis=0)
     zero = jnp.zeros(2)
 
     def g(vectors=None, points=None):
         outs = []
-        for k in range(turns):
-            a = 2.0 * jnp.pi * k / turns
-            v = None if vectors is None else _turn(vectors, a, zero)
-            p = None if points is None else _turn(points.reshape(-1, 3), a, centre)
+        for m in maps:
+            v = None if vectors is None else _mapped(vectors, m, zero)
+            p = None if points is None else _mapped(points.reshape(-1, 3), m, centre)
             p = None if points is None else p.reshape(points.shape)
-            out = fn(_turn(obs, a, centre), v, p)
-            outs.append(out if out.ndim == 1 else _turn(out, -a, zero))
-        return sum(outs) / turns
+            out = fn(_mapped(obs, m, centre), v, p)
+            outs.append(out if out.ndim == 1 else _mapped(out, m.T, zero))
+        return sum(outs) / len(maps)
 
     return g
+
+
+def flow_averaged(flow_fn: Callable, obs: jax.Array, goal: jax.Array, maps) -> jax.Array:
+    """`PolicyConfig.flow_average`: the mean over the orthogonal 2 x 2 matrices M of `maps` of
+    M^T flow_fn(M obs, M goal), both clouds mapped in-plane about obs's xy centroid (per cloud
+    for a batch). flow_fn(obs, goal) -> flow, all (..., N, 3). A single identity map is
+    flow_fn itself, untouched by float rounding."""
+    maps = [np.asarray(m, np.float32) for m in maps]
+    if len(maps) == 1 and np.array_equal(maps[0], np.eye(2)):
+        return flow_fn(obs, goal)
+    centre = jnp.mean(obs[..., :2], axis=-2, keepdims=True)
+    zero = jnp.zeros(2)
+    out = [
+        _mapped(flow_fn(_mapped(obs, m, centre), _mapped(goal, m, centre)), m.T, zero) for m in maps
+    ]
+    return sum(out) / len(maps)
+
+
+def second_pass_maps(cfg: PolicyConfig) -> list[np.ndarray]:
+    """The maps the second pass's flow is averaged over: each of `cfg.turns` evenly spaced turns
+    composed with each of `FLOW_AVERAGES[cfg.flow_average]`."""
+    turns = [2.0 * np.pi * k / cfg.turns for k in range(cfg.turns)]
+    return [
+        np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ np.asarray(m)
+        for a in turns
+        for m in FLOW_AVERAGES[cfg.flow_average]
+    ]
+
+
+def _mapped(x, m, centre):
+    """x (..., N, 3) mapped in-plane by the 2 x 2 matrix m about `centre` (..., 2)."""
+    return jnp.concatenate([(x[..., :2] - centre) @ m.T + centre, x[..., 2:]], axis=-1)
 
 
 def _placements(turned: jax.Array, obs: jax.Array, mode: str) -> jax.Array:
@@ -421,15 +491,21 @@ def estimate_alignment(
     iterative flow to the goal as given, or `rotation_search`), then `shape_refine` when
     cfg.shape_rounds > 0. `first_flow_fn` (default `flow_fn`) is the first pass's FlowNet: a
     bundle's alignment FlowNet, trained on near-aligned goals, when it has one; the shape
-    rounds use `flow_fn`, whose predicted shape is sharpest at alignment. Returns a
-    RansacResult (goal ~ R obs' + t)."""
+    rounds use `flow_fn`, whose predicted shape is sharpest at alignment, averaged over
+    `cfg.flow_average`'s maps as the second pass is (the search's per-candidate checks are
+    not: one pass each). Returns a RansacResult (goal ~ R obs' + t)."""
     first = flow_fn if first_flow_fn is None else first_flow_fn
     if cfg.first_pass == "search":
         res = rotation_search(first, obs, goal, key, cfg, check_flow_fn=flow_fn)
     else:
         res = ransac_align(obs, iterative_flow(first, obs, goal, cfg.iterations), key, cfg.ransac)
     if cfg.shape_rounds > 0:
-        res = shape_refine(flow_fn, obs, goal, res, cfg)
+        maps = FLOW_AVERAGES[cfg.flow_average]
+
+        def shape_flow_fn(o, g):
+            return flow_averaged(flow_fn, o, g, maps)
+
+        res = shape_refine(shape_flow_fn, obs, goal, res, cfg)
     return res
 
 
@@ -477,6 +553,7 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
     """
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
     agd = graphdefs.get("align_flownet")
+    second_maps = second_pass_maps(cfg)
 
     def policy(params, obs, goal, graph: jraph.GraphsTuple, key) -> Action:
         check_scene(obs, goal)
@@ -491,8 +568,9 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
         def flow_fn(o, g):
             return flownet(graph, o[None], g[None])[0]  # (N, 3)
 
-        def second_flow_fn(o, g):  # the second pass's flow, turn-averaged when cfg.turns > 1
-            return turn_averaged(lambda ot, _, gt: flow_fn(ot, gt), o, cfg.turns)(None, g)
+        def second_flow_fn(o, g):  # the second pass's flow: averaged over cfg.turns and
+            # cfg.flow_average's maps (each turn composed with each map)
+            return flow_averaged(flow_fn, o, g, second_maps)
 
         first_flow_fn = None
         if agd is not None:

@@ -81,3 +81,17 @@ def test_run_link_race_with_another_arm(tmp_path, monkeypatch):
     cli._link(link, b)
     monkeypatch.undo()
     assert os.readlink(link) == b
+
+
+def test_flow_average_choices_are_the_policys():
+    """`--flow-average` (eval, flow-eval) offers exactly `policy.FLOW_AVERAGES`, written out in
+    the CLI so that parsing needs no jax; a bad one is refused by argparse."""
+    from ffan_jax.cli import build_parser
+    from ffan_jax.policy import FLOW_AVERAGES
+
+    parser = build_parser()
+    for cmd in (["eval"], ["flow-eval", "some/flownet"]):
+        for a in FLOW_AVERAGES:
+            assert parser.parse_args([*cmd, "--flow-average", a]).flow_average == a
+        with pytest.raises(SystemExit):
+            parser.parse_args([*cmd, "--flow-average", "quarter"])

@@ -166,6 +166,71 @@ def test_choose_iterations_on_aligned_goals_alone_and_choose_alignment():
         choose_alignment([])
 
 
+def test_choose_iterations_chooses_the_flow_average_with_k():
+    from ffan_jax.train.flow_eval import choose_iterations, validation_flow_error
+
+    def row(rot, k, err, avg=None):
+        r = {"val_goals_rotated": rot, "iterations": k, "flow_error_mm": err, "samples": 5}
+        return r if avg is None else {**r, "flow_average": avg}
+
+    rows = [row(False, 1, 40.0), row(False, 3, 45.0), row(False, 1, 38.0, "mesh")]
+    rows += [row(False, 3, 37.0, "half-turn")]
+    got = choose_iterations(rows, aligned_only=True)
+    assert (got["iterations"], got["flow_average"]) == (3, "half-turn")
+    assert "K = 1, flow averaged (mesh): 38.00 mm" in got["_why"]
+    assert got["_why"].startswith("K and flow average chosen")
+    rows[3]["flow_error_mm"] = 38.0  # a tie with (mesh, 1): the fewer FlowNet passes
+    assert choose_iterations(rows, aligned_only=True)["flow_average"] == "mesh"
+    rows[2]["flow_error_mm"] = 40.0
+    rows[3]["flow_error_mm"] = 41.0
+    none = choose_iterations(rows, aligned_only=True)  # a tie of none and mesh at K = 1
+    assert none["iterations"] == 1 and "flow_average" not in none
+    with pytest.raises(ValueError, match="unknown flow averages"):
+        validation_flow_error("unused", [1], averages=("quarter",))
+
+
+def test_bundle_in_place_rechooses_only_the_policy(tiny_ckpt, tiny_goals, tmp_path):
+    import json
+
+    from ffan_jax.train.bundle import bundle_run
+    from ffan_jax.train.flow_eval import validation_flow_error
+
+    out = str(tmp_path / "bundle")
+    bundle_run(tiny_ckpt, out, choose_k=[1])
+
+    def files():
+        return {
+            os.path.relpath(os.path.join(d, f), out): open(os.path.join(d, f), "rb").read()
+            for d, _, fs in os.walk(out)
+            for f in fs
+            if f != "policy.json"
+        }
+
+    before = files()
+    bundle_run(out, out, choose_k=[1, 2], choose_flow_average=True)
+    assert files() == before  # parameters, configs and bundle.json untouched
+    with open(os.path.join(out, "policy.json")) as f:
+        policy = json.load(f)
+    rows = validation_flow_error(
+        os.path.join(out, "flownet"), [1, 2], averages=("none", "half-turn", "mesh")
+    )
+    assert len(policy["_validation"]) == 12 and policy["_validation"] == rows
+    with open(os.path.join(out, "flownet", "config.json")) as f:
+        rotated = json.load(f)["flownet"].get("augment", {}).get("rotate", False)
+    mean = {}
+    for r in rows:
+        if r["val_goals_rotated"] and not rotated:
+            continue  # a FlowNet trained on aligned goals is chosen on them alone
+        c = (r.get("flow_average", "none"), r["iterations"])
+        mean.setdefault(c, []).append(r["flow_error_mm"])
+    best = min(mean, key=lambda c: np.mean(mean[c]))
+    assert (policy.get("flow_average", "none"), policy["iterations"]) == best
+    res = evaluate("aligned", out, "ffan-noalign", goals_dir=tiny_goals, workers=1, limit=1)
+    assert res.summary["policy"]["flow_average"] == policy.get("flow_average", "none")
+    with pytest.raises(ValueError, match="needs choose_k"):
+        bundle_run(out, out)
+
+
 def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_path, monkeypatch):
     import json
 

@@ -121,3 +121,20 @@ def test_a_k_equal_to_the_checkpoints_own_shares_its_run(paper_cfg, tmp_path):
     out = str(tmp_path / "paper")
     run_experiment("table2", paper_cfg, out, workers=1, limit=1, progress=False)
     assert sorted(os.listdir(os.path.join(out, "runs"))) == ["hard-ffan"]
+
+
+def test_fig6_draws_the_bundles_flow_average_beside_the_single_pass(paper_cfg, tmp_path):
+    """A bundle whose policy.json averages the flow over the mesh's symmetries gets both curves
+    (and table rows) in Fig. 6."""
+    ck = str(tmp_path / "ckpt")
+    shutil.copytree(paper_cfg["ckpt"], ck)
+    with open(os.path.join(ck, "policy.json"), "w") as f:
+        json.dump({"iterations": 1, "flow_average": "mesh"}, f)
+    cfg = dict(paper_cfg, ckpt=ck)
+    res = run_experiment("fig6", cfg, str(tmp_path / "paper"), workers=1, progress=False)
+    lines = [ln for ln in res["text"].splitlines() if ln.startswith("| aligned")]
+    assert len(lines) == 4  # (none, mesh) x K = 1, 2
+    by = {(ln.split("|")[2].strip(), ln.split("|")[3].strip()): ln.split("|")[4] for ln in lines}
+    assert set(by) == {("none", "1"), ("none", "2"), ("mesh", "1"), ("mesh", "2")}
+    assert by["none", "1"] != by["mesh", "1"]  # four maps of an untrained FlowNet differ
+    assert os.path.getsize(res["figure"]) > 1000

@@ -558,3 +558,52 @@ def test_turn_averaged_second_pass_is_equivariant_to_the_turns(scene, nets):
     assert moved[1, 180.0] > 1e-3  # the networks alone are not equivariant
     with pytest.raises(ValueError, match="turns"):
         PolicyConfig(turns=0)
+
+
+def test_flow_average_mesh_makes_the_flow_equivariant_to_the_mesh_symmetries(scene, nets):
+    """flow_average="mesh": the scene mapped by each of the mesh's symmetries (half turn, the
+    reflections across x = y and x = -y, about obs's centroid) gives the flow mapped along; the
+    single pass does not for these untrained networks. The maps keep the flat mesh's edges
+    (as undirected vectors) and a quarter turn does not: that is why they, and not the square's
+    other symmetries, are the ones averaged over."""
+    from ffan_jax.policy import FLOW_AVERAGES
+    from ffan_jax.sim import ClothConfig, ClothSim
+
+    obs, goal, graph = scene
+    gds, params, _ = nets
+    c = obs[:, :2].mean(0)
+    key = jax.random.key(0)
+
+    def mapped(x, m):
+        return np.concatenate([(x[:, :2] - c) @ np.asarray(m).T + c, x[:, 2:]], -1)
+
+    moved = {}
+    for avg in ("none", "mesh"):
+        cfg = PolicyConfig(align=False, iterations=1, flow_average=avg)
+        policy = jax.jit(make_policy(gds, cfg))
+        a = np.asarray(policy(params, obs, goal, graph, key).flow)
+        for i, m in enumerate(FLOW_AVERAGES["mesh"][1:]):
+            b = policy(params, mapped(obs, m), mapped(goal, m), graph, key)
+            back = np.asarray(b.flow).copy()
+            back[:, :2] = back[:, :2] @ np.asarray(m)  # each map is orthogonal: M^-1 = M^T
+            moved[avg, i] = float(np.abs(back - a).max())
+    assert max(moved["mesh", i] for i in range(3)) < 1e-5, moved
+    assert min(moved["none", i] for i in range(3)) > 1e-3, moved  # not equivariant alone
+
+    sim = ClothSim(ClothConfig(grid=GRID))
+    flat = sim.positions()[:, :2]
+    edges = np.asarray(sim.edges)
+    sim.close()
+
+    def edge_set(xy):
+        d = xy[edges[:, 1]] - xy[edges[:, 0]]
+        d = np.where((d[:, :1] < -1e-9) | ((np.abs(d[:, :1]) < 1e-9) & (d[:, 1:] < 0)), -d, d)
+        return {tuple(np.round(v * 1e5).astype(int)) for v in d}
+
+    base = edge_set(flat)
+    for m in FLOW_AVERAGES["mesh"]:
+        assert edge_set(flat @ np.asarray(m).T) == base
+    quarter = np.array([[0.0, -1.0], [1.0, 0.0]])
+    assert edge_set(flat @ quarter.T) != base
+    with pytest.raises(ValueError, match="flow_average"):
+        PolicyConfig(flow_average="quarter")

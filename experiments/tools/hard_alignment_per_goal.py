@@ -4,6 +4,7 @@ angle is more than 2 deg off (modulo 90 deg) named.
 
 Usage: python experiments/tools/hard_alignment_per_goal.py CKPT_OR_RUN [--place edges] [--rounds 2]
     [--score inliers|shape|chamfer] [--static M] [--angles 24] [--guard]
+    [--flow-average none|half-turn|mesh]
 (CKPT_OR_RUN holds flownet/ and, when trained, align_flownet/, which then runs the first pass.)
 """
 
@@ -17,7 +18,13 @@ import numpy as np
 
 from ffan_jax.data.goals import load_goal_set
 from ffan_jax.eval.closed_loop import single_graph
-from ffan_jax.policy import SEARCH_PLACES, SEARCH_SCORES, PolicyConfig, estimate_alignment
+from ffan_jax.policy import (
+    FLOW_AVERAGES,
+    SEARCH_PLACES,
+    SEARCH_SCORES,
+    PolicyConfig,
+    estimate_alignment,
+)
 from ffan_jax.train.goal_eval import RANSAC, angle_error_deg, load_goal_pairs
 from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
@@ -32,6 +39,9 @@ def main() -> None:
     ap.add_argument("--static", type=float, default=0.0, help="PolicyConfig.shape_static (m)")
     ap.add_argument("--guard", action="store_true", help="PolicyConfig.shape_guard")
     ap.add_argument("--angles", type=int, default=24, help="PolicyConfig.search_angles")
+    ap.add_argument(
+        "--flow-average", choices=tuple(FLOW_AVERAGES), default="none", help="the shape rounds'"
+    )
     args = ap.parse_args()
     model, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
     align_dir = os.path.join(args.ckpt, "align_flownet")
@@ -49,6 +59,7 @@ def main() -> None:
         search_score=args.score,
         search_angles=args.angles,
         shape_guard=args.guard,
+        flow_average=args.flow_average,
     )
     first_fn = None if first is None else (lambda o, g: first(g1, o[None], g[None])[0])
 
@@ -66,6 +77,7 @@ def main() -> None:
         "align_flownet": first is not None,
         "search_score": args.score,
         "shape_guard": args.guard,
+        "flow_average": args.flow_average,
         "within2_pct": float(100.0 * np.mean(err <= 2.0)),
         "median_deg": float(np.median(err)),
         "off_by_more_than_2_deg": {

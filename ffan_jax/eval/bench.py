@@ -128,6 +128,8 @@ def bench_policy(
         "shape_rounds": pcfg["shape_rounds"],
         "search_place": pcfg["search_place"],
         "search_angles": pcfg["search_angles"],
+        "search_score": pcfg["search_score"],
+        "flow_average": pcfg["flow_average"],
         "hypotheses": hypotheses,
         "call_ms_median": ms1,
         "call_ms_all": [round(1e3 * x, 2) for x in t1],

@@ -94,6 +94,7 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
             "shape_guard",
             "keep_identity",
             "turns",
+            "flow_average",
         }
         if unknown:
             raise ValueError(f"{policy_json}: unknown policy fields {sorted(unknown)}")

@@ -94,6 +94,15 @@ def _evaluated_as(method: str) -> str:
     return "ffn" if method == "ffn-procedural" else method
 
 
+def _bundled_policy(cfg) -> dict:
+    """The FFAN checkpoint's policy.json ({} when it has none)."""
+    path = os.path.join(cfg["ckpt"], "policy.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        return json.load(f)
+
+
 def _bundled_k(ckpt_dir: str) -> int:
     """The K an FFAN checkpoint's policy runs with: its policy.json's, else PolicyConfig's."""
     from ffan_jax.policy import PolicyConfig
@@ -254,26 +263,41 @@ def _fig6(spec, runs: _Runs, cfg, png: str):
     from ffan_jax.train.flow_eval import validation_flow_error
 
     ck = os.path.join(cfg["ckpt"], "flownet")
-    rows = validation_flow_error(ck, spec["iterations"])
+    avg = _bundled_policy(cfg).get("flow_average", "none")  # the bundle's, dashed beside
+    averages = ("none",) if avg == "none" else ("none", avg)
+    rows = validation_flow_error(ck, spec["iterations"], averages=averages)
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5, 3.4))
     for rot, name in ((False, "aligned goals"), (True, "rotated goals (+-180 deg)")):
-        pts = [r for r in rows if r["val_goals_rotated"] == rot]
-        ax.plot([r["iterations"] for r in pts], [r["flow_error_mm"] for r in pts], "o-", label=name)
+        for a in averages:
+            pts = [
+                r
+                for r in rows
+                if r["val_goals_rotated"] == rot and r.get("flow_average", "none") == a
+            ]
+            label = name if a == "none" else f"{name}, flow averaged ({a})"
+            ax.plot(
+                [r["iterations"] for r in pts],
+                [r["flow_error_mm"] for r in pts],
+                "o-" if a == "none" else "s--",
+                label=label,
+                color=None if a == "none" else ax.lines[-1].get_color(),
+            )
         ax.axhline(pts[0]["zero_flow_baseline_mm"], ls=":", lw=1, color=ax.lines[-1].get_color())
     ax.set_xlabel("iterations K (Alg. 1)")
     ax.set_ylabel("validation flow error (mm)")
     ax.set_xticks(spec["iterations"])
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, title="dotted: zero flow", title_fontsize=7)
+    ax.legend(fontsize=7, title="dotted: zero flow", title_fontsize=7)
     ax.set_title(f"Fig. 6: flow error against K ({rows[0]['samples']} val samples)", fontsize=9)
     fig.tight_layout()
     fig.savefig(png, dpi=120)
     plt.close(fig)
     table = _table(
-        ["goals", "K", "flow error mm", "zero-flow mm", "samples"],
-        [["rotated" if r["val_goals_rotated"] else "aligned", str(r["iterations"]),
-          f"{r['flow_error_mm']:.2f}", f"{r['zero_flow_baseline_mm']:.2f}", str(r["samples"])]
+        ["goals", "flow average", "K", "flow error mm", "zero-flow mm", "samples"],
+        [["rotated" if r["val_goals_rotated"] else "aligned", r.get("flow_average", "none"),
+          str(r["iterations"]), f"{r['flow_error_mm']:.2f}", f"{r['zero_flow_baseline_mm']:.2f}",
+          str(r["samples"])]
          for r in rows],
     )  # fmt: skip
     return "Fig. 6: validation flow error (unweighted, mm) against K\n\n" + table, png

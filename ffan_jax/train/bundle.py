@@ -6,6 +6,9 @@ and curves.
 Only the latest step of each stage is kept, and only its parameters: the optimizer state (two
 thirds of a training checkpoint, under Adam) is left out, so a bundle evaluates but does not
 resume training. It loads with `load_trained` like the run, and `ffan eval --ckpt DIR` uses it.
+
+`ffan bundle DIR --out DIR` (a bundle as its own run) copies nothing: it re-chooses DIR's
+policy.json on the validation split with the flags given, the parameters and bundle.json kept.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ def bundle_run(
     choose_k: list[int] | None = None,
     choose_alignment_too: bool = False,
     keep_identity: bool = False,
+    choose_flow_average: bool = False,
 ) -> dict:
     """Returns {stage: step} of the checkpoints copied.
 
@@ -45,10 +49,20 @@ def bundle_run(
     most validation goals' rotations (`choose_alignment`). keep_identity (with choose_k):
     policy.json also switches on `PolicyConfig.keep_identity`, the parameter-free check that
     keeps a goal as given when it explains the predicted shape at least as well as the
-    alignment (docs/alignment.md).
+    alignment (docs/alignment.md). choose_flow_average (with choose_k): K is chosen together
+    with `PolicyConfig.flow_average` (each of `FLOW_AVERAGES`) on the same validation error.
+    run_dir the same directory as out_dir (a bundle): nothing is copied and only policy.json is
+    written (needs choose_k).
     """
     if keep_identity and not choose_k:
         raise ValueError("keep_identity is written to policy.json, which needs choose_k")
+    if choose_flow_average and not choose_k:
+        raise ValueError("choose_flow_average is chosen with K, which needs choose_k")
+    in_place = os.path.realpath(run_dir) == os.path.realpath(out_dir)
+    if in_place and not choose_k:
+        raise ValueError(
+            f"bundling {run_dir} onto itself only re-chooses policy.json: needs choose_k"
+        )
     steps = {}
     pairs = [(f, p) for p, f in FLOW_STAGE.items() if os.path.isdir(os.path.join(run_dir, f))]
     if not pairs:
@@ -84,18 +98,31 @@ def bundle_run(
         flow_dir = found["flownet"][0]
         with open(os.path.join(flow_dir, "config.json")) as f:
             rotated = json.load(f)["flownet"].get("augment", {}).get("rotate", False)
-        rows = validation_flow_error(flow_dir, choose_k)
+        from ffan_jax.policy import FLOW_AVERAGES
+
+        averages = tuple(FLOW_AVERAGES) if choose_flow_average else ("none",)
+        rows = validation_flow_error(flow_dir, choose_k, averages=averages)
         policy = choose_iterations(rows, aligned_only=not rotated)
         if choose_alignment_too:
             align_dir = found.get("align_flownet", (None,))[0]
             policy.update(
                 choose_alignment(
-                    validation_alignment(flow_dir, policy["iterations"], align_dir=align_dir)
+                    validation_alignment(
+                        flow_dir,
+                        policy["iterations"],
+                        align_dir=align_dir,
+                        flow_average=policy.get("flow_average", "none"),
+                    )
                 )
             )
         if keep_identity:
             policy["keep_identity"] = True
             policy["_why_keep_identity"] = KEEP_IDENTITY_WHY
+    policy_path = os.path.join(out_dir, "policy.json")
+    if in_place:  # a bundle re-chosen: parameters and bundle.json as they are
+        with open(policy_path, "w") as f:
+            json.dump(policy, f, indent=1)
+        return {stage: step for stage, (_, step) in found.items()}
     stale = os.path.join(out_dir, "align_flownet")
     if "flownet" in found and "align_flownet" not in found and os.path.isdir(stale):
         shutil.rmtree(stale)  # the replaced bundle's: it belongs to another FlowNet
@@ -112,7 +139,6 @@ def bundle_run(
         steps[stage] = step
     with open(os.path.join(out_dir, "bundle.json"), "w") as f:
         json.dump({"run": run_dir, "steps": steps}, f, indent=1, sort_keys=True)
-    policy_path = os.path.join(out_dir, "policy.json")
     if policy is not None:
         with open(policy_path, "w") as f:
             json.dump(policy, f, indent=1)

@@ -3,7 +3,8 @@
 For K = 1..: the unweighted flow error (mm) on the validation split, with aligned goals and with
 goals rotated by +-180 deg (the training augmentation's rotation, no aligned fraction), next to
 the zero-flow baseline on the same targets. This is the paper's Fig. 6, and how the bundled
-checkpoint's K is chosen.
+checkpoint's K is chosen; and, for each `PolicyConfig.flow_average` asked for, the same with the
+flow averaged over the cloth mesh's symmetries, which the bundle chooses along with K.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from tqdm import tqdm
 
 from ffan_jax.cache import locate_data_dir
 from ffan_jax.data.loader import batch_graph, load_split
-from ffan_jax.policy import iterative_flow
+from ffan_jax.policy import FLOW_AVERAGES, flow_averaged, iterative_flow
 from ffan_jax.train.losses import flow_error_mm
 from ffan_jax.train.trainer import _augment, _graph_arrays, _jaxify, load_trained
 
@@ -30,19 +31,31 @@ __all__ = [
 ]
 
 
-def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> list[dict]:
-    """One row per (rotated, K): flow_error_mm, zero_flow_baseline_mm, samples."""
+def validation_flow_error(
+    run_dir: str, ks: list[int], batch_size: int = 8, averages=("none",)
+) -> list[dict]:
+    """One row per (rotated, flow average, K): flow_error_mm, zero_flow_baseline_mm, samples;
+    rows of a flow average other than "none" also name it (`flow_average`). `averages`: keys
+    of `FLOW_AVERAGES`, each pass of Alg. 1 averaged over its maps."""
+    bad = [a for a in averages if a not in FLOW_AVERAGES]
+    if bad or not averages:
+        raise ValueError(f"unknown flow averages {bad}; choose from {tuple(FLOW_AVERAGES)}")
     model, cfg = load_trained(run_dir, "flownet")
     val = load_split(locate_data_dir(cfg["data"]["dir"]), "val")
     rows = []
-    bar = tqdm(total=2 * len(ks), desc="validation flow error", unit="K", file=sys.stderr)
+    combos = [(avg, k) for avg in averages for k in ks]
+    bar = tqdm(total=2 * len(combos), desc="validation flow error", unit="K", file=sys.stderr)
     for rotate in (False, True):
         aug = dict(cfg["flownet"]["augment"], rotate=rotate, aligned_fraction=0.0)
-        for k in ks:
+        for avg, k in combos:
+            maps = FLOW_AVERAGES[avg]
 
             @jax.jit
-            def predict(g, o, gl, k=k):
-                return iterative_flow(lambda a, b: model(g, a, b), o, gl, k)
+            def predict(g, o, gl, k=k, maps=maps):
+                def fn(a, b):
+                    return flow_averaged(lambda x, y: model(g, x, y), a, b, maps)
+
+                return iterative_flow(fn, o, gl, k)
 
             err = zero = weight = 0.0
             for i, vb in enumerate(val.batches(batch_size, shuffle=False, drop_last=False)):
@@ -55,54 +68,66 @@ def validation_flow_error(run_dir: str, ks: list[int], batch_size: int = 8) -> l
                 weight += w
                 err += w * float(flow_error_mm(pred, flow, jb["mask"]))
                 zero += w * float(flow_error_mm(jnp.zeros_like(flow), flow, jb["mask"]))
-            rows.append(
-                {
-                    "val_goals_rotated": rotate,
-                    "iterations": k,
-                    "flow_error_mm": err / weight,
-                    "zero_flow_baseline_mm": zero / weight,
-                    "samples": int(weight),
-                }
-            )
+            row = {
+                "val_goals_rotated": rotate,
+                "iterations": k,
+                "flow_error_mm": err / weight,
+                "zero_flow_baseline_mm": zero / weight,
+                "samples": int(weight),
+            }
+            rows.append(row if avg == "none" else {**row, "flow_average": avg})
             bar.update(1)
     bar.close()
     return rows
 
 
 def choose_iterations(rows: list[dict], aligned_only: bool = False) -> dict:
-    """The policy settings for a checkpoint from `validation_flow_error` rows: the K with the
-    lowest mean validation flow error over aligned and rotated goals (the policy runs both: the
-    first pass on the rotated pair, the second on the aligned one), as the paper chose K = 3.
-    `aligned_only` (a FlowNet trained on aligned goals, whose rotated pairs the policy never
-    gives it: the search's candidates and the second pass are near-aligned): the aligned error
-    alone.
+    """The policy settings for a checkpoint from `validation_flow_error` rows: the K (and flow
+    average, where rows of several were measured) with the lowest mean validation flow error
+    over aligned and rotated goals (the policy runs both: the first pass on the rotated pair,
+    the second on the aligned one), as the paper chose K = 3. `aligned_only` (a FlowNet trained
+    on aligned goals, whose rotated pairs the policy never gives it: the search's candidates
+    and the second pass are near-aligned): the aligned error alone. Ties go to the fewer
+    FlowNet passes (K times the flow average's maps).
 
-    Returns the contents of a bundle's policy.json: {"iterations": K, "_why": ..., "_validation":
-    rows}; keys with a leading underscore are notes that the policy loader skips."""
-    ks = sorted({r["iterations"] for r in rows})
-    if not ks:
+    Returns the contents of a bundle's policy.json: {"iterations": K, ["flow_average": A,]
+    "_why": ..., "_validation": rows}; keys with a leading underscore are notes that the policy
+    loader skips. flow_average is written only when it is not "none"."""
+    combos = sorted(
+        {(r.get("flow_average", "none"), r["iterations"]) for r in rows},
+        key=lambda c: (list(FLOW_AVERAGES).index(c[0]), c[1]),
+    )
+    if not combos:
         raise ValueError("no validation rows to choose K from")
     err = {
-        k: [
+        c: [
             r["flow_error_mm"]
             for r in rows
-            if r["iterations"] == k
+            if (r.get("flow_average", "none"), r["iterations"]) == c
             and r["samples"] > 0
             and not (aligned_only and r["val_goals_rotated"])
         ]
-        for k in ks
+        for c in combos
     }
     want = 1 if aligned_only else 2
     if any(len(v) != want for v in err.values()):
         raise ValueError("need one aligned and one rotated validation row for every K")
-    mean = {k: sum(v) / want for k, v in err.items()}
-    best = min(ks, key=lambda k: (mean[k], k))
-    table = ", ".join(f"K = {k}: {mean[k]:.2f} mm" for k in ks)
+    mean = {c: sum(v) / want for c, v in err.items()}
+    best = min(combos, key=lambda c: (mean[c], c[1] * len(FLOW_AVERAGES[c[0]])))
+
+    def name(c):
+        return f"K = {c[1]}" + ("" if c[0] == "none" else f", flow averaged ({c[0]})")
+
+    table = ", ".join(f"{name(c)}: {mean[c]:.2f} mm" for c in combos)
     goals = "aligned goals" if aligned_only else "mean of aligned and rotated +-180 deg goals"
+    what = "K" if len({c[0] for c in combos}) == 1 else "K and flow average"
+    out = {"iterations": best[1]}
+    if best[0] != "none":
+        out["flow_average"] = best[0]
     return {
-        "iterations": best,
-        "_why": f"K chosen on the validation flow error ({goals}), as the paper chose K = 3: "
-        + table,
+        **out,
+        "_why": f"{what} chosen on the validation flow error ({goals}), as the paper chose "
+        "K = 3: " + table,
         "_validation": rows,
     }
 
@@ -139,6 +164,7 @@ def validation_alignment(
     max_samples: int | None = None,
     align_dir: str | None = None,
     max_episode_step: int | None = None,
+    flow_average: str = "none",
 ) -> list[dict]:
     """The policy's estimated alignment (`estimate_alignment`) on the validation split, each
     goal turned by a uniform angle in [-180, 180) deg about its centroid and moved up to 2 cm:
@@ -147,7 +173,8 @@ def validation_alignment(
     `candidates` defaults to ALIGNMENT_CANDIDATES (looked up at call time). `align_dir`: the
     run's align_flownet stage, which then runs the first pass (as the policy does with a
     bundle that has one). `max_episode_step`: only the samples up to that step of each
-    episode (0: the folds from flat)."""
+    episode (0: the folds from flat). `flow_average`: `PolicyConfig.flow_average` for every
+    candidate (the shape rounds' flow; rows name it when it is not "none")."""
     from ffan_jax.align.ransac import RansacConfig, fit_rigid
     from ffan_jax.data.loader import augment_goal
     from ffan_jax.policy import PolicyConfig, estimate_alignment
@@ -162,7 +189,12 @@ def validation_alignment(
     n = len(val) if max_samples is None else min(max_samples, len(val))
     rows = []
     for cand in tqdm(candidates, desc="alignment settings", unit="setting", file=sys.stderr):
-        pcfg = PolicyConfig(iterations=iterations, ransac=RansacConfig(in_plane=True), **cand)
+        pcfg = PolicyConfig(
+            iterations=iterations,
+            ransac=RansacConfig(in_plane=True),
+            flow_average=flow_average,
+            **cand,
+        )
 
         @jax.jit
         def align(g, obs, goal, keys, pcfg=pcfg):
@@ -199,6 +231,7 @@ def validation_alignment(
         rows.append(
             {
                 **cand,
+                **({} if flow_average == "none" else {"flow_average": flow_average}),
                 "iterations": iterations,
                 "within2_pct": float(100.0 * np.mean(errs <= 2.0)),
                 "median_deg": float(np.median(errs)),

@@ -205,25 +205,37 @@ def goal_set_flow_error(
     shape_rounds: int = 0,
     search_place: str = "centroid",
     align_dir: str | None = None,
+    flow_average: str = "none",
 ) -> list[dict]:
     """A trained FlowNet stage (a run's or a bundle's `flownet/`) on the goal sets' pairs, one
     row per K of Alg. 1 (`ffan flow-eval`); `search` adds the rotation search's alignment and
     `shape_rounds` > 0 the shape-refined alignment of each first pass asked for; the search
     puts its candidates by `search_place` (`PolicyConfig.search_place`). `align_dir`: an
     align_flownet stage for the alignment's first pass (as a bundle that has one runs it);
-    the flow errors are always `run_dir`'s."""
-    from ffan_jax.policy import iterative_flow
+    the flow errors are always `run_dir`'s. `flow_average`: each pass of Alg. 1 averaged
+    over `FLOW_AVERAGES[flow_average]` (`PolicyConfig.flow_average`) for the flow errors and
+    the flow's RANSAC."""
+    from ffan_jax.policy import FLOW_AVERAGES, flow_averaged, iterative_flow
     from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
     model, cfg = load_trained(run_dir, "flownet")
     first = load_trained(align_dir, "align_flownet")[0] if align_dir else None
     pairs = load_goal_pairs(goals_dir)
     edges = flat_cloth_edges(pairs.grid)
+    maps = FLOW_AVERAGES[flow_average]  # a KeyError names a bad one; the CLI offers the keys
     rows = []
     for k in ks:
-        fn = jax.jit(lambda g, o, gl, k=k: iterative_flow(lambda a, b: model(g, a, b), o, gl, k))
+
+        def fn(g, o, gl, k=k):
+            def one(a, b):
+                return flow_averaged(lambda x, y: model(g, x, y), a, b, maps)
+
+            return iterative_flow(one, o, gl, k)
+
+        fn = jax.jit(fn)
         row = {
             "iterations": k,
+            "flow_average": flow_average,
             "align_flownet": align_dir,
             **goal_pair_metrics(fn, pairs, edges, ransac=ransac),
         }
