@@ -187,6 +187,10 @@ def test_choose_iterations_chooses_the_flow_average_with_k():
     assert none["iterations"] == 1 and "flow_average" not in none
     with pytest.raises(ValueError, match="unknown flow averages"):
         validation_flow_error("unused", [1], averages=("quarter",))
+    from ffan_jax.train.goal_eval import goal_set_flow_error
+
+    with pytest.raises(ValueError, match="unknown flow_average"):
+        goal_set_flow_error("unused", [1], flow_average="quarter")
 
 
 def test_bundle_in_place_rechooses_only_the_policy(tiny_ckpt, tiny_goals, tmp_path):

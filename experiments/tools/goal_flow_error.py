@@ -9,10 +9,11 @@ The flow is the policy's second pass at K = 1: one FlowNet pass (as in
 `--flow-average` (`PolicyConfig.flow_average`; default: the bundle's policy.json, else none).
 The summary line also gives the single pass's error. `--each-map`: first one line per symmetry
 of the square (the scene mapped about the start's centroid, the flow mapped back, no average),
-the reason `flow_average="mesh"` takes the four it takes.
+the reason `flow_average="mesh"` takes the four it takes. `--per-goal`: one line per goal with
+its error and the single pass's; the summary counts the goals the average lowers.
 
 Usage: python experiments/tools/goal_flow_error.py CKPT [--goals DIR] [--stage flownet]
-       [--flow-average {bundle,none,half-turn,mesh}] [--each-map]
+       [--flow-average {bundle,none,half-turn,mesh}] [--each-map] [--per-goal]
 """
 
 import argparse
@@ -54,6 +55,7 @@ def main() -> None:
     ap.add_argument("--stage", default="flownet", choices=("flownet", "align_flownet"))
     ap.add_argument("--flow-average", default="bundle", choices=("bundle", *FLOW_AVERAGES))
     ap.add_argument("--each-map", action="store_true")
+    ap.add_argument("--per-goal", action="store_true")
     args = ap.parse_args()
     stage_dir = os.path.join(args.ckpt, args.stage)
     if not os.path.isdir(stage_dir):
@@ -65,6 +67,8 @@ def main() -> None:
         if os.path.exists(path):
             with open(path) as f:
                 average = json.load(f).get("flow_average", "none")
+        if average not in FLOW_AVERAGES:
+            raise ValueError(f"{path}: unknown flow_average {average!r}")
     model, _ = load_trained(stage_dir, args.stage)
     gs = load_goal_set(os.path.join(args.goals, "aligned.npz"))
     obs = np.asarray(gs.start, np.float32)
@@ -88,6 +92,10 @@ def main() -> None:
     single = epe(flows(FLOW_AVERAGES["none"]))
     pred = flows(FLOW_AVERAGES[average])
     err = epe(pred)
+    if args.per_goal:
+        for name, e, e1 in zip(gs.names, err, single, strict=True):
+            row = {"goal": str(name), "flow_error_mm": round(float(e), 2)}
+            print(json.dumps({**row, "single_pass_flow_error_mm": round(float(e1), 2)}))
     zero = 1000 * np.linalg.norm(goal - obs, axis=-1).mean(-1)
     picks = np.asarray(gs.pick_vertex[:, 0])
     at_pick = pick_epe_mm(pred, goal - obs, picks)
@@ -108,6 +116,7 @@ def main() -> None:
                 "flow_average": average,
                 "flow_error_mm": round(float(err.mean()), 2),
                 "single_pass_flow_error_mm": round(float(single.mean()), 2),
+                "goals_below_single_pass": int((err < single).sum()),
                 "zero_flow_mm": round(float(zero.mean()), 2),
                 "pick_flow_error_mm": round(float(at_pick.mean()), 2),
                 "pick_zero_flow_mm": round(float(zero_at_pick.mean()), 2),

@@ -4,7 +4,9 @@ validation split's goals turned by +-180 deg, the same keys and data as `ffan bu
 
 Usage: python experiments/tools/validation_alignment.py CKPT [--static 0.01]
     [--score chamfer|shape|shape-chamfer] [--static-both] [--rounds 2] [--guard]
-    [--max-episode-step 0]
+    [--max-episode-step 0] [--flow-average bundle|none|half-turn|mesh]
+(--flow-average: `PolicyConfig.flow_average` of both settings; default: the checkpoint's
+policy.json's, as `ffan bundle --choose-alignment` measures them.)
 (--static-both: both settings have the static-part shape rounds, so that --score is compared
 with the bundle's own setting.)
 (--guard: the second setting is the static-part shape rounds with `shape_guard`, ranked by
@@ -17,7 +19,7 @@ import json
 import os
 import sys
 
-from ffan_jax.policy import SEARCH_SCORES
+from ffan_jax.policy import FLOW_AVERAGES, SEARCH_SCORES
 from ffan_jax.train.flow_eval import validation_alignment
 
 
@@ -46,10 +48,21 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--max-episode-step", type=int, default=None, help="only samples up to this step (0: flat)"
     )
+    ap.add_argument("--flow-average", choices=("bundle", *FLOW_AVERAGES), default="bundle")
     args = ap.parse_args(argv)
     if not os.path.isdir(os.path.join(args.ckpt, "flownet")):
         print(f"error: {args.ckpt} has no flownet/", file=sys.stderr)
         return 1
+    average = args.flow_average
+    if average == "bundle":
+        path = os.path.join(args.ckpt, "policy.json")
+        average = "none"
+        if os.path.exists(path):
+            with open(path) as f:
+                average = json.load(f).get("flow_average", "none")
+        if average not in FLOW_AVERAGES:
+            print(f"error: {path}: unknown flow_average {average!r}", file=sys.stderr)
+            return 1
     if not args.static > 0.0:
         print(f"error: --static must be > 0, got {args.static}", file=sys.stderr)
         return 1
@@ -70,6 +83,7 @@ def main(argv=None) -> int:
         candidates=[base, second],
         align_dir=align_dir if os.path.isdir(align_dir) else None,
         max_episode_step=args.max_episode_step,
+        flow_average=average,
     )
     for r in rows:
         print(json.dumps(r), flush=True)

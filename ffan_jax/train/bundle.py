@@ -120,8 +120,7 @@ def bundle_run(
             policy["_why_keep_identity"] = KEEP_IDENTITY_WHY
     policy_path = os.path.join(out_dir, "policy.json")
     if in_place:  # a bundle re-chosen: parameters and bundle.json as they are
-        with open(policy_path, "w") as f:
-            json.dump(policy, f, indent=1)
+        _write_json(policy_path, policy)
         return {stage: step for stage, (_, step) in found.items()}
     stale = os.path.join(out_dir, "align_flownet")
     if "flownet" in found and "align_flownet" not in found and os.path.isdir(stale):
@@ -140,8 +139,15 @@ def bundle_run(
     with open(os.path.join(out_dir, "bundle.json"), "w") as f:
         json.dump({"run": run_dir, "steps": steps}, f, indent=1, sort_keys=True)
     if policy is not None:
-        with open(policy_path, "w") as f:
-            json.dump(policy, f, indent=1)
+        _write_json(policy_path, policy)
     elif os.path.exists(policy_path):
         os.remove(policy_path)  # it was validated for the checkpoint this bundle replaced
     return steps
+
+
+def _write_json(path: str, obj) -> None:
+    """Write obj to path atomically: a stop mid-write leaves the old file, never half a new one."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)

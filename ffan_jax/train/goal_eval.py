@@ -218,11 +218,16 @@ def goal_set_flow_error(
     from ffan_jax.policy import FLOW_AVERAGES, flow_averaged, iterative_flow
     from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
+    if flow_average not in FLOW_AVERAGES:
+        raise ValueError(
+            f"unknown flow_average {flow_average!r}; choose from {tuple(FLOW_AVERAGES)}"
+        )
+
     model, cfg = load_trained(run_dir, "flownet")
     first = load_trained(align_dir, "align_flownet")[0] if align_dir else None
     pairs = load_goal_pairs(goals_dir)
     edges = flat_cloth_edges(pairs.grid)
-    maps = FLOW_AVERAGES[flow_average]  # a KeyError names a bad one; the CLI offers the keys
+    maps = FLOW_AVERAGES[flow_average]
     rows = []
     for k in ks:
 
