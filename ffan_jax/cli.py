@@ -277,6 +277,16 @@ def _cmd_bundle(args) -> None:
         raise ValueError("--keep-identity needs --choose-k (it is written to policy.json)")
     if args.choose_flow_average and not ks:
         raise ValueError("--choose-flow-average needs --choose-k (it is chosen with K)")
+    if (args.alignment_on != "val" or args.alignment_samples is not None) and not (
+        args.choose_alignment
+    ):
+        raise ValueError("--alignment-on and --alignment-samples need --choose-alignment")
+    if args.alignment_samples is not None and args.alignment_on != "procedural":
+        raise ValueError(
+            "--alignment-samples counts procedural folds: with --alignment-on procedural"
+        )
+    if args.alignment_samples is not None and args.alignment_samples < 1:
+        raise ValueError(f"--alignment-samples must be >= 1, got {args.alignment_samples}")
     steps = bundle_run(
         args.run_dir,
         args.out,
@@ -284,6 +294,8 @@ def _cmd_bundle(args) -> None:
         choose_alignment_too=args.choose_alignment,
         keep_identity=args.keep_identity,
         choose_flow_average=args.choose_flow_average,
+        alignment_source=args.alignment_on,
+        alignment_samples=args.alignment_samples,
     )
     out = {"out": args.out, "steps": steps}
     if ks:
@@ -793,6 +805,20 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="policy.json also gets the first pass and shape rounds that recover the most "
         "validation goals' rotations (within 2 deg)",
+    )
+    bu.add_argument(
+        "--alignment-on",
+        choices=("val", "procedural"),  # flow_eval.ALIGNMENT_SOURCES
+        default="val",
+        help="--choose-alignment: turn the validation split's goals (val) or held-out "
+        "procedural folds' (procedural)",
+    )
+    bu.add_argument(
+        "--alignment-samples",
+        type=int,
+        default=None,
+        metavar="N",
+        help="--alignment-on procedural: how many folds (152)",
     )
     bu.add_argument(
         "--keep-identity",

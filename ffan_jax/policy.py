@@ -596,7 +596,9 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
             flow = goal - obs
         else:
             flow = iterative_flow(second_flow_fn, obs, goal_aligned, cfg.iterations)  # (N, 3)
-        if cfg.flow != "gt" and cfg.align and cfg.correspondence != "gt" and cfg.keep_identity:
+        # Either correspondence: FFAN-GT is this policy with the alignment's correspondence
+        # replaced by the ground truth, so it gets the same check (docs/alignment.md).
+        if cfg.flow != "gt" and cfg.align and cfg.keep_identity:
             keep, flow_id = identity_check(
                 second_flow_fn, obs, goal, goal_aligned, flow, cfg.iterations
             )

@@ -95,3 +95,27 @@ def test_flow_average_choices_are_the_policys():
             assert parser.parse_args([*cmd, "--flow-average", a]).flow_average == a
         with pytest.raises(SystemExit):
             parser.parse_args([*cmd, "--flow-average", "quarter"])
+
+
+def test_bundle_alignment_source_choices_and_errors(capsys):
+    """`ffan bundle --alignment-on` offers exactly `flow_eval.ALIGNMENT_SOURCES`; without
+    `--choose-alignment`, or a sample count for the validation split, it is a one-line user
+    error before anything is read."""
+    from ffan_jax.cli import build_parser
+    from ffan_jax.train.flow_eval import ALIGNMENT_SOURCES
+
+    parser = build_parser()
+    for s in ALIGNMENT_SOURCES:
+        assert parser.parse_args(["bundle", "r", "--alignment-on", s]).alignment_on == s
+    with pytest.raises(SystemExit):
+        parser.parse_args(["bundle", "r", "--alignment-on", "goals"])
+    for extra, msg in (
+        (["--alignment-on", "procedural"], "need --choose-alignment"),
+        (["--choose-alignment", "--alignment-samples", "9"], "with --alignment-on procedural"),
+        (
+            ["--choose-alignment", "--alignment-on", "procedural", "--alignment-samples", "0"],
+            "must be >= 1",
+        ),
+    ):
+        assert main(["bundle", "no/such/run", "--choose-k", "1", *extra]) == 2
+        assert msg in capsys.readouterr().err

@@ -268,6 +268,47 @@ def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_p
     assert res.summary["policy"]["shape_static"] == policy.get("shape_static", 0.0)
 
 
+def test_alignment_chosen_on_procedural_folds(tiny_ckpt, tmp_path, monkeypatch):
+    import json
+
+    from ffan_jax.train import flow_eval
+    from ffan_jax.train.bundle import bundle_run
+    from ffan_jax.train.flow_eval import validation_alignment
+
+    full = flow_eval.ALIGNMENT_CANDIDATES
+    monkeypatch.setattr(flow_eval, "ALIGNMENT_CANDIDATES", (full[0], full[-1]))
+    run = os.path.join(tiny_ckpt, "flownet")
+    rows = validation_alignment(run, 1, source="procedural", samples=5, batch_size=2)
+    assert [r["samples"] for r in rows] == [5, 5]  # 3 batches of 2, the last one padded
+    assert all(r["source"] == "procedural" for r in rows)
+    assert rows == validation_alignment(run, 1, source="procedural", samples=5, batch_size=2)
+    # Other folds than the validation split's: another recovered-angle distribution.
+    val = validation_alignment(run, 1, max_samples=5)
+    assert all("source" not in r for r in val)
+    assert [r["median_deg"] for r in val] != [r["median_deg"] for r in rows]
+    out = str(tmp_path / "bundle")
+    bundle_run(
+        tiny_ckpt,
+        out,
+        choose_k=[1],
+        choose_alignment_too=True,
+        alignment_source="procedural",
+        alignment_samples=5,
+    )
+    with open(os.path.join(out, "policy.json")) as f:
+        policy = json.load(f)
+    assert "procedural folds" in policy["_why_alignment"]
+    assert [r["samples"] for r in policy["_validation_alignment"]] == [5, 5]
+    with pytest.raises(ValueError, match="unknown alignment source"):
+        validation_alignment(run, 1, source="goals")
+    with pytest.raises(ValueError, match="not with procedural"):
+        validation_alignment(run, 1, source="procedural", max_episode_step=0)
+    with pytest.raises(ValueError, match="samples must be"):
+        validation_alignment(run, 1, source="procedural", samples=0)
+    with pytest.raises(ValueError, match="need choose_alignment_too"):
+        bundle_run(tiny_ckpt, out, choose_k=[1], alignment_source="procedural")
+
+
 def test_bundle_chooses_k_and_drops_a_stale_policy(tiny_ckpt, tiny_goals, tmp_path):
     import json
 

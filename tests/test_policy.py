@@ -289,6 +289,43 @@ def test_search_first_pass_in_the_policy(scene, nets):
         np.testing.assert_allclose(np.asarray(kept.flow), np.asarray(act.flow), atol=1e-6)
 
 
+def test_keep_identity_applies_to_ground_truth_correspondence(scene, nets):
+    """FFAN-GT (RANSAC on the ground-truth correspondence) gets the same identity check as
+    FFAN: the action is the goal as given (identity, the flow to the unmoved goal) exactly when
+    `identity_check` says so for the ground-truth fit, else the fit's action unchanged."""
+    from ffan_jax.align.ransac import ransac_align
+    from ffan_jax.policy import identity_check
+
+    obs, goal, graph = scene
+    graphdefs, params, flownet = nets
+    obs, key = jnp.asarray(obs), jax.random.PRNGKey(3)
+    one = lambda o, g: flownet(graph, o[None], g[None])[0]  # noqa: E731
+    kept = []
+    for g in (jnp.asarray(goal), jnp.asarray(_turned(goal, 30.0, (0.01, 0.0)))):
+        acts = [
+            jax.jit(
+                make_policy(
+                    graphdefs, PolicyConfig(correspondence="gt", iterations=1, keep_identity=k)
+                )
+            )(params, obs, g, graph, key)
+            for k in (False, True)
+        ]
+        cfg = PolicyConfig(correspondence="gt", iterations=1)
+        res = ransac_align(obs, g - obs, key, cfg.ransac)
+        aligned = (g - res.translation) @ res.rotation
+        keep, flow_id = identity_check(one, obs, g, aligned, acts[0].flow, 1)
+        kept.append(bool(keep))
+        if bool(keep):
+            np.testing.assert_allclose(np.asarray(acts[1].rotation), np.eye(3), atol=1e-6)
+            np.testing.assert_allclose(np.asarray(acts[1].flow), np.asarray(flow_id), atol=1e-5)
+        else:
+            for a in ("rotation", "translation", "flow"):
+                np.testing.assert_allclose(
+                    np.asarray(getattr(acts[1], a)), np.asarray(getattr(acts[0], a)), atol=1e-6
+                )
+    assert kept == [True, False]  # both branches: the goal as given kept, the turned one not
+
+
 def _turned(x, deg, t=(0.0, 0.0)):
     """x (N, 3) turned by deg about its own xy centroid, then moved by t."""
     x = np.asarray(x, np.float32).copy()

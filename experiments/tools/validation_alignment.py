@@ -5,6 +5,9 @@ validation split's goals turned by +-180 deg, the same keys and data as `ffan bu
 Usage: python experiments/tools/validation_alignment.py CKPT [--static 0.01]
     [--score chamfer|shape|shape-chamfer] [--static-both] [--rounds 2] [--guard]
     [--max-episode-step 0] [--flow-average bundle|none|half-turn|mesh]
+    [--on val|procedural] [--samples 152]
+(--on procedural: held-out procedural folds turned instead of the validation split, as
+`ffan bundle --choose-alignment --alignment-on procedural` measures them; --samples: how many.)
 (--flow-average: `PolicyConfig.flow_average` of both settings; default: the checkpoint's
 policy.json's, as `ffan bundle --choose-alignment` measures them.)
 (--static-both: both settings have the static-part shape rounds, so that --score is compared
@@ -20,7 +23,11 @@ import os
 import sys
 
 from ffan_jax.policy import FLOW_AVERAGES, SEARCH_SCORES
-from ffan_jax.train.flow_eval import validation_alignment
+from ffan_jax.train.flow_eval import (
+    ALIGNMENT_SOURCES,
+    PROCEDURAL_ALIGNMENT_SAMPLES,
+    validation_alignment,
+)
 
 
 def main(argv=None) -> int:
@@ -49,6 +56,13 @@ def main(argv=None) -> int:
         "--max-episode-step", type=int, default=None, help="only samples up to this step (0: flat)"
     )
     ap.add_argument("--flow-average", choices=("bundle", *FLOW_AVERAGES), default="bundle")
+    ap.add_argument("--on", choices=ALIGNMENT_SOURCES, default="val", help="whose goals are turned")
+    ap.add_argument(
+        "--samples",
+        type=int,
+        default=PROCEDURAL_ALIGNMENT_SAMPLES,
+        help="--on procedural: how many folds",
+    )
     args = ap.parse_args(argv)
     if not os.path.isdir(os.path.join(args.ckpt, "flownet")):
         print(f"error: {args.ckpt} has no flownet/", file=sys.stderr)
@@ -84,6 +98,8 @@ def main(argv=None) -> int:
         align_dir=align_dir if os.path.isdir(align_dir) else None,
         max_episode_step=args.max_episode_step,
         flow_average=average,
+        source=args.on,
+        samples=args.samples,
     )
     for r in rows:
         print(json.dumps(r), flush=True)

@@ -39,6 +39,8 @@ def bundle_run(
     choose_alignment_too: bool = False,
     keep_identity: bool = False,
     choose_flow_average: bool = False,
+    alignment_source: str = "val",
+    alignment_samples: int | None = None,
 ) -> dict:
     """Returns {stage: step} of the checkpoints copied.
 
@@ -51,6 +53,9 @@ def bundle_run(
     keeps a goal as given when it explains the predicted shape at least as well as the
     alignment (docs/alignment.md). choose_flow_average (with choose_k): K is chosen together
     with `PolicyConfig.flow_average` (each of `FLOW_AVERAGES`) on the same validation error.
+    alignment_source (with choose_alignment_too): where the turned goals come from, "val" (the
+    run's validation split) or "procedural" (`alignment_samples` held-out procedural folds;
+    `validation_alignment`).
     run_dir the same directory as out_dir (a bundle): nothing is copied and only policy.json is
     written (needs choose_k).
     """
@@ -58,6 +63,18 @@ def bundle_run(
         raise ValueError("keep_identity is written to policy.json, which needs choose_k")
     if choose_flow_average and not choose_k:
         raise ValueError("choose_flow_average is chosen with K, which needs choose_k")
+    from ffan_jax.train.flow_eval import ALIGNMENT_SOURCES, PROCEDURAL_ALIGNMENT_SAMPLES
+
+    if alignment_source not in ALIGNMENT_SOURCES:
+        raise ValueError(
+            f"unknown alignment source {alignment_source!r}; known: {ALIGNMENT_SOURCES}"
+        )
+    if (alignment_source != "val" or alignment_samples is not None) and not choose_alignment_too:
+        raise ValueError("alignment_source and alignment_samples need choose_alignment_too")
+    if alignment_samples is not None and alignment_source != "procedural":
+        raise ValueError(
+            "alignment_samples counts procedural folds (alignment_source='procedural')"
+        )
     in_place = os.path.realpath(run_dir) == os.path.realpath(out_dir)
     if in_place and not choose_k:
         raise ValueError(
@@ -112,6 +129,8 @@ def bundle_run(
                         policy["iterations"],
                         align_dir=align_dir,
                         flow_average=policy.get("flow_average", "none"),
+                        source=alignment_source,
+                        samples=alignment_samples or PROCEDURAL_ALIGNMENT_SAMPLES,
                     )
                 )
             )

@@ -24,6 +24,7 @@ from ffan_jax.train.trainer import _augment, _graph_arrays, _jaxify, load_traine
 
 __all__ = [
     "ALIGNMENT_CANDIDATES",
+    "ALIGNMENT_SOURCES",
     "choose_alignment",
     "choose_iterations",
     "validation_alignment",
@@ -132,6 +133,48 @@ def choose_iterations(rows: list[dict], aligned_only: bool = False) -> dict:
     }
 
 
+# Where `validation_alignment` turns its goals: the run's validation split, or procedural folds.
+ALIGNMENT_SOURCES = ("val", "procedural")
+PROCEDURAL_ALIGNMENT_SAMPLES = 152  # twice the default validation split's 76 samples
+
+
+class _Pairs:
+    """Procedural (obs, goal) pairs in the `FoldDataset.batches` layout that
+    `validation_alignment` reads (obs, goal, pick_vertex, mask; no pick: -1)."""
+
+    def __init__(self, obs, goal, edges, grid):
+        self.obs, self.goal, self.edges, self.grid = obs, goal, edges, grid
+
+    def __len__(self):
+        return len(self.obs)
+
+    def batches(self, batch_size, shuffle=False, drop_last=False):
+        for i in range(0, len(self.obs), batch_size):
+            obs, goal = self.obs[i : i + batch_size], self.goal[i : i + batch_size]
+            b = len(obs)
+            if b < batch_size:  # padded to one shape, the padding masked out
+                pad = batch_size - b
+                obs = np.concatenate([obs, np.repeat(obs[-1:], pad, 0)])
+                goal = np.concatenate([goal, np.repeat(goal[-1:], pad, 0)])
+            mask = (np.arange(batch_size) < b).astype(np.float32)
+            pv = np.full((batch_size, 2), -1, np.int32)
+            yield {"obs": obs, "goal": goal, "pick_vertex": pv, "mask": mask}
+
+
+def _procedural_split(cfg: dict, val, samples: int, batch_size: int) -> _Pairs:
+    """`samples` procedural pairs from the FlowNet stage's generator config (the default
+    ProceduralConfig when it trained on none), from a key of the run's seed that training
+    never draws (its steps fold the step number into seed-derived keys)."""
+    from ffan_jax.data.procedural import procedural_config, procedural_samples
+    from ffan_jax.train.trainer import flat_cloth
+
+    pcfg = procedural_config((cfg["flownet"].get("procedural") or {}).get("generator"))
+    flat = flat_cloth(val.grid)
+    keys = jax.random.split(jax.random.PRNGKey(cfg["seed"] + 7919), samples)
+    obs, goal = jax.jit(procedural_samples, static_argnums=(2, 3))(keys, flat, val.grid, pcfg)
+    return _Pairs(np.asarray(obs), np.asarray(goal), val.edges, val.grid)
+
+
 # The estimated alignments `choose_alignment` compares, cheapest first (ties go to the first).
 ALIGNMENT_CANDIDATES = (
     {"first_pass": "flow", "shape_rounds": 0},
@@ -165,27 +208,42 @@ def validation_alignment(
     align_dir: str | None = None,
     max_episode_step: int | None = None,
     flow_average: str = "none",
+    source: str = "val",
+    samples: int = PROCEDURAL_ALIGNMENT_SAMPLES,
 ) -> list[dict]:
-    """The policy's estimated alignment (`estimate_alignment`) on the validation split, each
-    goal turned by a uniform angle in [-180, 180) deg about its centroid and moved up to 2 cm:
-    one row per candidate policy setting with the share of goals whose recovered angle is within
+    """The policy's estimated alignment (`estimate_alignment`) on held-out pairs, each goal
+    turned by a uniform angle in [-180, 180) deg about its centroid and moved up to 2 cm: one
+    row per candidate policy setting with the share of goals whose recovered angle is within
     2 deg of the true one modulo 90 deg (the square cloth's symmetry) and the median error.
     `candidates` defaults to ALIGNMENT_CANDIDATES (looked up at call time). `align_dir`: the
     run's align_flownet stage, which then runs the first pass (as the policy does with a
     bundle that has one). `max_episode_step`: only the samples up to that step of each
     episode (0: the folds from flat). `flow_average`: `PolicyConfig.flow_average` for every
-    candidate (the shape rounds' flow; rows name it when it is not "none")."""
+    candidate (the shape rounds' flow; rows name it when it is not "none").
+
+    `source`: "val", the run's validation split (its random-action episodes), or
+    "procedural", `samples` procedural folds (`ffan_jax.data.procedural`, the FlowNet stage's
+    own generator config, drawn from a fixed key that no training step uses: held-out folds
+    from flat and of folded cloths, like the goal sets' single and multi-step goals)."""
     from ffan_jax.align.ransac import RansacConfig, fit_rigid
     from ffan_jax.data.loader import augment_goal
     from ffan_jax.policy import PolicyConfig, estimate_alignment
     from ffan_jax.train.goal_eval import angle_error_deg
 
+    if source not in ALIGNMENT_SOURCES:
+        raise ValueError(f"unknown alignment source {source!r}; known: {ALIGNMENT_SOURCES}")
+    if source == "procedural" and max_episode_step is not None:
+        raise ValueError("max_episode_step selects validation samples: not with procedural folds")
+    if not (isinstance(samples, int) and samples >= 1):
+        raise ValueError(f"samples must be an int >= 1, got {samples!r}")
     candidates = ALIGNMENT_CANDIDATES if candidates is None else candidates
     model, cfg = load_trained(run_dir, "flownet")
     first = load_trained(align_dir, "align_flownet")[0] if align_dir else None
     val = load_split(locate_data_dir(cfg["data"]["dir"]), "val")
     if max_episode_step is not None:
         val = val.up_to_step(max_episode_step)
+    if source == "procedural":
+        val = _procedural_split(cfg, val, samples, batch_size)
     n = len(val) if max_samples is None else min(max_samples, len(val))
     rows = []
     for cand in tqdm(candidates, desc="alignment settings", unit="setting", file=sys.stderr):
@@ -232,6 +290,7 @@ def validation_alignment(
             {
                 **cand,
                 **({} if flow_average == "none" else {"flow_average": flow_average}),
+                **({} if source == "val" else {"source": source}),
                 "iterations": iterations,
                 "within2_pct": float(100.0 * np.mean(errs <= 2.0)),
                 "median_deg": float(np.median(errs)),
@@ -261,6 +320,7 @@ def choose_alignment(rows: list[dict]) -> dict:
         raise ValueError("no validation rows to choose the alignment from")
     best = min(range(len(rows)), key=lambda i: (-rows[i]["within2_pct"], rows[i]["median_deg"], i))
     r = rows[best]
+    where = "procedural folds" if r.get("source") == "procedural" else "the validation split"
     table = "; ".join(
         f"{_setting(x)}: {x['within2_pct']:.1f}% within 2 deg, median {x['median_deg']:.2f} deg"
         for x in rows
@@ -278,7 +338,7 @@ def choose_alignment(rows: list[dict]) -> dict:
     return {
         **chosen,
         "_why_alignment": (
-            f"alignment chosen on the validation split's goals turned by +-180 deg "
+            f"alignment chosen on {where} with goals turned by +-180 deg "
             f"({r['samples']} samples): {table}"
         ),
         "_validation_alignment": rows,
