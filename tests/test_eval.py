@@ -287,14 +287,18 @@ def test_alignment_chosen_on_procedural_folds(tiny_ckpt, tmp_path, monkeypatch):
     assert all("source" not in r for r in val)
     assert [r["median_deg"] for r in val] != [r["median_deg"] for r in rows]
     out = str(tmp_path / "bundle")
-    bundle_run(
-        tiny_ckpt,
-        out,
-        choose_k=[1],
-        choose_alignment_too=True,
-        alignment_source="procedural",
-        alignment_samples=5,
-    )
+
+    def on_procedural(samples):
+        return bundle_run(
+            tiny_ckpt,
+            out,
+            choose_k=[1],
+            choose_alignment_too=True,
+            alignment_source="procedural",
+            alignment_samples=samples,
+        )
+
+    on_procedural(5)
     with open(os.path.join(out, "policy.json")) as f:
         policy = json.load(f)
     assert "procedural folds" in policy["_why_alignment"]
@@ -307,6 +311,8 @@ def test_alignment_chosen_on_procedural_folds(tiny_ckpt, tmp_path, monkeypatch):
         validation_alignment(run, 1, source="procedural", samples=0)
     with pytest.raises(ValueError, match="need choose_alignment_too"):
         bundle_run(tiny_ckpt, out, choose_k=[1], alignment_source="procedural")
+    with pytest.raises(ValueError, match="alignment_samples must be"):  # before any work
+        on_procedural(0)
 
 
 def test_bundle_chooses_k_and_drops_a_stale_policy(tiny_ckpt, tiny_goals, tmp_path):
@@ -361,6 +367,17 @@ def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
         json.dump({"magic": 1}, f)
     with pytest.raises(ValueError, match="unknown policy fields"):
         load_policy(d)
+    # `bundled_policy`, which load_policy and the tools read it through.
+    from ffan_jax.eval.closed_loop import bundled_policy
+
+    with open(os.path.join(d, "policy.json"), "w") as f:
+        json.dump({"_why": "test", "flow_average": "quarter"}, f)
+    with pytest.raises(ValueError, match="unknown flow_average 'quarter'"):
+        bundled_policy(d)
+    with open(os.path.join(d, "policy.json"), "w") as f:
+        json.dump({"_why": "test", "flow_average": "mesh", "iterations": 1}, f)
+    assert bundled_policy(d) == {"flow_average": "mesh", "iterations": 1}
+    assert bundled_policy(tiny_ckpt) == {}  # no policy.json
 
 
 def test_flow_validation_tool_runs_for_each_k(tiny_ckpt, capsys):

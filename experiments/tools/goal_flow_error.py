@@ -25,7 +25,7 @@ import jax
 import numpy as np
 
 from ffan_jax.data.goals import load_goal_set
-from ffan_jax.eval.closed_loop import single_graph
+from ffan_jax.eval.closed_loop import bundled_policy, single_graph
 from ffan_jax.policy import FLOW_AVERAGES, flow_averaged
 from ffan_jax.train.goal_eval import pick_epe_mm
 from ffan_jax.train.trainer import flat_cloth_edges, load_trained
@@ -61,14 +61,8 @@ def main() -> None:
     if not os.path.isdir(stage_dir):
         raise SystemExit(f"error: {stage_dir} not found (a bundle holds flownet/)")
     average = args.flow_average
-    if average == "bundle":
-        path = os.path.join(args.ckpt, "policy.json")
-        average = "none"
-        if os.path.exists(path):
-            with open(path) as f:
-                average = json.load(f).get("flow_average", "none")
-        if average not in FLOW_AVERAGES:
-            raise ValueError(f"{path}: unknown flow_average {average!r}")
+    if average == "bundle":  # the bundle's policy.json, checked; "none" without one
+        average = bundled_policy(args.ckpt).get("flow_average", "none")
     model, _ = load_trained(stage_dir, args.stage)
     gs = load_goal_set(os.path.join(args.goals, "aligned.npz"))
     obs = np.asarray(gs.start, np.float32)

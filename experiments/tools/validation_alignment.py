@@ -22,6 +22,7 @@ import json
 import os
 import sys
 
+from ffan_jax.eval.closed_loop import bundled_policy
 from ffan_jax.policy import FLOW_AVERAGES, SEARCH_SCORES
 from ffan_jax.train.flow_eval import (
     ALIGNMENT_SOURCES,
@@ -68,14 +69,11 @@ def main(argv=None) -> int:
         print(f"error: {args.ckpt} has no flownet/", file=sys.stderr)
         return 1
     average = args.flow_average
-    if average == "bundle":
-        path = os.path.join(args.ckpt, "policy.json")
-        average = "none"
-        if os.path.exists(path):
-            with open(path) as f:
-                average = json.load(f).get("flow_average", "none")
-        if average not in FLOW_AVERAGES:
-            print(f"error: {path}: unknown flow_average {average!r}", file=sys.stderr)
+    if average == "bundle":  # the bundle's policy.json, checked; "none" without one
+        try:
+            average = bundled_policy(args.ckpt).get("flow_average", "none")
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
             return 1
     if not args.static > 0.0:
         print(f"error: --static must be > 0, got {args.static}", file=sys.stderr)

@@ -31,7 +31,15 @@ from ffan_jax.data.goals import GOAL_SETS, GoalSet, load_goal_set, subset
 from ffan_jax.data.loader import batch_graph
 from ffan_jax.eval.metrics import aligned_distance, particle_distance
 
-__all__ = ["METHODS", "EvalResult", "evaluate", "load_policy", "merge_results", "write_results"]
+__all__ = [
+    "METHODS",
+    "EvalResult",
+    "bundled_policy",
+    "evaluate",
+    "load_policy",
+    "merge_results",
+    "write_results",
+]
 
 # ffan: estimated correspondence; ffan-gt: RANSAC on ground-truth correspondence;
 # ffan-noalign: no alignment step (the paper's aligned-goal setting, Table I);
@@ -42,6 +50,48 @@ METHODS = ("ffan", "ffan-gt", "ffan-noalign", "ffan-gtflow", "ffn")
 
 
 # ---------------------------------------------------------------------------- policy loading
+BUNDLED_POLICY_FIELDS = frozenset(
+    {
+        "iterations",
+        "min_action",
+        "min_pick_separation",
+        "first_pass",
+        "search_angles",
+        "search_refine",
+        "search_hypotheses",
+        "search_score",
+        "search_top",
+        "search_place",
+        "shape_rounds",
+        "shape_max_deg",
+        "shape_sigma",
+        "shape_static",
+        "shape_guard",
+        "keep_identity",
+        "turns",
+        "flow_average",
+    }
+)
+
+
+def bundled_policy(ckpt_dir: str) -> dict:
+    """The `PolicyConfig` fields of CKPT/policy.json ({} without one; its "_" notes left out).
+    Raises ValueError on a field PolicyConfig has not, or an unknown `flow_average`."""
+    from ffan_jax.policy import FLOW_AVERAGES
+
+    path = os.path.join(ckpt_dir, "policy.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        bundled = {k: v for k, v in json.load(f).items() if not k.startswith("_")}
+    unknown = set(bundled) - BUNDLED_POLICY_FIELDS
+    if unknown:
+        raise ValueError(f"{path}: unknown policy fields {sorted(unknown)}")
+    if bundled.get("flow_average", "none") not in FLOW_AVERAGES:
+        raise ValueError(f"{path}: unknown flow_average {bundled['flow_average']!r}")
+    return bundled
+
+
 def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
     """Load a trained FFAN from CKPT/{flownet,picknet} (and CKPT/align_flownet, the
     alignment's FlowNet, when the bundle has one) and build its policy.
@@ -71,33 +121,7 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
         )
     # A checkpoint may carry the policy settings validated for it (e.g. K, chosen on the
     # validation flow error as the paper does); explicit overrides win.
-    bundled = {}
-    policy_json = os.path.join(ckpt_dir, "policy.json")
-    if os.path.exists(policy_json):
-        with open(policy_json) as f:
-            bundled = {k: v for k, v in json.load(f).items() if not k.startswith("_")}
-        unknown = set(bundled) - {
-            "iterations",
-            "min_action",
-            "min_pick_separation",
-            "first_pass",
-            "search_angles",
-            "search_refine",
-            "search_hypotheses",
-            "search_score",
-            "search_top",
-            "search_place",
-            "shape_rounds",
-            "shape_max_deg",
-            "shape_sigma",
-            "shape_static",
-            "shape_guard",
-            "keep_identity",
-            "turns",
-            "flow_average",
-        }
-        if unknown:
-            raise ValueError(f"{policy_json}: unknown policy fields {sorted(unknown)}")
+    bundled = bundled_policy(ckpt_dir)
     overrides = {**bundled, **overrides}
     ransac = overrides.pop("ransac", RansacConfig(in_plane=True))
     cfg = PolicyConfig(

@@ -71,6 +71,10 @@ def bundle_run(
         )
     if (alignment_source != "val" or alignment_samples is not None) and not choose_alignment_too:
         raise ValueError("alignment_source and alignment_samples need choose_alignment_too")
+    if alignment_samples is not None and not (
+        isinstance(alignment_samples, int) and alignment_samples >= 1
+    ):
+        raise ValueError(f"alignment_samples must be an int >= 1, got {alignment_samples!r}")
     if alignment_samples is not None and alignment_source != "procedural":
         raise ValueError(
             "alignment_samples counts procedural folds (alignment_source='procedural')"
@@ -130,7 +134,11 @@ def bundle_run(
                         align_dir=align_dir,
                         flow_average=policy.get("flow_average", "none"),
                         source=alignment_source,
-                        samples=alignment_samples or PROCEDURAL_ALIGNMENT_SAMPLES,
+                        samples=(
+                            PROCEDURAL_ALIGNMENT_SAMPLES
+                            if alignment_samples is None
+                            else alignment_samples
+                        ),
                     )
                 )
             )
