@@ -351,10 +351,10 @@ def _cmd_data(args) -> None:
         args.seed, args.grid = dcfg.seed, dcfg.grid
         args.train, args.val, args.test = (dcfg.episodes[k] for k in ("train", "val", "test"))
         args.episodes_per_shard, args.depth_size = dcfg.episodes_per_shard, dcfg.depth_size
-        action = dcfg.action
+        action, sim = dcfg.action, dcfg.sim
         print(f"ffan data: {args.config} dataset at {args.out}", file=sys.stderr)
     else:
-        action = DataConfig().action
+        action, sim = DataConfig().action, {}
 
     if args.action == "validate":
         from ffan_jax.data.validate import validate_dataset
@@ -379,6 +379,7 @@ def _cmd_data(args) -> None:
         episodes_per_shard=args.episodes_per_shard,
         depth_size=args.depth_size,
         action=action,
+        sim=sim,
     )
     splits = tuple(args.splits.split(","))
     t0 = time.perf_counter()
@@ -446,6 +447,11 @@ def _cmd_train(args) -> None:
             f"no dataset at {cfg['data']['dir']}; run `make data` (or "
             "`make train`, which generates it first)"
         )
+    if needs_data:  # a dataset made by another simulator than today's is refused
+        from ffan_jax.data.generate import DataConfig, check_simulator
+
+        with open(os.path.join(cfg["data"]["dir"], "config.json")) as f:
+            check_simulator(cfg["data"]["dir"], DataConfig.from_json(json.load(f)))
     if not args.run_dir:  # linked from runs/NAME in the working directory
         _link(os.path.join("runs", cfg["name"]), run)
     out = {"run_dir": run}

@@ -47,6 +47,13 @@ def test_the_data_sections_action_keys_the_dataset_and_unknown_keys_are_refused(
     with pytest.raises(ValueError, match=r"unknown data.action keys \['corner'\]"):
         cache.data_config({**base, "action": {"corner": 0.5}})
     cache.data_config({**base, "dir": "cache", "train_shards": 2, "max_episode_step": 1})
+    # So does data.sim, the simulator's settings (ClothConfig overrides); none keeps the key.
+    stable = {**base, "sim": {"vertical_drag": 50.0}}
+    assert cache.dataset_dir(stable) != cache.dataset_dir(base)
+    assert cache.dataset_dir({**base, "sim": {}}) == cache.dataset_dir(base)
+    assert cache.data_config(stable).cloth_config().vertical_drag == 50.0
+    with pytest.raises(ValueError, match=r"unknown simulator settings \['drag'\]"):
+        cache.data_config({**base, "sim": {"drag": 50.0}})
 
 
 def test_a_cache_made_with_another_config_is_refused_naming_both_hashes(tmp_path):

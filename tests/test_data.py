@@ -1,6 +1,7 @@
 """Dataset generation, storage, loading, augmentation and validation (on a small 10 x 10 cloth)."""
 
 import glob
+import json
 import os
 import signal
 import subprocess
@@ -252,11 +253,57 @@ def test_an_action_whose_grasp_slipped_is_not_a_sample():
     from ffan_jax.data.generate import generate_episode
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
-    cfg = DataConfig(grid=12)
+    cfg = DataConfig(grid=12, sim={"grasp_max_force": 1e-4})  # the data config's simulator
+    assert cfg.cloth_config() == ClothConfig(grid=12, grasp_max_force=1e-4)
     timings = {}
-    sim = ClothSim(ClothConfig(grid=12, grasp_max_force=1e-4))
+    sim = ClothSim(cfg.cloth_config())
     rng = np.random.default_rng(0)
     assert generate_episode(sim, rng, cfg, 0, timings) == []
     n = np.random.default_rng(0).integers(cfg.action.min_actions, cfg.action.max_actions + 1)
     assert timings["slipped"] == n and timings.get("diverged", 0) == 0
+    sim.close()
+
+
+def test_the_data_config_names_its_simulator_and_a_dataset_of_another_is_refused(
+    small_dataset, tmp_path
+):
+    """DataConfig.sim holds ClothConfig overrides: they key their own cache directory (the
+    default's key is unchanged), and simulator.json records every simulator setting of a
+    dataset, so that one made by another simulator is refused, naming the setting."""
+    from ffan_jax.cache import config_hash
+    from ffan_jax.data.generate import check_simulator, generate_shard, simulator_record
+    from ffan_jax.sim.cloth import ClothConfig, ClothSim
+
+    drag = DataConfig(**{**SMALL.__dict__, "sim": {"vertical_drag": 50.0}})
+    assert "sim" not in SMALL.to_json() and drag.to_json()["sim"] == {"vertical_drag": 50.0}
+    assert config_hash(drag.to_json()) != config_hash(SMALL.to_json())
+    assert DataConfig.from_json(drag.to_json()) == drag
+    stable = DataConfig(sim={"table_solimp": [0.95, 0.99, 0.001]})  # JSON lists as tuples
+    assert stable.cloth_config().table_solimp == (0.95, 0.99, 0.001)
+    for bad, match in (({"grid": 12}, "grid"), ({"nofield": 1}, "nofield"), ([], "dict")):
+        with pytest.raises(ValueError, match=match):
+            DataConfig(sim=bad)
+    with pytest.raises(ValueError, match="vertical_drag"):
+        DataConfig(sim={"vertical_drag": -1.0})
+    # The generator wrote the record; a simulator with other settings is refused by name.
+    rec = json.load(open(os.path.join(small_dataset, "simulator.json")))
+    assert rec == simulator_record(SMALL) and rec["grid"] == 10 and rec["vertical_drag"] == 0.0
+    d = tmp_path / "other-sim"
+    d.mkdir()
+    for name in ("config.json", "train-00000.npz"):
+        (d / name).write_bytes(open(os.path.join(small_dataset, name), "rb").read())
+    (d / "simulator.json").write_text(json.dumps({**rec, "vertical_drag": 50.0}))
+    for call in (
+        lambda: generate(SMALL, str(d), workers=1),
+        lambda: check_simulator(str(d), SMALL),
+    ):
+        with pytest.raises(ValueError, match=r"other settings .*'vertical_drag': \(50.0, 0.0\)"):
+            call()
+    # A dataset from before the record gets one; a passed-in simulator must be the config's.
+    os.remove(d / "simulator.json")
+    check_simulator(str(d), SMALL)
+    assert json.load(open(d / "simulator.json")) == rec
+    sim = ClothSim(ClothConfig(grid=10, vertical_drag=50.0))
+    with pytest.raises(ValueError, match="not the one the data config asks for"):
+        generate_shard(SMALL, "train", 0, str(tmp_path), sim=sim)
     sim.close()

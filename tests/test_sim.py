@@ -301,7 +301,8 @@ def test_sweep_action_937_stays_within_3_mm_of_the_table():
 def test_sweep_action_937_stays_within_3_mm_with_the_stability_settings():
     sim, res = _replay_937(**STABILITY_OVERRIDES)
     sim.close()
-    assert list(res.grasped) == [618, 549] and not res.slipped.any()  # it pulls 0.05 N
+    # Its first arm pulls 0.052 N, above the settings' 0.05 N: that grasp lets go.
+    assert list(res.grasped) == [618, 549] and res.slipped.tolist() == [True, False]
     assert res.min_z >= -0.003, res.min_z
 
 
@@ -375,11 +376,11 @@ def test_table_solimp_takes_priority_on_the_table_only():
 def test_a_grasp_pulled_too_hard_slips():
     """Arms dragging two corners 1.2 m apart, beyond the cloth's 0.4 m diagonal: with a force
     limit both grasps let go (and the cloth is not stretched across the table); without one
-    they hold. A half fold pulls far less than the limit, so it never slips (from 12 x 12 up;
-    an 8 x 8 cloth's heavy vertices pull 0.12 N at the grasp)."""
+    they hold. A half fold pulls less than the stability settings' limit, so it never slips
+    (from 12 x 12 up, 0.037 N there; an 8 x 8 cloth's heavy vertices pull 0.12 N)."""
     g = 12
     pick = np.array([0, g * g - 1])
-    for limit in (0.1, np.inf):
+    for limit in (STABILITY_OVERRIDES["grasp_max_force"], np.inf):
         sim = ClothSim(ClothConfig(grid=g, grasp_max_force=limit))
         x = sim.positions()
         place = np.array([[-0.42, -0.42, 0.0], [0.42, 0.42, 0.0]])

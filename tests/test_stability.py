@@ -59,6 +59,45 @@ def test_depth_counts_count_completed_actions_by_how_deep_they_went():
     assert got["deepest_mm"] == [(3, -12.0), (4, -6.0), (1, -4.0), (6, -3.1), (0, -1.0)]
 
 
+def test_slipped_actions_are_counted_by_kind():
+    from ffan_jax.sim.stability import slipped_by_kind
+
+    rows = [
+        {"kind": "data", "slipped": 0},
+        {"kind": "uniform", "slipped": 2},
+        {"kind": "uniform", "slipped": 1},
+        {"kind": "data", "slipped": 1},
+        {"kind": "uniform", "slipped": 0},
+    ]
+    assert slipped_by_kind(rows) == {"data": 1, "uniform": 2}
+    assert slipped_by_kind([{"kind": "data"}]) == {"data": 0, "uniform": 0}  # older rows
+
+
+def test_a_sweep_action_is_rebuilt_and_replays_as_in_the_sweep():
+    """sweep_action(i) gives the state before the sweep's action i and that action (its task's
+    earlier actions rerun), so a deep action of a 2,000-action sweep replays in seconds."""
+    import numpy as np
+
+    from ffan_jax.sim.cloth import ClothConfig, ClothSim
+    from ffan_jax.sim.stability import CHUNK, sweep_action
+
+    over = {"vertical_drag": 50.0}
+    res = stability_sweep(3, grid=12, seed=3, workers=1, sim_overrides=over)
+    state, pick, place, kind, from_step = sweep_action(2, seed=3, grid=12, sim_overrides=over)
+    row = res["rows"][2]
+    assert (kind, from_step) == (row["kind"], row["from_step"]) == ("data", 2)
+    sim = ClothSim(ClothConfig(grid=12, **over))
+    sim.set_state(state)
+    got = sim.pick_and_place(pick, place)
+    assert got.min_z == row["min_z_during"] and sim.positions()[:, 2].min() == row["min_z"]
+    sim.close()
+    # Another task's action is its own task's: index CHUNK starts flat.
+    assert sweep_action(CHUNK, seed=3, grid=12)[4] == 0
+    with pytest.raises(ValueError, match="index"):
+        sweep_action(-1)
+    assert np.isfinite(state).all()
+
+
 @pytest.mark.slow
 def test_short_sweep_default_resolution():
     _check(stability_sweep(6, grid=25, workers=1, actions_per_episode=3), 6)
@@ -83,14 +122,14 @@ def test_thousand_random_actions_at_default_resolution():
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="known: 0 divergences and 0 invalid states, but 15 of the 2,000 actions (all uniform "
-    "drags; the deepest 5.1 mm) take a vertex more than 3 mm below the table at some step "
-    "(docs/simulator.md, Stability settings)",
+    reason="known: 0 divergences and 0 invalid states, but 7 of the 2,000 actions (six uniform "
+    "drags and one data-sampler action; the deepest 4.0 mm) take a vertex more than 3 mm below "
+    "the table at some step (docs/simulator.md, Stability settings)",
 )
 def test_two_thousand_random_actions_with_the_stability_settings():
     """Issue 15, item 1: under the stability settings, 2,000 random actions from another seed
     than the defaults' sweep: no divergence, no invalid state, and no vertex ever more than
-    3 mm below the table (docs/simulator.md, "Stability settings"). About 70 min on 2 cores."""
+    3 mm below the table (docs/simulator.md, "Stability settings"). About 65 min on 2 cores."""
     from ffan_jax.sim.cloth import STABILITY_OVERRIDES
 
     res = stability_sweep(2000, grid=25, seed=1, workers=2, sim_overrides=STABILITY_OVERRIDES)

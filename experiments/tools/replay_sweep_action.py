@@ -2,15 +2,23 @@
 setting overrides, and fold a half fold from flat at several grid sides with the same settings.
 Prints one line per override set: the replay's lowest vertex at any step, and where and when
 it was seen (phase, vertex, how many vertices lie on top of it, the fastest vertex's speed),
-its largest edge stretch (length / rest length) per phase, and the half folds' worst corner
-error.
+its largest edge stretch (length / rest length) per phase, which arms' grasps slipped
+(`ClothConfig.grasp_max_force`), and the half folds' worst corner error.
 Used for docs/simulator.md, "Known limits" (issue 15, item 1):
 
     python experiments/tools/replay_sweep_action.py
     python experiments/tools/replay_sweep_action.py --set grasp_solref=0.04,1.0 \
         --set grasp_solimp=0.9,0.95,0.001
 
+Any other sweep action: `--action N --seed S` replays action N of `ffan sim-sweep --seed S`
+(its state rebuilt by rerunning the actions before it in its task of 20), and `--stable`
+applies the stability settings (ffan_jax.sim.STABILITY_OVERRIDES, under the --set items) to
+the state's making and to the replay, as `ffan sim-sweep --stable` does:
+
+    python experiments/tools/replay_sweep_action.py --stable --seed 1 --action 1195 --grids ""
+
 Usage: replay_sweep_action.py [--set FIELD=V[,V...]]... [--grids 25,32,40]
+                              [--action N --seed S] [--stable]
 """
 
 import argparse
@@ -19,8 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ffan_jax.sim import STABILITY_OVERRIDES
 from ffan_jax.sim.bench import time_half_fold
 from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged, config_overrides
+from ffan_jax.sim.stability import sweep_action
 
 FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "data" / "sweep_action_937.npz"
 
@@ -35,14 +45,28 @@ def _overrides(items) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--set", action="append", default=[], dest="sets")
-    ap.add_argument("--grids", default="25,32,40")
+    ap.add_argument("--grids", default="25,32,40", help='half folds at these grids ("": none)')
+    ap.add_argument("--action", type=int, help="a sweep action's index (default: the fixture)")
+    ap.add_argument("--seed", type=int, default=0, help="the sweep's seed, with --action")
+    ap.add_argument("--stable", action="store_true", help="under the stability settings")
     args = ap.parse_args()
-    over = _overrides(args.sets)
+    over = {**(STABILITY_OVERRIDES if args.stable else {}), **_overrides(args.sets)}
     try:
-        grids = [int(x) for x in args.grids.split(",")]
+        grids = [int(x) for x in args.grids.split(",") if x.strip()]
     except ValueError:
         raise SystemExit(f"--grids wants comma-separated integers, got {args.grids!r}") from None
-    d = np.load(FIXTURE)
+    if args.action is None:
+        d = dict(np.load(FIXTURE))
+        where = {"fixture": FIXTURE.name}
+    else:
+        try:
+            state, pick, place, kind, from_step = sweep_action(
+                args.action, seed=args.seed, sim_overrides=over
+            )
+        except (TypeError, ValueError) as e:
+            raise SystemExit(str(e)) from None
+        d = {"grid": 25, "state": state, "pick": pick, "place": place}
+        where = {"seed": args.seed, "action": args.action, "kind": kind, "from_step": from_step}
     sim = ClothSim(ClothConfig(grid=int(d["grid"]), **over))
     sim.set_state(d["state"])
     e = sim.edges
@@ -73,12 +97,13 @@ def main() -> None:
         s = float((np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1) / rest).max())
         stretch[phase] = round(max(stretch.get(phase, 0.0), s), 2)
 
-    row = {"overrides": over}
+    row = {**where, "overrides": over}
     try:
         res = sim.pick_and_place(d["pick"], d["place"], on_step=on_step)
         p = sim.positions()
         row["replay"] = "ok"
         row["replay_min_z_mm"] = round(res.min_z * 1000, 2)
+        row["replay_slipped"] = res.slipped.tolist()  # which arms' grasps let go
         row["replay_final_stretch"] = round(
             float((np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1) / rest).max()), 2
         )

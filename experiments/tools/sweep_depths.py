@@ -1,6 +1,6 @@
 """How deep a saved stability sweep's completed actions went below the table at any physics
-step (`ffan_jax.sim.stability.depth_counts`), with its divergences, for sweeps saved before the
-summary had these counts.
+step (`ffan_jax.sim.stability.depth_counts`), with its divergences and the actions of each kind
+whose grasp slipped, for sweeps saved before the summary had these counts.
 
 Usage: python experiments/tools/sweep_depths.py results/stability.json [MORE.json ...]
 """
@@ -8,7 +8,7 @@ Usage: python experiments/tools/sweep_depths.py results/stability.json [MORE.jso
 import json
 import sys
 
-from ffan_jax.sim.stability import depth_counts
+from ffan_jax.sim.stability import depth_counts, slipped_by_kind
 
 
 def main(paths) -> int:
@@ -27,6 +27,7 @@ def main(paths) -> int:
                 "diverged": res.get("diverged"),
                 "diverged_at": [i for i, r in enumerate(rows) if r["status"] == "diverged"],
                 **depth_counts(rows),
+                "slipped_by_kind": slipped_by_kind(rows),
             }
         except (OSError, ValueError, KeyError, TypeError) as e:
             print(f"error: {path}: not a saved sweep ({e!r})", file=sys.stderr)

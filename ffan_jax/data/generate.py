@@ -39,10 +39,12 @@ __all__ = [
     "ActionConfig",
     "DataConfig",
     "SPLITS",
+    "check_simulator",
     "generate",
     "generate_shard",
     "sample_action",
     "shard_path",
+    "simulator_record",
 ]
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
@@ -72,9 +74,36 @@ class DataConfig:
     episodes_per_shard: int = 8
     depth_size: int = 0  # > 0 also stores top-down depth images of obs and goal (uint16, 0.01 mm)
     action: ActionConfig = ActionConfig()
+    # ClothConfig overrides for the simulator that makes the data (not the grid, which is
+    # `grid`), e.g. ffan_jax.sim.STABILITY_OVERRIDES. Part of the cache key when not empty.
+    sim: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if isinstance(self.sim, dict):  # JSON lists as tuples, as ClothConfig has them
+            sim = {k: tuple(v) if isinstance(v, list) else v for k, v in self.sim.items()}
+            object.__setattr__(self, "sim", sim)
+        self.cloth_config()  # an unknown or bad simulator setting is refused here
+
+    def cloth_config(self) -> ClothConfig:
+        """The simulator settings this dataset is made with."""
+        if not isinstance(self.sim, dict):
+            raise ValueError(f"sim must be a dict of ClothConfig fields, got {self.sim!r}")
+        names = {f.name for f in dataclasses.fields(ClothConfig)} - {"grid"}
+        bad = sorted(set(self.sim) - names)
+        if bad:
+            raise ValueError(
+                f"unknown simulator settings {bad} in the data config's sim (grid is the data "
+                f"config's own); ClothConfig fields: {sorted(names)}"
+            )
+        return ClothConfig(grid=self.grid, **self.sim)
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if not d["sim"]:
+            del d["sim"]  # the default simulator: the keys made before `sim` stay valid
+        else:
+            d["sim"] = {k: list(v) if isinstance(v, tuple) else v for k, v in d["sim"].items()}
+        return d
 
     @classmethod
     def from_json(cls, d: dict) -> DataConfig:
@@ -235,7 +264,9 @@ def generate_shard(
     n_shards = cfg.num_shards(split)
     if not 0 <= index < n_shards:
         raise ValueError(f"shard index {index} out of range [0, {n_shards}) for {split}")
-    sim = sim or ClothSim(ClothConfig(grid=cfg.grid))
+    if sim is not None and sim.cfg != cfg.cloth_config():
+        raise ValueError("the simulator passed in is not the one the data config asks for (sim)")
+    sim = sim or ClothSim(cfg.cloth_config())
     first = index * cfg.episodes_per_shard
     last = min(first + cfg.episodes_per_shard, cfg.episodes[split])
     timings: dict = {}
@@ -265,13 +296,59 @@ def _worker(args):
     cfg_json, split, index, out_dir = args
     cfg = DataConfig.from_json(cfg_json)
     global _SIM
-    if "_SIM" not in globals() or _SIM.cfg.grid != cfg.grid:
-        _SIM = ClothSim(ClothConfig(grid=cfg.grid))
+    if "_SIM" not in globals() or _SIM.cfg != cfg.cloth_config():
+        _SIM = ClothSim(cfg.cloth_config())
     return split, index, generate_shard(cfg, split, index, out_dir, sim=_SIM)
 
 
 def _config_path(out_dir: str) -> str:
     return os.path.join(out_dir, "config.json")
+
+
+def simulator_record(cfg: DataConfig) -> dict:
+    """Every simulator setting the dataset is made with (the resolved ClothConfig, defaults
+    included), the MuJoCo version and the simulator's revision (`SIM_REVISION`): kept as
+    simulator.json beside config.json, so that a dataset made by another simulator is refused
+    even where the config, and so the cache key, are the same (a changed ClothConfig default,
+    another MuJoCo, a change of the physics code)."""
+    import mujoco
+
+    from ffan_jax.sim.cloth import SIM_REVISION
+
+    rec = json.loads(json.dumps(dataclasses.asdict(cfg.cloth_config())))  # tuples as lists
+    rec["mujoco"] = mujoco.__version__
+    rec["sim_revision"] = SIM_REVISION
+    return rec
+
+
+def check_simulator(out_dir: str, cfg: DataConfig) -> None:
+    """Refuse a dataset whose simulator.json differs from this config's simulator, naming the
+    settings that differ. A dataset made before the record began (2026-12-22) gets one, as
+    if made by today's simulator: nothing in it can tell."""
+    path = os.path.join(out_dir, "simulator.json")
+    want = simulator_record(cfg)
+    if not os.path.exists(path):
+        tmp = f"{path}.tmp-{os.getpid()}"
+        try:
+            with open(tmp, "w") as f:
+                json.dump(want, f, indent=1, sort_keys=True)
+            os.replace(tmp, path)
+        except OSError:  # a read-only dataset made before the record: nothing to compare
+            pass
+        return
+    with open(path) as f:
+        have = json.load(f)
+    if have != want:
+        diff = {
+            k: (have.get(k), want.get(k))
+            for k in sorted(set(have) | set(want))
+            if have.get(k) != want.get(k)
+        }
+        raise ValueError(
+            f"{out_dir} was made by a simulator with other settings (made with, now): {diff} "
+            f"({path}); delete the dataset to regenerate it, or set the data config's sim "
+            "section to the settings it was made with"
+        )
 
 
 def _check_config(out_dir: str, cfg: DataConfig) -> None:
@@ -293,6 +370,7 @@ def _check_config(out_dir: str, cfg: DataConfig) -> None:
         with open(tmp, "w") as f:
             json.dump(cfg.to_json(), f, indent=1, sort_keys=True)
         os.replace(tmp, path)
+    check_simulator(out_dir, cfg)
 
 
 def pending_shards(

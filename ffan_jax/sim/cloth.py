@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 __all__ = [
+    "SIM_REVISION",
     "STABILITY_OVERRIDES",
     "ActionResult",
     "ClothConfig",
@@ -25,6 +26,11 @@ __all__ = [
     "config_overrides",
 ]
 
+# Bumped by every change of this module that moves a fold with the same settings: recorded
+# with the settings in each dataset's simulator.json (ffan_jax.data.generate), so a dataset made
+# by an older simulator is refused rather than reused.
+SIM_REVISION = 1
+
 # The settings of issue 15's stability fix (docs/simulator.md, "Stability settings"): vertical air
 # drag, a stiffer table contact and grasps that slip. Not the defaults yet: switching them
 # changes every fold, so the goal sets, the dataset, the bundled checkpoints and the README's
@@ -32,7 +38,7 @@ __all__ = [
 STABILITY_OVERRIDES = {
     "vertical_drag": 50.0,
     "table_solimp": (0.95, 0.99, 0.001),
-    "grasp_max_force": 0.1,
+    "grasp_max_force": 0.05,
 }
 
 
@@ -85,9 +91,10 @@ class ClothConfig:
     grasp_solref: tuple[float, float] = (0.016, 1.0)
     grasp_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)
     # N: a grasp pulled harder than this lets go (the cloth slips out of the gripper), as a
-    # pinch grasp does; inf = never. Folds pull with at most ~0.03 N (the cloth weighs
-    # 0.053 N; experiments/tools/grasp_forces.py); arms dragged apart beyond the cloth's size
-    # pull well over 0.1 N, stretching edges that whip the cloth into the table once released.
+    # pinch grasp does; inf = never. Folds pull with at most 0.037 N (a 12 x 12 half fold; the
+    # cloth weighs 0.053 N; experiments/tools/grasp_forces.py); arms dragged apart beyond the
+    # cloth's size pull 0.05-0.1 N and more, stretching edges that whip the cloth into the
+    # table once released. STABILITY_OVERRIDES sets 0.05 N.
     grasp_max_force: float = math.inf
     # Primitive (FFN protocol).
     lift_height: float = 0.075  # m above the table while carrying

@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-__all__ = ["stability_sweep"]
+__all__ = ["stability_sweep", "sweep_action"]
 
 
 def _uniform_action(rng, pos, workspace):
@@ -37,7 +37,9 @@ def _uniform_action(rng, pos, workspace):
     return pick, place
 
 
-def _run_chunk(args):
+def _run_chunk(args, stop_before: int | None = None):
+    """Run one task's actions; returns its rows. With stop_before=i, stops before action i
+    and returns (state before it, pick, place, kind, from_step) instead, to replay it."""
     grid, seed, count, per_episode, overrides = args
     from ffan_jax.data.generate import ActionConfig, sample_action
     from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged
@@ -59,6 +61,9 @@ def _run_chunk(args):
             pick, place = _uniform_action(rng, pos, 0.3)
         before = sim.get_state()
         from_step = since_reset
+        if i == stop_before:
+            sim.close()
+            return before, pick, place, kind, from_step
         t0 = time.perf_counter()
         status, reason = "ok", ""
         lowest = np.nan  # the lowest vertex at any physics step; known for completed actions
@@ -94,6 +99,30 @@ def _run_chunk(args):
 
 CHUNK = 20  # actions per task: each task starts flat with its own seed
 
+
+def sweep_action(
+    index: int,
+    *,
+    seed: int = 0,
+    grid: int = 25,
+    actions_per_episode: int = 5,
+    sim_overrides: dict | None = None,
+):
+    """The state before action `index` of `stability_sweep(seed=seed, ...)` with these
+    settings, and that action: (state, pick, place, kind, from_step). It reruns the actions
+    before it in its task (at most CHUNK - 1), so it takes seconds, not the whole sweep."""
+    if index < 0:
+        raise ValueError(f"index must be >= 0, got {index}")
+    task = (
+        grid,
+        seed * 100_000 + index // CHUNK,
+        CHUNK,
+        actions_per_episode,
+        dict(sim_overrides or {}),
+    )
+    return _run_chunk(task, stop_before=index % CHUNK)
+
+
 # How far below the table surface (m) a vertex may go at any physics step (issue 15's bound).
 DEPTH_LIMIT = 0.003
 
@@ -112,6 +141,15 @@ def depth_counts(rows: list[dict]) -> dict:
         "below_10mm_during": int((z[done] < -0.01).sum()),
         "deepest_mm": [(i, round(float(z[i]) * 1000, 1)) for i in order],
     }
+
+
+def slipped_by_kind(rows: list[dict]) -> dict:
+    """How many actions of each kind ("data", "uniform") had a grasp let go
+    (`ClothConfig.grasp_max_force`): a data action that slips is a sample the generator drops."""
+    out = {"data": 0, "uniform": 0}
+    for r in rows:
+        out[r["kind"]] = out.get(r["kind"], 0) + int(r.get("slipped", 0) > 0)
+    return out
 
 
 def stability_sweep(
@@ -167,6 +205,7 @@ def stability_sweep(
         "non_finite_states": sum(not r["finite"] for r in rows),
         "from_folded_state": sum(r["from_step"] > 0 for r in rows),
         "slipped_actions": sum(r["slipped"] > 0 for r in rows),
+        "slipped_by_kind": slipped_by_kind(rows),
         "min_z": min(r["min_z"] for r in rows),
         # The lowest vertex at any physics step of any completed action, in m (NaN if none
         # completed); min_z above is the lowest after an action.
