@@ -7,6 +7,9 @@ replays exactly the same actions from exactly the same states. Per lever it prin
   folded state, on one core;
 - `ratio_vs_default`: its total seconds against the median of the default runs (the first and
   the last lever, both the defaults, measured in the same run);
+- `physics_share`: the part of those seconds spent inside `mujoco.mj_step`; the rest is the
+  primitive's Python control, the most that `mujoco.rollout` for the settle phase or several
+  episodes per process could save;
 - `steps`, `settle_steps`: physics steps taken; `slipped_actions`: actions in which a grasp
   let go (`ClothConfig.grasp_max_force`);
 - `state_mm_median` / `state_mm_max`: mean vertex distance of each action's end state from the
@@ -61,12 +64,15 @@ class _LeverSim(ClothSim):
             setattr(self.model.opt, k, v)
         self._iterations = int(self.model.opt.iterations)
         self._settle_iterations = settle_iterations
+        self.physics_seconds = 0.0  # wall seconds inside mj_step
 
     def _step(self, where):
         if self._settle_iterations is not None:
             settle = where == "settle"
             self.model.opt.iterations = self._settle_iterations if settle else self._iterations
+        t0 = time.perf_counter()
         super()._step(where)
+        self.physics_seconds += time.perf_counter() - t0
 
 
 SELF = 'selfcollide="auto"'
@@ -137,6 +143,9 @@ def _measure(name, lever, cases, reference):
         slipped += int(res.slipped.any())
         ends.append(sim.positions())
     row.update(seconds_first=round(secs["first"], 2), seconds_later=round(secs["later"], 2))
+    # The rest is the primitive's Python control (gripper targets, guards, grasp forces): what
+    # mujoco.rollout or several episodes per process could at most save.
+    row["physics_share"] = round(sim.physics_seconds / (secs["first"] + secs["later"]), 4)
     row.update(steps=steps, settle_steps=settle, slipped_actions=slipped)
     if reference is not None:
         d = [
