@@ -93,8 +93,8 @@ class ClothConfig:
     # N: a grasp pulled harder than this lets go (the cloth slips out of the gripper), as a
     # pinch grasp does; inf = never. Folds pull with at most 0.037 N (a 12 x 12 half fold; the
     # cloth weighs 0.053 N; experiments/tools/grasp_forces.py); arms dragged apart beyond the
-    # cloth's size pull 0.05-0.1 N and more, stretching edges that whip the cloth into the
-    # table once released. STABILITY_OVERRIDES sets 0.05 N.
+    # cloth's size pull harder (the stability sweep's action 937: 0.052 N), stretching edges
+    # that whip the cloth into the table once released. STABILITY_OVERRIDES sets 0.05 N.
     grasp_max_force: float = math.inf
     # Primitive (FFN protocol).
     lift_height: float = 0.075  # m above the table while carrying
