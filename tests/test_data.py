@@ -299,6 +299,12 @@ def test_the_data_config_names_its_simulator_and_a_dataset_of_another_is_refused
     ):
         with pytest.raises(ValueError, match=r"other settings .*'vertical_drag': \(50.0, 0.0\)"):
             call()
+    # A setting added to ClothConfig since the record is not a difference at its default only.
+    (d / "simulator.json").write_text(json.dumps({k: v for k, v in rec.items() if k != "mass"}))
+    check_simulator(str(d), SMALL)
+    heavy = DataConfig(**{**SMALL.__dict__, "sim": {"mass": 0.01}})
+    with pytest.raises(ValueError, match=r"'mass': \(None, 0.01\)"):
+        check_simulator(str(d), heavy)
     # A dataset from before the record gets one; a passed-in simulator must be the config's.
     os.remove(d / "simulator.json")
     check_simulator(str(d), SMALL)

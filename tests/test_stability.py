@@ -93,8 +93,9 @@ def test_a_sweep_action_is_rebuilt_and_replays_as_in_the_sweep():
     sim.close()
     # Another task's action is its own task's: index CHUNK starts flat.
     assert sweep_action(CHUNK, seed=3, grid=12)[4] == 0
-    with pytest.raises(ValueError, match="index"):
-        sweep_action(-1)
+    for bad in (-1, 2.0, True):
+        with pytest.raises(ValueError, match="index"):
+            sweep_action(bad)
     assert np.isfinite(state).all()
 
 

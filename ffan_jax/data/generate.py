@@ -297,6 +297,8 @@ def _worker(args):
     cfg = DataConfig.from_json(cfg_json)
     global _SIM
     if "_SIM" not in globals() or _SIM.cfg != cfg.cloth_config():
+        if "_SIM" in globals():
+            _SIM.close()
         _SIM = ClothSim(cfg.cloth_config())
     return split, index, generate_shard(cfg, split, index, out_dir, sim=_SIM)
 
@@ -338,12 +340,16 @@ def check_simulator(out_dir: str, cfg: DataConfig) -> None:
         return
     with open(path) as f:
         have = json.load(f)
-    if have != want:
-        diff = {
-            k: (have.get(k), want.get(k))
-            for k in sorted(set(have) | set(want))
-            if have.get(k) != want.get(k)
-        }
+    # A setting added to ClothConfig after the dataset was made is missing from its record;
+    # at its default it is the simulator the dataset was made with (a new setting's default
+    # keeps the old behaviour; a change of behaviour bumps SIM_REVISION instead).
+    default = simulator_record(DataConfig(grid=cfg.grid))
+    diff = {
+        k: (have.get(k), want.get(k))
+        for k in sorted(set(have) | set(want))
+        if have.get(k) != want.get(k) and not (k not in have and want.get(k) == default.get(k))
+    }
+    if diff:
         raise ValueError(
             f"{out_dir} was made by a simulator with other settings (made with, now): {diff} "
             f"({path}); delete the dataset to regenerate it, or set the data config's sim "

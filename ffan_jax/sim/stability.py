@@ -111,8 +111,8 @@ def sweep_action(
     """The state before action `index` of `stability_sweep(seed=seed, ...)` with these
     settings, and that action: (state, pick, place, kind, from_step). It reruns the actions
     before it in its task (at most CHUNK - 1), so it takes seconds, not the whole sweep."""
-    if index < 0:
-        raise ValueError(f"index must be >= 0, got {index}")
+    if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
+        raise ValueError(f"index must be an integer >= 0, got {index!r}")
     task = (
         grid,
         seed * 100_000 + index // CHUNK,
