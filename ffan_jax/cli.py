@@ -594,12 +594,21 @@ def _sim_overrides(args) -> dict:
 def _cmd_sim_sweep(args) -> None:
     from tqdm import tqdm
 
-    from ffan_jax.sim.stability import stability_sweep
+    from ffan_jax.cache import config_hash, ffan_home
+    from ffan_jax.sim.stability import stability_sweep, sweep_key
 
     if args.actions < 1:
         raise ValueError(f"--actions must be >= 1, got {args.actions}")
     overrides = _sim_overrides(args)
     workers = args.workers or os.cpu_count() or 1
+    shards = args.shards
+    if shards == "cache":
+        key = sweep_key(grid=args.grid, seed=args.seed, sim_overrides=overrides)
+        shards = os.path.join(ffan_home(), "sweeps", f"sweep-{config_hash(key)}")
+    elif shards == "none":
+        shards = None
+    if shards is not None:
+        print(f"sim-sweep: task shards in {shards} (rerun to resume)", file=sys.stderr)
     with tqdm(total=args.actions, desc="sim-sweep", unit="action", file=sys.stderr) as bar:
         res = stability_sweep(
             args.actions,
@@ -608,6 +617,7 @@ def _cmd_sim_sweep(args) -> None:
             workers=workers,
             progress=bar.update,
             sim_overrides=overrides,
+            shard_dir=shards,
         )
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
@@ -983,6 +993,14 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--seed", type=int, default=0)
     sw.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     sw.add_argument("--out", default="results/stability.json", help="summary and per-action rows")
+    sw.add_argument(
+        "--shards",
+        default="cache",
+        metavar="DIR",
+        help="where each finished task's rows are kept, so that a rerun resumes: 'cache' (the "
+        "default) is FFAN_HOME/sweeps/sweep-HASH, keyed by the seed, grid and simulator "
+        "settings; 'none' keeps nothing",
+    )
     sw.add_argument(
         "--set",
         action="append",

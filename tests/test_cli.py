@@ -133,3 +133,22 @@ def test_stable_applies_the_stability_settings_and_set_overrides_them():
         assert _sim_overrides(parser.parse_args([*cmd, "--stable"])) == STABILITY_OVERRIDES
         got = _sim_overrides(parser.parse_args([*cmd, "--stable", "--set", "vertical_drag=20"]))
         assert got == {**STABILITY_OVERRIDES, "vertical_drag": 20.0}
+
+
+def test_sim_sweep_keeps_its_tasks_in_the_cache_and_a_rerun_resumes(tmp_path, monkeypatch, capsys):
+    import json
+
+    monkeypatch.setenv("FFAN_HOME", str(tmp_path / "home"))
+    out = str(tmp_path / "sweep.json")
+    args = ["sim-sweep", "--actions", "1", "--grid", "8", "--workers", "1", "--out", out]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert f"task shards in {tmp_path / 'home' / 'sweeps'}/sweep-" in err
+    assert json.loads(open(out).read())["resumed_tasks"] == 0
+    assert main(args) == 0 and json.loads(open(out).read())["resumed_tasks"] == 1
+    assert main([*args, "--shards", "none"]) == 0
+    assert json.loads(open(out).read())["resumed_tasks"] == 0
+    # A shard directory of another sweep is refused with the two hashes, nothing overwritten.
+    shards = err.split("task shards in ")[1].split(" ")[0]
+    assert main([*args, "--shards", shards, "--seed", "3"]) == 2
+    assert "holds a sweep with other settings" in capsys.readouterr().err

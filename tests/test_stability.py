@@ -137,3 +137,53 @@ def test_two_thousand_random_actions_with_the_stability_settings():
     _check(res, 2000)
     assert res["invalid"] == 0, res["invalid_reasons"]
     assert res["below_3mm_during"] == 0, res["deepest_mm"]
+
+
+def test_a_sweep_keeps_its_tasks_in_shards_and_resumes_from_them(tmp_path, monkeypatch):
+    """With a shard directory each finished task is kept, so a stopped sweep resumes: a rerun
+    reads the tasks already there instead of running them, a longer sweep of the same seed
+    reuses the shorter one's tasks, a torn shard is rerun, and a directory made for other
+    settings is refused naming both hashes."""
+    import json
+    import os
+
+    from ffan_jax.sim import stability
+    from ffan_jax.sim.stability import CHUNK, stability_sweep
+
+    shards = str(tmp_path / "sweep")
+    first = stability_sweep(2, grid=8, seed=5, workers=1, shard_dir=shards)
+    assert first["resumed_tasks"] == 0
+    assert sorted(os.listdir(shards)) == ["sweep.json", "task-00000-2.json"]
+    with open(os.path.join(shards, "sweep.json")) as f:
+        key = json.load(f)
+    assert key["seed"] == 5 and key["chunk"] == CHUNK and key["simulator"]["grid"] == 8
+    ran = []
+    real = stability._run_chunk
+    monkeypatch.setattr(stability, "_run_chunk", lambda t: ran.append(t) or real(t))
+    again = stability_sweep(2, grid=8, seed=5, workers=1, shard_dir=shards)
+    assert ran == [] and again["resumed_tasks"] == 1
+    assert again["rows"] == first["rows"]  # read back exactly, seconds included
+    # A torn shard (a stop while writing cannot leave one, but a disk can) is rerun.
+    with open(os.path.join(shards, "task-00000-2.json"), "w") as f:
+        f.write('[{"kind"')
+    torn = stability_sweep(2, grid=8, seed=5, workers=1, shard_dir=shards)
+    assert len(ran) == 1 and torn["resumed_tasks"] == 0
+    assert [r["min_z_during"] for r in torn["rows"]] == [r["min_z_during"] for r in first["rows"]]
+    # A longer sweep of the same seed reuses the shorter one's whole tasks (tasks of 2 here).
+    monkeypatch.setattr(stability, "CHUNK", 2)
+    short = str(tmp_path / "short")
+    stability_sweep(2, grid=8, seed=5, workers=1, shard_dir=short)
+    ran.clear()
+    longer = stability_sweep(4, grid=8, seed=5, workers=1, shard_dir=short)
+    assert longer["resumed_tasks"] == 1 and len(ran) == 1 and ran[0][1] == 5 * 100_000 + 1
+
+    def untimed(rows):
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+
+    assert untimed(longer["rows"][:2]) == untimed(first["rows"])  # task 0: the same draw
+    monkeypatch.setattr(stability, "CHUNK", CHUNK)
+    # Another simulator setting is another sweep.
+    with pytest.raises(ValueError, match=r"other settings \(hash \w{12}, this sweep's \w{12}"):
+        stability_sweep(2, grid=8, seed=5, shard_dir=shards, sim_overrides={"vertical_drag": 5.0})
+    with pytest.raises(ValueError, match="seed"):
+        stability_sweep(2, grid=8, seed=6, shard_dir=shards)

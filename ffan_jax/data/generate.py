@@ -308,19 +308,14 @@ def _config_path(out_dir: str) -> str:
 
 
 def simulator_record(cfg: DataConfig) -> dict:
-    """Every simulator setting the dataset is made with (the resolved ClothConfig, defaults
-    included), the MuJoCo version and the simulator's revision (`SIM_REVISION`): kept as
+    """Every simulator setting the dataset is made with (`ffan_jax.sim.simulator_record` of the
+    resolved ClothConfig: its fields, the MuJoCo version and SIM_REVISION): kept as
     simulator.json beside config.json, so that a dataset made by another simulator is refused
     even where the config, and so the cache key, are the same (a changed ClothConfig default,
     another MuJoCo, a change of the physics code)."""
-    import mujoco
+    from ffan_jax.sim.cloth import simulator_record as record
 
-    from ffan_jax.sim.cloth import SIM_REVISION
-
-    rec = json.loads(json.dumps(dataclasses.asdict(cfg.cloth_config())))  # tuples as lists
-    rec["mujoco"] = mujoco.__version__
-    rec["sim_revision"] = SIM_REVISION
-    return rec
+    return record(cfg.cloth_config())
 
 
 def check_simulator(out_dir: str, cfg: DataConfig) -> None:

@@ -8,6 +8,7 @@ from ffan_jax.sim.cloth import (
     ClothSim,
     SimulationDiverged,
     build_mjcf,
+    simulator_record,
 )
 from ffan_jax.sim.folds import corner_indices, diagonal_fold_action, half_fold_action
 
@@ -22,4 +23,5 @@ __all__ = [
     "corner_indices",
     "diagonal_fold_action",
     "half_fold_action",
+    "simulator_record",
 ]

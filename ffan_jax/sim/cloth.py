@@ -24,6 +24,7 @@ __all__ = [
     "ClothSim",
     "SimulationDiverged",
     "config_overrides",
+    "simulator_record",
 ]
 
 # Bumped by every change of this module that moves a fold with the same settings: recorded
@@ -702,3 +703,16 @@ class Camera:
     def pixel_size_at_table(self) -> float:
         """Metres per pixel on the table plane."""
         return float(self.world_from_cam[2, 3] / self.K[0, 0])
+
+
+def simulator_record(cfg: ClothConfig) -> dict:
+    """Every setting of this simulator (the ClothConfig's fields, defaults included, tuples as
+    lists), the MuJoCo version and SIM_REVISION, as JSON-ready values: what a dataset's
+    simulator.json and a stability sweep's key record, so that the output of another
+    simulator is refused rather than reused."""
+    import json
+
+    rec = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    rec["mujoco"] = mujoco.__version__
+    rec["sim_revision"] = SIM_REVISION
+    return rec

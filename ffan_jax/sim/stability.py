@@ -12,17 +12,22 @@ Every action ends in one of three statuses, never silently:
   cloth through the table). The episode then restarts from flat;
 - `invalid`, with the primitive's `ValueError` (e.g. both arms on one vertex).
 
-`ffan sim-sweep` runs it over worker processes; the slow test suite runs 1,000 actions.
+`ffan sim-sweep` runs it over worker processes; the slow test suite runs 1,000 actions. With a
+`shard_dir` (the CLI's default: `FFAN_HOME/sweeps/sweep-HASH`, keyed by the sweep's settings and
+simulator) each task's rows are written as it finishes, so a stopped sweep resumes where it
+stopped and a longer sweep of the same seed reuses a shorter one's tasks.
 """
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
+import os
 import time
 
 import numpy as np
 
-__all__ = ["stability_sweep", "sweep_action"]
+__all__ = ["stability_sweep", "sweep_action", "sweep_key"]
 
 
 def _uniform_action(rng, pos, workspace):
@@ -100,6 +105,11 @@ def _run_chunk(args, stop_before: int | None = None):
 CHUNK = 20  # actions per task: each task starts flat with its own seed
 
 
+def _indexed_chunk(item):
+    i, task = item
+    return i, _run_chunk(task)
+
+
 def sweep_action(
     index: int,
     *,
@@ -152,6 +162,61 @@ def slipped_by_kind(rows: list[dict]) -> dict:
     return out
 
 
+def sweep_key(
+    *, grid: int = 25, seed: int = 0, actions_per_episode: int = 5, sim_overrides=None
+) -> dict:
+    """What a sweep's tasks depend on: its seed, grid, episode length, task size (CHUNK) and
+    every simulator setting (the resolved ClothConfig, the MuJoCo version, SIM_REVISION). Not
+    the number of actions: task i is the same in every sweep long enough to have it."""
+    from ffan_jax.sim.cloth import ClothConfig, simulator_record
+
+    cloth = ClothConfig(grid=grid, **dict(sim_overrides or {}))
+    return {
+        "seed": seed,
+        "grid": grid,
+        "actions_per_episode": actions_per_episode,
+        "chunk": CHUNK,
+        "simulator": simulator_record(cloth),
+    }
+
+
+def _open_shards(shard_dir: str, key: dict) -> None:
+    """Create shard_dir with the sweep's key, or refuse one made for another sweep."""
+    from ffan_jax.cache import config_hash
+
+    os.makedirs(shard_dir, exist_ok=True)
+    path = os.path.join(shard_dir, "sweep.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            have = json.load(f)
+        if have != key:
+            diff = sorted(k for k in set(have) | set(key) if have.get(k) != key.get(k))
+            raise ValueError(
+                f"{shard_dir} holds a sweep with other settings (hash {config_hash(have)}, this "
+                f"sweep's {config_hash(key)}; they differ in {diff}); give another shard "
+                "directory or delete it"
+            )
+        return
+    _write_json(path, key)
+
+
+def _write_json(path: str, obj) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f)
+    os.replace(tmp, path)  # atomic: a stopped sweep leaves whole shards or none
+
+
+def _load_shard(path: str, n: int):
+    """A task's rows, or None when the shard is missing or not whole (then the task reruns)."""
+    try:
+        with open(path) as f:
+            rows = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return rows if isinstance(rows, list) and len(rows) == n else None
+
+
 def stability_sweep(
     actions: int = 1000,
     *,
@@ -161,6 +226,7 @@ def stability_sweep(
     actions_per_episode: int = 5,
     progress=None,
     sim_overrides: dict | None = None,
+    shard_dir: str | None = None,
 ) -> dict:
     """Run the sweep; returns a summary with per-action rows under "rows". `sim_overrides`:
     `ClothConfig` fields other than the grid, to measure a simulator setting on the sweep
@@ -168,6 +234,9 @@ def stability_sweep(
 
     The actions are cut into tasks of CHUNK, each with its own seed, so the result does not
     depend on the number of workers. progress(n) is called as each task's n actions finish.
+    With `shard_dir`, each task's rows are kept there as task-I-N.json when it finishes and
+    tasks already there are read instead of rerun (`resumed_tasks` in the summary); a
+    directory made for another sweep (`sweep_key`) is refused, naming both hashes.
     """
     if actions < 1:
         raise ValueError(f"actions must be >= 1, got {actions}")
@@ -178,20 +247,37 @@ def stability_sweep(
     tasks = [
         (grid, seed * 100_000 + i, n, actions_per_episode, overrides) for i, n in enumerate(sizes)
     ]
-    workers = max(1, min(workers, len(tasks)))
     t0 = time.perf_counter()
-    parts = []
+    parts: list = [None] * len(tasks)
+    paths = [None] * len(tasks)
+    if shard_dir is not None:
+        key = sweep_key(
+            grid=grid, seed=seed, actions_per_episode=actions_per_episode, sim_overrides=overrides
+        )
+        _open_shards(shard_dir, key)
+        for i, n in enumerate(sizes):
+            paths[i] = os.path.join(shard_dir, f"task-{i:05d}-{n}.json")
+            parts[i] = _load_shard(paths[i], n)
+            if parts[i] is not None and progress is not None:
+                progress(n)
+    resumed = sum(p is not None for p in parts)
+    todo = [i for i, p in enumerate(parts) if p is None]
+
+    def done(i, rows):
+        parts[i] = rows
+        if paths[i] is not None:
+            _write_json(paths[i], rows)
+        if progress is not None:
+            progress(len(rows))
+
+    workers = max(1, min(workers, len(todo)))
     if workers == 1:
-        for t in tasks:
-            parts.append(_run_chunk(t))
-            if progress is not None:
-                progress(len(parts[-1]))
+        for i in todo:
+            done(i, _run_chunk(tasks[i]))
     else:
         with mp.get_context("spawn").Pool(workers) as pool:
-            for part in pool.imap(_run_chunk, tasks):
-                parts.append(part)
-                if progress is not None:
-                    progress(len(part))
+            for i, rows in pool.imap_unordered(_indexed_chunk, [(i, tasks[i]) for i in todo]):
+                done(i, rows)
     rows = [r for p in parts for r in p]
     statuses = [r["status"] for r in rows]
     return {
@@ -215,7 +301,8 @@ def stability_sweep(
         "max_z": max(r["max_z"] for r in rows),
         **depth_counts(rows),
         "median_action_seconds": float(np.median([r["seconds"] for r in rows])),
-        "wall_seconds": time.perf_counter() - t0,
+        "wall_seconds": time.perf_counter() - t0,  # this call's (resumed tasks cost nothing)
+        "resumed_tasks": resumed,
         "diverged_reasons": sorted({r["reason"] for r in rows if r["status"] == "diverged"}),
         "invalid_reasons": sorted({r["reason"] for r in rows if r["status"] == "invalid"}),
         "rows": rows,
