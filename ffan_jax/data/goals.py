@@ -24,7 +24,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ffan_jax.data.shards import ShardError, read_shard, write_shard
-from ffan_jax.sim.cloth import ClothConfig, ClothSim
+from ffan_jax.sim.cloth import ClothConfig, ClothSim, simulator_record
 
 __all__ = [
     "GOAL_SETS",
@@ -319,7 +319,8 @@ def build_goal_sets(
     with open(os.path.join(out_dir, "config.json"), "w") as f:
         json.dump(
             {
-                "cloth": dataclasses.asdict(cfg),
+                # Every simulator setting, the MuJoCo version and SIM_REVISION.
+                "cloth": simulator_record(cfg),
                 "rotation_ranges_deg": ROTATION_RANGES,
                 "rotation_seeds": ROTATION_SEEDS,
                 "max_translation_m": MAX_TRANSLATION,
