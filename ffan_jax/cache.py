@@ -23,6 +23,7 @@ import os
 __all__ = [
     "CACHE",
     "config_hash",
+    "differing_keys",
     "dataset_dir",
     "ffan_home",
     "locate_data_dir",
@@ -45,6 +46,12 @@ def config_hash(config) -> str:
     """12 hex digits of the SHA-256 of the config's canonical JSON (sorted keys)."""
     text = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def differing_keys(have: dict, want: dict) -> list[str]:
+    """The top-level keys whose values differ between two recorded configs (or that only one
+    has), sorted: what a refusal to reuse a cached directory names."""
+    return sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
 
 
 # Keys of an experiment's `data` section that are not the generator's: where the data is, and

@@ -187,3 +187,9 @@ def test_a_sweep_keeps_its_tasks_in_shards_and_resumes_from_them(tmp_path, monke
         stability_sweep(2, grid=8, seed=5, shard_dir=shards, sim_overrides={"vertical_drag": 5.0})
     with pytest.raises(ValueError, match="seed"):
         stability_sweep(2, grid=8, seed=6, shard_dir=shards)
+    # A torn key is named, and nothing in the directory is touched.
+    with open(os.path.join(shards, "sweep.json"), "w") as f:
+        f.write('{"seed"')
+    with pytest.raises(ValueError, match=r"sweep.json is not a sweep's key"):
+        stability_sweep(2, grid=8, seed=5, shard_dir=shards)
+    assert os.path.exists(os.path.join(shards, "task-00000-2.json"))

@@ -15,7 +15,7 @@ Every action ends in one of three statuses, never silently:
 `ffan sim-sweep` runs it over worker processes; the slow test suite runs 1,000 actions. With a
 `shard_dir` (the CLI's default: `FFAN_HOME/sweeps/sweep-HASH`, keyed by the sweep's settings and
 simulator) each task's rows are written as it finishes, so a stopped sweep resumes where it
-stopped and a longer sweep of the same seed reuses a shorter one's tasks.
+stopped and a longer sweep of the same seed reuses a shorter one's whole tasks.
 """
 
 from __future__ import annotations
@@ -182,15 +182,20 @@ def sweep_key(
 
 def _open_shards(shard_dir: str, key: dict) -> None:
     """Create shard_dir with the sweep's key, or refuse one made for another sweep."""
-    from ffan_jax.cache import config_hash
+    from ffan_jax.cache import config_hash, differing_keys
 
     os.makedirs(shard_dir, exist_ok=True)
     path = os.path.join(shard_dir, "sweep.json")
     if os.path.exists(path):
-        with open(path) as f:
-            have = json.load(f)
+        try:
+            with open(path) as f:
+                have = json.load(f)
+        except ValueError as e:
+            raise ValueError(
+                f"{path} is not a sweep's key ({e}); delete {shard_dir} to start the sweep over"
+            ) from None
         if have != key:
-            diff = sorted(k for k in set(have) | set(key) if have.get(k) != key.get(k))
+            diff = differing_keys(have, key) if isinstance(have, dict) else ["(not a dict)"]
             raise ValueError(
                 f"{shard_dir} holds a sweep with other settings (hash {config_hash(have)}, this "
                 f"sweep's {config_hash(key)}; they differ in {diff}); give another shard "

@@ -27,7 +27,7 @@ import orbax.checkpoint as ocp
 from flax import nnx
 from jax.sharding import Mesh
 
-from ffan_jax.cache import config_hash
+from ffan_jax.cache import config_hash, differing_keys
 from ffan_jax.data.loader import augment_goal, batch_graph, load_split
 from ffan_jax.data.procedural import ProceduralConfig, procedural_config, procedural_samples
 from ffan_jax.models import create_model
@@ -401,7 +401,7 @@ def _check_and_write_run_config(run_dir: str, cfg: dict, stage: str, resume: boo
         with open(path) as f:
             have = json.load(f)
         if have != want:
-            diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+            diff = differing_keys(have, want)
             raise ValueError(
                 f"{path} was written by a different config (hash {config_hash(have)}, this "
                 f"config's is {config_hash(want)}; differs in {diff}); use another run "
@@ -481,7 +481,7 @@ def reuse_stage(src: str, cfg: dict, run_dir: str, stage: str) -> int:
     with open(path) as f:
         have = json.load(f)
     want = _stage_config(cfg, stage)
-    diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+    diff = differing_keys(have, want)
     same = _same_stage_config(have, want)
     # Another dataset of the same grid, for a stage whose parameters cannot depend on it.
     other_data = (
