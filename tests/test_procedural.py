@@ -15,6 +15,7 @@ from ffan_jax.data.procedural import (
     noise_strain_bound,
     procedural_batch,
     procedural_config,
+    procedural_pick_samples,
     procedural_samples,
 )
 from ffan_jax.eval.metrics import aligned_distance
@@ -126,6 +127,57 @@ def test_side_and_corner_folds(cloth, kind):
         assert (corners == 1).all()
 
 
+def _picks(flat, cfg, b=32, seed=0):
+    keys = jax.random.split(jax.random.PRNGKey(seed), b)
+    return tuple(np.asarray(x) for x in procedural_pick_samples(keys, jnp.asarray(flat), GRID, cfg))
+
+
+def test_pick_samples_are_one_fold_with_the_grasp_that_makes_it(cloth):
+    flat, _ = cloth
+    cfg = ProceduralConfig(fraction=(0.1, 0.6), corner_fraction=(0.1, 0.6))
+    keys = jax.random.split(jax.random.PRNGKey(5), 64)
+    obs, goal, pv, arms = (np.asarray(x) for x in procedural_pick_samples(keys, flat, GRID, cfg))
+    # The same observation and goal as a one-fold procedural sample of the same key.
+    one = dataclasses.replace(cfg, goal_folds=(1.0, 0.0, 0.0))
+    o1, g1 = procedural_samples(keys, jnp.asarray(flat), GRID, one)
+    np.testing.assert_array_equal(obs, np.asarray(o1))
+    np.testing.assert_array_equal(goal, np.asarray(g1))
+    assert pv.dtype == np.int32 and pv.shape == arms.shape == (64, 2)
+    np.testing.assert_array_equal(arms, pv >= 0)
+    assert arms[:, 0].all() and 0 < arms[:, 1].sum() < 64
+    flow = np.linalg.norm(goal[..., :2] - obs[..., :2], axis=-1)  # (B, N)
+    b = np.arange(64)
+    # Pick 1 moves with the fold, and no vertex moves much farther than it (the tip is the
+    # deepest vertex past the line; a reflection moves a vertex by twice its depth, and the
+    # smooth noise by a few mm).
+    assert (flow[b, pv[:, 0]] > 0.01).all()
+    assert (flow[b, pv[:, 0]] >= flow.max(1) - 0.01).all()
+    # Pick 2, where there is one, moves at least half as far and lies 8 cm or more away.
+    two = arms[:, 1]
+    assert (flow[two, pv[two, 1]] >= 0.5 * flow[two, pv[two, 0]] - 0.005).all()
+    sep = np.linalg.norm(obs[two, pv[two, 0], :2] - obs[two, pv[two, 1], :2], axis=-1)
+    assert (sep >= 0.08 - 0.005).all()
+
+
+@pytest.mark.parametrize("kind", ["side", "corner"])
+def test_pick_samples_grasp_a_side_by_its_corners_and_a_corner_fold_by_its_corner(cloth, kind):
+    flat, _ = cloth
+    weights = (0, 0, 1) if kind == "side" else (0, 1, 0)
+    cfg = dataclasses.replace(
+        SINGLE, fold_types=weights, jitter_deg=0.0, corner_fraction=(0.1, 0.4)
+    )
+    _, _, pv, arms = _picks(flat, cfg)
+    corners = {0, GRID - 1, GRID * (GRID - 1), GRID * GRID - 1}
+    if kind == "side":
+        assert arms.all()
+        assert all(int(a) in corners and int(c) in corners for a, c in pv)
+        i, j = np.divmod(pv, GRID)
+        assert ((i[:, 0] == i[:, 1]) | (j[:, 0] == j[:, 1])).all()  # the two ends of one side
+    else:
+        assert not arms[:, 1].any()
+        assert all(int(a) in corners for a in pv[:, 0])
+
+
 def test_rotated_goals_keep_their_shape(cloth):
     flat, _ = cloth
     cfg = ProceduralConfig(rotate_fraction=1.0)
@@ -164,6 +216,8 @@ def test_samples_inside_jit(cloth):
         ("noise", float("nan")),
         ("obs_folds", (0.0, 0.0, 0.0)),
         ("fold_types", (1.0, -1.0, 1.0)),
+        ("pick_band", -0.01),
+        ("pick_separation", float("inf")),
     ],
 )
 def test_bad_config_raises(field, value):

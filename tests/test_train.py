@@ -15,6 +15,8 @@ from ffan_jax.train.config import apply_overrides, load_config
 from ffan_jax.train.losses import flow_loss, pick_loss_permutation_min
 from ffan_jax.train.trainer import (
     _graph_arrays,
+    _procedural_pick_mix,
+    flat_cloth,
     load_trained,
     make_picknet_step,
     train_stage,
@@ -128,6 +130,44 @@ def test_turn_scenes_turns_each_sample_rigidly_about_its_own_centroid():
     for bad in (-1.0, float("nan"), 200.0, "90"):
         with pytest.raises(ValueError, match="scene_turn_deg"):
             make_picknet_step(None, None, {"picknet": {"scene_turn_deg": bad}}, None)
+
+
+def test_picknet_procedural_samples_replace_the_marked_ones_and_train(cfg, tmp_path):
+    from ffan_jax.data.procedural import ProceduralConfig, procedural_pick_samples
+
+    grid, b = 10, 4
+    flat = flat_cloth(grid)
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.uniform(-0.1, 0.1, (b, grid * grid, 3)), jnp.float32)
+    batch = {
+        "obs": obs,
+        "goal": obs + 0.01,
+        "flow": jnp.full_like(obs, 0.01),
+        "pick_vertex": jnp.array([[1, 2]] * b, jnp.int32),
+        "arms": jnp.ones((b, 2), bool),
+        "procedural": jnp.array([1.0, 0.0, 1.0, 0.0]),
+    }
+    keys = jax.random.split(jax.random.PRNGKey(3), b)
+    gen = ProceduralConfig()
+    out = _procedural_pick_mix(batch, keys, flat, grid, gen)
+    p_obs, p_goal, p_pick, p_arms = procedural_pick_samples(
+        jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys), flat, grid, gen
+    )
+    for i in (0, 2):  # replaced: a procedural fold with its grasp
+        np.testing.assert_array_equal(out["obs"][i], p_obs[i])
+        np.testing.assert_array_equal(out["pick_vertex"][i], p_pick[i])
+        np.testing.assert_array_equal(out["arms"][i], p_arms[i])
+        np.testing.assert_allclose(out["flow"][i], p_goal[i] - p_obs[i])
+    for i in (1, 3):  # kept as they were
+        for k in ("obs", "goal", "flow", "pick_vertex", "arms"):
+            np.testing.assert_array_equal(out[k][i], batch[k][i])
+    with pytest.raises(ValueError, match="flat cloth"):
+        make_picknet_step(None, None, {"picknet": {"procedural": {"fraction": 0.5}}}, None)
+    # A PickNet stage with half its samples procedural trains (on ground-truth flow) and logs.
+    c = apply_overrides(cfg, ["picknet.flow_input=gt"])
+    c["picknet"]["procedural"] = {"fraction": 0.5, "pretrain_steps": 5}
+    pv = train_stage(c, str(tmp_path / "pp"), "picknet", progress=False)
+    assert np.isfinite(pv["loss"]) and 0 <= pv["pick1_accuracy"] <= 1
 
 
 def test_train_resume_and_round_trip(cfg, tmp_path):

@@ -3,8 +3,13 @@ is trained and validated on) and with the ground-truth flow instead: how much of
 error is the flow's. The accuracy is the trainer's: the argmax within 2 cm of a true pick.
 
 Usage: python experiments/tools/pick_flow_input.py CKPT [--split val] [--by-step] [DATA_DIR]
+       python experiments/tools/pick_flow_input.py CKPT --procedural 400 [--by-step]
 (--by-step: one more row per episode step, 0 being the action from the flat cloth.)
 (CKPT holds flownet/ and picknet/; DATA_DIR defaults to the default config's cached dataset.)
+(--procedural N: N single procedural folds of the 25 x 25 cloth with the grasps that make
+them, `procedural_pick_samples` with the default config's fold range and a fixed key, in
+place of a dataset split; with --by-step, step 0 is a fold of the flat cloth and step 1 a fold
+of a folded one.)
 """
 
 import argparse
@@ -20,15 +25,34 @@ from ffan_jax.models.picknet import picknet1_features
 from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
 
+def _procedural(n: int, grid: int = 25):
+    """n single procedural folds with their grasps (the default config's fold range)."""
+    from ffan_jax.data.procedural import procedural_config, procedural_pick_samples
+    from ffan_jax.train.config import load_config
+    from ffan_jax.train.trainer import flat_cloth
+
+    gen = load_config("default")["flownet"]["procedural"]["generator"]
+    flat = flat_cloth(grid)
+    keys = jax.random.split(jax.random.PRNGKey(2026), n)
+    obs, goal, pv, _ = (
+        np.asarray(x) for x in procedural_pick_samples(keys, flat, grid, procedural_config(gen))
+    )
+    steps = (np.abs(obs - flat[None]).max(axis=(1, 2)) > 0).astype(int)  # 0: from flat
+    return obs, goal, goal - obs, pv, steps, grid
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ckpt")
     ap.add_argument("data_dir", nargs="?", default=None)
     ap.add_argument("--split", default="val")
     ap.add_argument("--by-step", action="store_true", help="also a row per episode step")
+    ap.add_argument("--procedural", type=int, default=0, metavar="N", help="N procedural folds")
     args = ap.parse_args()
     data_dir = args.data_dir
-    if data_dir is None:
+    if args.procedural:
+        pass
+    elif data_dir is None:
         from ffan_jax import cache
         from ffan_jax.train.config import load_config
 
@@ -38,12 +62,17 @@ def main() -> None:
             raise SystemExit(f"error: {args.ckpt} has no {stage}/ (a bundle from `ffan bundle`)")
     flownet, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
     picknets, _ = load_trained(os.path.join(args.ckpt, "picknet"), "picknet")
-    ds = load_split(data_dir, args.split)
-    obs, goal, flow, pv = (
-        np.asarray(ds.arrays[k], np.float32 if k != "pick_vertex" else np.int32)
-        for k in ("obs", "goal", "flow", "pick_vertex")
-    )
-    graph = batch_graph(obs[:1], flat_cloth_edges(ds.grid))
+    if args.procedural:
+        obs, goal, flow, pv, steps, grid = _procedural(args.procedural)
+        split = "procedural"
+    else:
+        ds = load_split(data_dir, args.split)
+        obs, goal, flow, pv = (
+            np.asarray(ds.arrays[k], np.float32 if k != "pick_vertex" else np.int32)
+            for k in ("obs", "goal", "flow", "pick_vertex")
+        )
+        steps, grid, split = np.asarray(ds.arrays["step"]), ds.grid, args.split
+    graph = batch_graph(obs[:1], flat_cloth_edges(grid))
 
     @jax.jit
     def picks(o, g, f_gt):
@@ -59,12 +88,11 @@ def main() -> None:
         p = np.asarray(picks(obs[i], goal[i], flow[i]))
         true = obs[i][pv[i][pv[i] >= 0]]  # (arms, 3)
         hit[i] = np.linalg.norm(p[:, None] - true[None], axis=-1).min(-1) < 0.02
-    steps = np.asarray(ds.arrays["step"])
     groups = [("all", np.ones(len(obs), bool))]
     if args.by_step:
         groups += [(int(s), steps == s) for s in np.unique(steps)]
     for name, m in groups:
-        row = {"split": args.split}
+        row = {"split": split}
         if name != "all":
             row["step"] = name
         n = int(m.sum())

@@ -54,6 +54,7 @@ __all__ = [
     "noise_strain_bound",
     "procedural_batch",
     "procedural_config",
+    "procedural_pick_samples",
     "procedural_samples",
 ]
 
@@ -85,6 +86,11 @@ class ProceduralConfig:
     max_translation: float = 0.02  # m, goal translation (rotated goals)
     pair_angle_deg: float = 0.0  # rotate obs and goal together by up to this
     pair_translation: float = 0.0  # m, and translate them together by up to this
+    # The grasp of a fold (`procedural_pick_samples`): pick 2 is sought among the flap's
+    # vertices this close to the tip's depth (or a quarter of it, if more), and used when at
+    # least `pick_separation` from pick 1 (the data generator's minimum arm separation).
+    pick_band: float = 0.045  # m
+    pick_separation: float = 0.08  # m
 
     def __post_init__(self):
         for name, n in (("obs_folds", 3), ("goal_folds", 3), ("fold_types", 3)):
@@ -110,6 +116,8 @@ class ProceduralConfig:
             "max_translation",
             "pair_angle_deg",
             "pair_translation",
+            "pick_band",
+            "pick_separation",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
@@ -175,13 +183,20 @@ def _cells(xy, cells: int, extent: float):
 
 
 def _fold(key, x, centre, cfg: ProceduralConfig):
+    return _fold_with_flap(key, x, centre, cfg)[0]
+
+
+def _fold_with_flap(key, x, centre, cfg: ProceduralConfig):
     """Fold state x (N, 3) once along a random line. Corner and side folds are relative to
     the table axes, which are the flat cloth's sides (folds do not rotate the cloth).
 
     The folded vertices land upside down on what lies under them: z' = h_static(landing) +
     layer_gap + (h_moved(origin) - z), with h the top height of the static / moved vertices
     in a coarse height map (`_HEIGHT_CELLS` cells over the table), and nothing under a
-    landing point meaning the table."""
+    landing point meaning the table.
+
+    Returns the folded state, the flap (N,) bool (the vertices that moved), each vertex's
+    depth past the fold line (N,) (> 0 on the flap) and the line's unit normal (2,)."""
     u = jax.random.uniform(key, (5,))  # one draw for all of a fold's choices
     kind = _categorical(u[0], cfg.fold_types)
     quarter = jnp.floor(4.0 * u[1]) * (jnp.pi / 2)
@@ -206,7 +221,7 @@ def _fold(key, x, centre, cfg: ProceduralConfig):
     under = jnp.where(jnp.isfinite(under), under, cfg.settled_z - cfg.layer_gap)
     crease = cfg.crease_height * u[4] * jnp.exp(-d / cfg.crease_width)
     z_new = jnp.where(moved, under + cfg.layer_gap + (h_moved[cell_o] - z) + crease, z)
-    return jnp.concatenate([xy, z_new[:, None]], axis=-1)
+    return jnp.concatenate([xy, z_new[:, None]], axis=-1), moved, d, nrm
 
 
 # The height map of `_fold`: 2.5 cm cells over +-0.3 m.
@@ -246,8 +261,10 @@ def _noise(key, flat, grid: int, cfg: ProceduralConfig):
     return wave.reshape(grid * grid, 3)
 
 
-def _sample(key, flat, grid: int, cfg: ProceduralConfig):
-    """One sample: obs, goal (N, 3), not yet rotated apart."""
+def _sample(key, flat, grid: int, cfg: ProceduralConfig, picks: bool = False):
+    """One sample: obs, goal (N, 3), not yet rotated apart. With `picks`, the goal is one fold
+    of the observation and the sample also has that fold's grasp (`_flap_picks`): pick_vertex
+    (2,) int32 (-1 for no second arm) and arms (2,) bool."""
     ko, kn1, kn2, kno, kng, kp = jax.random.split(key, 6)
     flat_xy = flat[:, :2]
     settled = flat.at[:, 2].set(cfg.settled_z)
@@ -259,7 +276,14 @@ def _sample(key, flat, grid: int, cfg: ProceduralConfig):
     scale_o = jax.random.uniform(kn1, ())
     obs_noisy = obs_state + scale_o * _noise(jax.random.fold_in(kn1, 1), flat, grid, cfg)
     obs = jnp.where(n_obs > 0, obs_noisy, flat)
-    goal_state = _folds(kng, obs_state, centre, n_goal, 3, cfg)
+    if picks:
+        # _folds' first fold, alone.
+        goal_state, flap, depth, nrm = _fold_with_flap(
+            jax.random.fold_in(kng, 0), obs_state, centre, cfg
+        )
+        pick_vertex = _flap_picks(obs_state, flap, depth, nrm, cfg)
+    else:
+        goal_state = _folds(kng, obs_state, centre, n_goal, 3, cfg)
     scale_g = jax.random.uniform(kn2, ())
     goal = goal_state + scale_g * _noise(jax.random.fold_in(kn2, 1), flat, grid, cfg)
     # The whole pair placed elsewhere on the table.
@@ -268,7 +292,33 @@ def _sample(key, flat, grid: int, cfg: ProceduralConfig):
     pt = cfg.pair_translation * jax.random.uniform(k2, (2,), minval=-1.0, maxval=1.0)
     obs = _rotate_xy(obs, pa, centre, pt)
     goal = _rotate_xy(goal, pa, centre, pt)
+    if picks:
+        return obs, goal, pick_vertex, pick_vertex >= 0
     return obs, goal
+
+
+def _flap_picks(x, flap, depth, nrm, cfg: ProceduralConfig):
+    """The grasp that makes a fold (2,) int32: pick 1 is the flap's tip, its vertex deepest
+    past the line (the top layer where layers lie stacked, the end of the edge where the edge
+    is parallel to the line); pick 2 is, among the flap's vertices at least half as deep as
+    the tip and within max(`pick_band`, a quarter of its depth) of it, the one farthest from
+    the tip along the line, kept (two arms) when it lies at least `pick_separation` from
+    pick 1 and -1 (one arm) otherwise. So a corner fold takes its corner, a side fold the
+    side's two corners, and a long oblique flap its outer edge's two ends."""
+    tangent = jnp.stack([-nrm[1], nrm[0]])
+    t = x[:, :2] @ tangent
+    mid = jnp.sum(jnp.where(flap, t, 0.0)) / jnp.maximum(jnp.sum(flap), 1)
+    # Ties (a side parallel to the line) go to the end of the edge: 1 mm per metre from the
+    # flap's middle, far below a grid cell's depth.
+    tip_score = jnp.where(flap, depth + x[:, 2] + 1e-3 * jnp.abs(t - mid), -jnp.inf)
+    v1 = jnp.argmax(tip_score)
+    dmax = depth[v1]
+    band = flap & (depth >= jnp.maximum(dmax - jnp.maximum(cfg.pick_band, 0.25 * dmax), 0.5 * dmax))
+    along = jnp.abs(t - t[v1])
+    # Ties along the line (a band several rows deep) go to the deepest row.
+    v2 = jnp.argmax(jnp.where(band, along + x[:, 2] + 0.1 * depth, -jnp.inf))
+    two = jnp.linalg.norm(x[v2, :2] - x[v1, :2]) >= cfg.pick_separation
+    return jnp.stack([v1, jnp.where(two, v2, -1)]).astype(jnp.int32)
 
 
 def procedural_batch(key, flat, *, batch_size: int, grid: int, cfg: ProceduralConfig):
@@ -294,7 +344,18 @@ def procedural_batch(key, flat, *, batch_size: int, grid: int, cfg: ProceduralCo
 def procedural_samples(keys, flat, grid: int, cfg: ProceduralConfig):
     """One unrotated sample per key: keys (B, 2) -> obs, goal (B, N, 3). For a train step
     that draws one key per sample and rotates goals itself (`augment_goal`)."""
+    flat = jnp.asarray(flat, jnp.float32)
     return jax.vmap(lambda k: _sample(k, flat, grid, cfg))(keys)
+
+
+def procedural_pick_samples(keys, flat, grid: int, cfg: ProceduralConfig):
+    """One single-fold sample per key with the grasp that makes it, for PickNet: keys (B, 2)
+    -> obs, goal (B, N, 3), pick_vertex (B, 2) int32 (-1: no second arm), arms (B, 2) bool.
+    The observation is drawn as for `procedural_samples` (flat, or after 1-2 folds) and the
+    goal is exactly one more fold of it, so the sample is one pick-and-place action;
+    `goal_folds` and the goal rotation do not apply."""
+    flat = jnp.asarray(flat, jnp.float32)
+    return jax.vmap(lambda k: _sample(k, flat, grid, cfg, picks=True))(keys)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4))

@@ -29,7 +29,12 @@ from jax.sharding import Mesh
 
 from ffan_jax.cache import config_hash, differing_keys
 from ffan_jax.data.loader import augment_goal, batch_graph, load_split
-from ffan_jax.data.procedural import ProceduralConfig, procedural_config, procedural_samples
+from ffan_jax.data.procedural import (
+    ProceduralConfig,
+    procedural_config,
+    procedural_pick_samples,
+    procedural_samples,
+)
 from ffan_jax.models import create_model
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.policy import _turn
@@ -114,6 +119,23 @@ def _procedural_mix(batch, keys, flat, grid: int, pcfg: ProceduralConfig):
     goal = jnp.where(sel, p_goal, batch["goal"])
     pick_vertex = jnp.where(use[:, None], -1, batch["pick_vertex"])
     return {**batch, "obs": obs, "goal": goal, "flow": goal - obs, "pick_vertex": pick_vertex}
+
+
+def _procedural_pick_mix(batch, keys, flat, grid: int, pcfg: ProceduralConfig):
+    """PickNet's `_procedural_mix`: each sample whose batch["procedural"] is 1 becomes a fresh
+    single procedural fold with the grasp that makes it (`procedural_pick_samples`)."""
+    pkeys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
+    p_obs, p_goal, p_pick, p_arms = procedural_pick_samples(pkeys, jnp.asarray(flat), grid, pcfg)
+    use = batch["procedural"] > 0  # (B,)
+    sel = use[:, None, None]
+    obs = jnp.where(sel, p_obs, batch["obs"])
+    goal = jnp.where(sel, p_goal, batch["goal"])
+    pick_vertex = jnp.where(use[:, None], p_pick, batch["pick_vertex"])
+    arms = jnp.where(use[:, None], p_arms, batch["arms"])
+    out = {**batch, "obs": obs, "goal": goal, "pick_vertex": pick_vertex, "arms": arms}
+    if "flow" in batch:
+        out["flow"] = jnp.where(sel, p_goal - p_obs, batch["flow"])
+    return out
 
 
 def procedural_only(fcfg: dict) -> bool:
@@ -250,13 +272,27 @@ def turn_scenes(batch: dict, keys: jax.Array, max_angle_deg: float) -> dict:
 
 
 def make_picknet_step(
-    graphdef, tx, cfg: dict, flow_fn: Callable | None, mesh: Mesh | None = None
+    graphdef,
+    tx,
+    cfg: dict,
+    flow_fn: Callable | None,
+    mesh: Mesh | None = None,
+    flat: np.ndarray | None = None,
+    grid: int | None = None,
 ) -> Callable:
-    """flow_fn(graph, obs, goal) -> flow (frozen FlowNet), or None to train on ground truth."""
+    """flow_fn(graph, obs, goal) -> flow (frozen FlowNet), or None to train on ground truth.
+
+    With picknet.procedural in the config, `flat` is the simulator's flat grid x grid cloth
+    and each training batch carries "procedural" (B,): 1 where the sample is to be a single
+    procedural fold with its grasp, drawn in the step (`_procedural_pick_mix`). Validation
+    stays on the dataset's samples."""
     pcfg = cfg["picknet"]
     turn = pcfg.get("scene_turn_deg", 0.0)
     if not (isinstance(turn, (int, float)) and 0.0 <= turn <= 180.0):
         raise ValueError(f"picknet.scene_turn_deg must be a number in [0, 180], got {turn!r}")
+    gen = procedural_config(pcfg["procedural"].get("generator")) if pcfg.get("procedural") else None
+    if gen is not None and (flat is None or grid is None):
+        raise ValueError("picknet.procedural needs the flat cloth and its grid (flat=, grid=)")
 
     def forward(params, graph, batch):
         nets = nnx.merge(graphdef, params)
@@ -276,6 +312,8 @@ def make_picknet_step(
         return l1, l2a, l2b, flow
 
     def loss_fn(params, graph, batch, keys=None):
+        if keys is not None and gen is not None:
+            batch = _procedural_pick_mix(batch, keys, flat, grid, gen)
         if keys is not None and turn > 0.0:
             batch = turn_scenes(batch, keys, turn)
         l1, l2a, l2b, _ = forward(params, graph, batch)
@@ -683,7 +721,7 @@ def train_stage(
         {"graph": batch_graph(np.zeros((local_bs, train.num_vertices, 3), np.float32), train.edges)}
     )
     flat = None
-    if stage in FLOWNET_STAGES and scfg.get("procedural"):
+    if stage in (*FLOWNET_STAGES, "picknet") and scfg.get("procedural"):
         flat = flat_cloth(grid)  # a NumPy constant of the step (not a sharded argument)
     if stage in FFAN_FLOWNETS:
         step_fn = make_flownet_step(graphdef, tx, cfg, grid, mesh, flat, stage)
@@ -713,7 +751,7 @@ def train_stage(
         elif scfg["flow_input"] != "gt":
             raise ValueError(f"flow_input must be 'predicted' or 'gt', got {scfg['flow_input']}")
         if stage == "picknet":
-            step_fn, eval_fn = make_picknet_step(graphdef, tx, cfg, flow_fn, mesh)
+            step_fn, eval_fn = make_picknet_step(graphdef, tx, cfg, flow_fn, mesh, flat, grid)
         else:
             step_fn, eval_fn = make_ffn_picknet_fns(
                 graphdef, tx, cfg, grid, cloth_spacing(grid), flow_fn, mesh
