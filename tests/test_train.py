@@ -168,6 +168,11 @@ def test_picknet_procedural_samples_replace_the_marked_ones_and_train(cfg, tmp_p
     c["picknet"]["procedural"] = {"fraction": 0.5, "pretrain_steps": 5}
     pv = train_stage(c, str(tmp_path / "pp"), "picknet", progress=False)
     assert np.isfinite(pv["loss"]) and 0 <= pv["pick1_accuracy"] <= 1
+    # FFN's PickNet has no procedural samples: asking for them is an error, not ignored.
+    c["ffn_picknet"]["procedural"] = {"fraction": 0.5}
+    with pytest.raises(ValueError, match="ffn_picknet.procedural is not supported"):
+        train_stage(c, str(tmp_path / "fp"), "ffn_picknet", progress=False)
+    assert not (tmp_path / "fp").exists()  # refused before the run directory is written
 
 
 def test_train_resume_and_round_trip(cfg, tmp_path):

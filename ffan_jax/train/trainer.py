@@ -696,6 +696,11 @@ def train_stage(
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; choose from {list(STAGES)}")
     scfg = cfg[stage]
+    if stage == "ffn_picknet" and scfg.get("procedural"):
+        raise ValueError(
+            "ffn_picknet.procedural is not supported: procedural pick samples train FFAN's "
+            "PickNet (picknet.procedural) only"
+        )
     _check_run_config(run_dir, cfg, stage, resume)
     if stage in FLOWNET_STAGES and procedural_only(scfg):
         # Every sample is drawn in the step: no dataset needed (the validation split is used
