@@ -239,6 +239,13 @@ def test_bad_inputs_raise(cloth):
         procedural_batch(key, flat[:100], **kw)
     with pytest.raises(ValueError, match="batch_size"):
         procedural_batch(key, flat, batch_size=0, grid=GRID, cfg=ProceduralConfig())
+    keys = jax.random.split(key, 2)  # the pick samples refuse the same inputs
+    with pytest.raises(ValueError, match="NaN"):
+        procedural_pick_samples(keys, bad, GRID, ProceduralConfig())
+    with pytest.raises(ValueError, match="grid"):
+        procedural_pick_samples(keys, flat[:100], GRID, ProceduralConfig())
+    with pytest.raises(TypeError, match="ProceduralConfig"):
+        procedural_pick_samples(keys, flat, GRID, {"fraction": (0.1, 0.5)})
     with pytest.raises(ValueError, match="unknown procedural field"):
         procedural_config({"fractions": [0.1, 0.5]})
     assert procedural_config({"fraction": [0.2, 0.4]}).fraction == (0.2, 0.4)

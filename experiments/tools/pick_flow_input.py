@@ -49,10 +49,10 @@ def main() -> None:
     ap.add_argument("--by-step", action="store_true", help="also a row per episode step")
     ap.add_argument("--procedural", type=int, default=0, metavar="N", help="N procedural folds")
     args = ap.parse_args()
+    if args.procedural < 0 or (args.procedural and args.data_dir is not None):
+        raise SystemExit("error: --procedural takes N >= 1 folds, in place of DATA_DIR")
     data_dir = args.data_dir
-    if args.procedural:
-        pass
-    elif data_dir is None:
+    if not args.procedural and data_dir is None:
         from ffan_jax import cache
         from ffan_jax.train.config import load_config
 

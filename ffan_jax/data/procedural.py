@@ -321,6 +321,18 @@ def _flap_picks(x, flap, depth, nrm, cfg: ProceduralConfig):
     return jnp.stack([v1, jnp.where(two, v2, -1)]).astype(jnp.int32)
 
 
+def _check_inputs(flat, grid: int, cfg) -> None:
+    """The flat cloth (`check_flat`), its vertex count against the grid, and the config's type:
+    ValueError / TypeError, eagerly (shapes are static under jit too)."""
+    check_flat(flat)
+    if jnp.shape(flat)[0] != grid * grid:
+        raise ValueError(
+            f"flat cloth has {jnp.shape(flat)[0]} vertices, not grid^2 = {grid * grid}"
+        )
+    if not isinstance(cfg, ProceduralConfig):
+        raise TypeError(f"cfg must be a ProceduralConfig, got {type(cfg).__name__}")
+
+
 def procedural_batch(key, flat, *, batch_size: int, grid: int, cfg: ProceduralConfig):
     """`batch_size` procedural samples from the flat cloth (N, 3) of a grid x grid mesh.
 
@@ -329,15 +341,9 @@ def procedural_batch(key, flat, *, batch_size: int, grid: int, cfg: ProceduralCo
     flat cloth is skipped, as a traced value cannot be inspected). A fixed key gives a fixed
     batch.
     """
-    check_flat(flat)
-    if jnp.shape(flat)[0] != grid * grid:
-        raise ValueError(
-            f"flat cloth has {jnp.shape(flat)[0]} vertices, not grid^2 = {grid * grid}"
-        )
+    _check_inputs(flat, grid, cfg)
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
-    if not isinstance(cfg, ProceduralConfig):
-        raise TypeError(f"cfg must be a ProceduralConfig, got {type(cfg).__name__}")
     return _batch(key, jnp.asarray(flat, jnp.float32), batch_size, grid, cfg)
 
 
@@ -353,7 +359,9 @@ def procedural_pick_samples(keys, flat, grid: int, cfg: ProceduralConfig):
     -> obs, goal (B, N, 3), pick_vertex (B, 2) int32 (-1: no second arm), arms (B, 2) bool.
     The observation is drawn as for `procedural_samples` (flat, or after 1-2 folds) and the
     goal is exactly one more fold of it, so the sample is one pick-and-place action;
-    `goal_folds` and the goal rotation do not apply."""
+    `goal_folds` and the goal rotation do not apply. Bad inputs raise as `procedural_batch`'s
+    do (the NaN check is skipped under an outer jit)."""
+    _check_inputs(flat, grid, cfg)
     flat = jnp.asarray(flat, jnp.float32)
     return jax.vmap(lambda k: _sample(k, flat, grid, cfg, picks=True))(keys)
 
