@@ -110,7 +110,7 @@ train-ffn: setup
 
 # The FFN variant offered FFAN's data (checkpoints/ffn_procedural, paper method ffn-procedural):
 # FFN's FlowNet on make train's procedural folds, its PickNet on make train's cached dataset
-# (generated here when missing). About 75 min on 2 cores.
+# (generated here when missing). About 36 min on 2 cores once the dataset is cached.
 train-ffn-procedural: setup
 	$(BIN)/ffan data generate --config default
 	$(BIN)/ffan train --config ffn_procedural --resume --host-devices 2

@@ -21,7 +21,8 @@ A lever that fails (an XML the schema refuses, a diverged action) prints its err
     python experiments/tools/data_levers.py --episodes 3
 
 The levers are model patches (XML attributes, `mjOption` fields, solver iterations after the
-release) and the settle fields of `ClothConfig`; none of them is a setting of the package.
+release) and `ClothConfig` fields (the settle criterion, the gripper speed, the stability
+settings); none of the patches is a setting of the package.
 """
 
 from __future__ import annotations
@@ -98,8 +99,14 @@ LEVERS = {
     "settle iterations 40": {"settle_iterations": 40},
     "settle speed 0.1 m/s": {"cfg": {"settle_speed": 0.1}},
     "settle min steps 5": {"cfg": {"settle_min_steps": 5}},
+    # The primitive's gripper speed (FFN's protocol: 5 mm per step, 0.5 m/s): fewer steps in the
+    # lift, carry and lower phases, if the cloth follows as well.
+    "gripper speed 0.75 m/s": {"cfg": {"speed": 0.75}},
+    "gripper speed 1 m/s": {"cfg": {"speed": 1.0}},
     # Issue 15 item 1's fix (vertical drag, a stiffer table, grasps that slip): its speed.
     "stability settings": {"cfg": dict(STABILITY_OVERRIDES)},
+    "stability settings + gripper speed 0.75 m/s": {"cfg": {**STABILITY_OVERRIDES, "speed": 0.75}},
+    "stability settings + gripper speed 1 m/s": {"cfg": {**STABILITY_OVERRIDES, "speed": 1.0}},
     "default again": {},
 }
 
