@@ -20,6 +20,8 @@ SEARCH_SCORES = ("inliers", "shape", "chamfer", "shape-chamfer")
 
 
 def _cmd_bench(args) -> None:
+    if (args.sets or args.stable) and args.what not in ("sim", "data"):
+        raise ValueError(f"--set and --stable apply to bench sim and bench data, not {args.what}")
     if args.what == "sim":
         from tqdm import tqdm
 
@@ -118,7 +120,9 @@ def _cmd_bench(args) -> None:
     elif args.what == "data":
         from ffan_jax.data.bench import bench_data
 
-        row = bench_data(episodes=args.episodes, workers=args.workers)
+        row = bench_data(
+            episodes=args.episodes, workers=args.workers, sim_overrides=_sim_overrides(args)
+        )
         print(
             json.dumps(row)
             if args.json
@@ -679,13 +683,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         dest="sets",
         metavar="FIELD=V[,V...]",
-        help="sim: a ClothConfig override for the folds measured, e.g. --set solref=0.02,0.7",
+        help="sim, data: a ClothConfig override for the folds or the data measured, e.g. --set "
+        "solref=0.02,0.7 (data: the defaults are measured beside it)",
     )
     b.add_argument(
         "--stable",
         action="store_true",
-        help="sim: fold under issue 15's stability settings (ffan_jax.sim.STABILITY_OVERRIDES: "
-        "vertical drag, a stiffer table, grasps that slip); --set items override them",
+        help="sim, data: fold or make the data under issue 15's stability settings "
+        "(ffan_jax.sim.STABILITY_OVERRIDES: vertical drag, a stiffer table, grasps that slip); "
+        "--set items override them",
     )
     b.add_argument("--no-reference", action="store_true", help="skip the reference/peer")
     b.add_argument(

@@ -135,6 +135,42 @@ def test_stable_applies_the_stability_settings_and_set_overrides_them():
         assert got == {**STABILITY_OVERRIDES, "vertical_drag": 20.0}
 
 
+def test_bench_data_measures_a_lever_against_the_defaults_in_the_same_call(monkeypatch, capsys):
+    import json
+
+    from ffan_jax.data import bench
+    from ffan_jax.sim import STABILITY_OVERRIDES
+
+    seen = []
+
+    def fake_run(cfg, workers):  # records what each generator run was asked to do
+        seen.append((dict(cfg.sim), workers))
+        fast = bool(cfg.sim)
+        return {"samples": 10, "wall": 5.0 if fast else 10.0, "bytes": 1000}
+
+    monkeypatch.setattr(bench, "_run", fake_run)
+    assert main(["bench", "data", "--json", "--episodes", "2", "--workers", "2"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert seen == [({}, 2), ({}, 1)] and "ratio_vs_defaults" not in row
+    seen.clear()
+    args = ["bench", "data", "--json", "--episodes", "2", "--workers", "2", "--stable"]
+    assert main([*args, "--set", "speed=1.0"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    lever = {**STABILITY_OVERRIDES, "speed": 1.0}
+    assert seen == [(lever, 2), (lever, 1), ({}, 2)]  # the defaults on as many workers
+    assert row["ratio_vs_defaults"] == pytest.approx(2.0)
+    assert row["sim"]["speed"] == 1.0 and row["defaults_samples_per_second"] == 1.0
+
+
+def test_bench_refuses_a_simulator_override_it_would_ignore_or_does_not_know(capsys):
+    assert main(["bench", "procedural", "--set", "speed=1.0"]) == 2
+    assert "--set and --stable apply to bench sim and bench data" in capsys.readouterr().err
+    assert main(["bench", "data", "--set", "no_such_field=1"]) == 2
+    assert "numeric ClothConfig field" in capsys.readouterr().err
+    assert main(["bench", "data", "--episodes", "0"]) == 2
+    assert "episodes must be at least 1" in capsys.readouterr().err
+
+
 def test_sim_sweep_keeps_its_tasks_in_the_cache_and_a_rerun_resumes(tmp_path, monkeypatch, capsys):
     import json
 

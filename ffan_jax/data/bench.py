@@ -4,10 +4,15 @@ The reference is the same generator on one worker, measured in the same call, so
 ratio is the parallel speed-up; the target (10,000 samples in 3 hours = 0.93 samples/s) is
 printed beside the measured rate. First actions (from flat) and later ones (from folded states)
 are timed separately, as physics seconds per action inside the workers.
+
+With simulator overrides (`ffan bench data --set FIELD=V`, `--stable`; a lever of issue 15,
+item 3) the data is made under them, and the defaults are measured on as many workers in the
+same call, so `ratio_vs_defaults` is the lever's speed-up of the whole generator.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import os
 import tempfile
@@ -29,19 +34,31 @@ def _run(cfg: DataConfig, workers: int) -> dict:
     return tot
 
 
-def bench_data(episodes: int = 8, workers: int | None = None, seed: int = 1234) -> dict:
+def bench_data(
+    episodes: int = 8,
+    workers: int | None = None,
+    seed: int = 1234,
+    sim_overrides: dict | None = None,
+) -> dict:
+    """Samples/s of the data generator on `workers` processes (all cores by default) against one
+    worker, and against the defaults on `workers` when `sim_overrides` (ClothConfig fields) are
+    given; the DataConfig refuses an unknown or bad field before anything runs."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
     workers = workers or os.cpu_count() or 1
+    sim = dict(sim_overrides or {})
     cfg = DataConfig(
         seed=seed,
         episodes={"train": episodes, "val": 0, "test": 0},
         episodes_per_shard=max(1, episodes // (2 * workers)),
+        sim=sim,
     )
     par = _run(cfg, workers)
     ref = _run(cfg, 1)
     rate = par["samples"] / par["wall"]
     ref_rate = ref["samples"] / ref["wall"]
     bytes_per_sample = par["bytes"] / par["samples"]
-    return {
+    row = {
         "workers": workers,
         "episodes": episodes,
         "samples": par["samples"],
@@ -60,6 +77,18 @@ def bench_data(episodes: int = 8, workers: int | None = None, seed: int = 1234) 
         "diverged": par.get("diverged", 0),
         "slipped": par.get("slipped", 0),
     }
+    if sim:
+        # The same episodes under the defaults, on as many workers: the lever's own speed-up.
+        # A lever changes the actions' outcomes, so the sample counts may differ; rates compare.
+        base = _run(dataclasses.replace(cfg, sim={}), workers)
+        base_rate = base["samples"] / base["wall"]
+        row.update(
+            sim={k: list(v) if isinstance(v, tuple) else v for k, v in sim.items()},
+            defaults_samples=base["samples"],
+            defaults_samples_per_second=base_rate,
+            ratio_vs_defaults=rate / base_rate,
+        )
+    return row
 
 
 PROCEDURAL_TARGET_SAMPLES_PER_SECOND = 10_000
@@ -76,8 +105,6 @@ def bench_procedural(
     local cores), median over `repeats` timed batches after compilation. The reference is the
     simulator's data generator on one worker, measured in the same call (one episode); the
     ratio against the 10,000 samples/s target is printed beside it."""
-    import dataclasses
-
     import jax
     import numpy as np
 
