@@ -186,6 +186,10 @@ def test_train_resume_and_round_trip(cfg, tmp_path):
     with pytest.raises(ValueError, match="--resume"):
         train_stage(c2, part, "flownet", progress=False)
     train_stage(c2, part, "flownet", progress=False, resume=True)
+    log = os.path.join(part, "metrics.jsonl")
+    rows = open(log).read()
+    assert train_stage(c2, part, "flownet", progress=False, resume=True) == {}
+    assert open(log).read() == rows  # resuming a finished stage writes nothing
     for a, b in zip(_params(full, "flownet"), _params(part, "flownet"), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # Round trip: a restored model gives the same outputs as the one in memory.

@@ -783,17 +783,18 @@ def train_stage(
     params, opt_state, step_graph = replicate((params, opt_state, step_graph), mesh)
     run_key = jax.random.PRNGKey(cfg["seed"])
     log = _Logger(run_dir, keep_through=None if latest is None else step)
-    # What this run trained on: a run started on a partly generated dataset says so.
-    log.write(
-        step,
-        "data",
-        {
-            "train_samples": len(train),
-            "val_samples": 0 if val is None else len(val),
-            "train_shards": len(train.shards),
-        },
-    )
     total = scfg["steps"] if stop_after is None else min(scfg["steps"], step + stop_after)
+    if step < total:  # a resume that finds the stage finished leaves its log as it was
+        # What this run trained on: a run started on a partly generated dataset says so.
+        log.write(
+            step,
+            "data",
+            {
+                "train_samples": len(train),
+                "val_samples": 0 if val is None else len(val),
+                "train_shards": len(train.shards),
+            },
+        )
     bar = None
     if progress and jax.process_index() == 0:
         from tqdm import tqdm
