@@ -22,7 +22,8 @@ A lever that fails (an XML the schema refuses, a diverged action) prints its err
 
 The levers are model patches (XML attributes, `mjOption` fields, solver iterations after the
 release) and `ClothConfig` fields (the settle criterion, the gripper speed, the stability
-settings); none of the patches is a setting of the package.
+settings, the integration step, the solver and the friction cone); none of the patches is a
+setting of the package.
 """
 
 from __future__ import annotations
@@ -107,6 +108,14 @@ LEVERS = {
     "stability settings": {"cfg": dict(STABILITY_OVERRIDES)},
     "stability settings + gripper speed 0.75 m/s": {"cfg": {**STABILITY_OVERRIDES, "speed": 0.75}},
     "stability settings + gripper speed 1 m/s": {"cfg": {**STABILITY_OVERRIDES, "speed": 1.0}},
+    # The integration step (8 ms at 25 x 25, chosen with `ffan bench sim`): fewer steps for the
+    # same gripper path, if the solve per step does not grow and the folds land the same.
+    "timestep 10 ms": {"cfg": {"timestep": 0.010}},
+    "timestep 12 ms": {"cfg": {"timestep": 0.012}},
+    # The constraint solver and friction cone (CG and elliptic cones by default).
+    "solver Newton": {"cfg": {"solver": "Newton"}},
+    "solver PGS": {"cfg": {"solver": "PGS"}},
+    "pyramidal cones": {"cfg": {"cone": "pyramidal"}},
     "default again": {},
 }
 

@@ -53,12 +53,20 @@ def main() -> None:
                 known = sorted({k for r in rows for k in r} - {"step", "kind", "time"})
                 raise SystemExit(f"{run_dir}: no validation rows with {m!r}; known: {known}")
             ax.plot(*zip(*pts, strict=True), marker="o", label=label)
+    # More than four runs: one legend below the panels, where it hides no curve.
+    below = len(args.runs) > 4
     for ax, m in zip(axes[0], metrics, strict=True):
         ax.set_xlabel("step")
         ax.set_title(f"{args.stage}: validation {m}")
         ax.grid(alpha=0.3)
-        ax.legend()
-    fig.tight_layout()
+        if not below:
+            ax.legend()
+    if below:
+        handles, labels = axes[0][0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8)
+        fig.tight_layout(rect=(0, 0.06 * ((len(labels) + 3) // 4) + 0.02, 1, 1))
+    else:
+        fig.tight_layout()
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")
 
