@@ -402,3 +402,72 @@ def test_a_grasp_pulled_too_hard_slips():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="grasp_max_force"):
             ClothConfig(grasp_max_force=bad)
+
+
+def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
+    """`substep_travel`: a cloth dropped 5 cm reaches the table at about 1 m/s, 8 mm in one
+    8 ms step; the steps of its arrival are split (four 2 ms sub-steps at most) and it sinks
+    less deep than with whole steps, while the fall high above the table and the resting cloth
+    take whole steps. The default never splits, and a split step moves the grippers to their
+    target too, through the points in between."""
+    on = {"substep_travel": 0.0015, "substep_band": 0.006}
+    deep = {}
+    for name, kw in (("whole", {}), ("split", on)):
+        sim = ClothSim(ClothConfig(grid=8, **kw))
+        sim.reset(sim.flat_positions + [0.0, 0.0, 0.05])
+        sim._min_z, splits = np.inf, []
+        for _ in range(40):  # 0.32 s: the fall takes about 0.1 s, then the cloth rests
+            before = sim.substeps_taken
+            sim._step("fall")
+            splits.append(sim.substeps_taken - before)
+        deep[name] = sim._min_z
+        if name == "whole":
+            assert not any(splits)
+        else:
+            assert 1 <= sum(splits) <= 5, splits
+            assert not any(splits[:5]) and not any(splits[-20:]), splits  # high up; at rest
+            assert sim._substeps() == 1
+        sim.close()
+    assert deep["whole"] < -0.004 and deep["split"] > deep["whole"] + 0.001, deep
+    # A state saved just before the arrival, continued live and restored in a fresh simulator:
+    # the same steps split, bit for bit the same positions (a rule that read the heights from
+    # flexvert_xpos, one step old after mj_step but current after set_state, split one more).
+    runs = []
+    for _ in range(2):
+        sim = ClothSim(ClothConfig(grid=8, **on))
+        if not runs:
+            sim.reset(sim.flat_positions + [0.0, 0.0, 0.05])
+            for _ in range(10):
+                sim._step("fall")
+            saved = sim.get_state()
+        else:
+            sim.set_state(saved)
+        before = sim.substeps_taken
+        for _ in range(20):
+            sim._step("fall")
+        runs.append((sim.substeps_taken - before, sim.positions()))
+        sim.close()
+    assert runs[0][0] >= 1 and runs[0][0] == runs[1][0], runs
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    # The grippers reach their target in a split step.
+    sim = ClothSim(ClothConfig(grid=8, substep_travel=1e-6, substep_band=1.0))
+    sim.data.qvel[sim._zdof] = -0.5
+    target = sim.data.mocap_pos[sim._mocap] + [[0.01, 0.0, 0.0], [0.0, -0.02, 0.0]]
+    seen = []
+    import mujoco
+
+    mj_step = mujoco.mj_step
+
+    def spy(m, d):
+        seen.append(d.mocap_pos[sim._mocap].copy())
+        mj_step(m, d)
+
+    monkeypatch.setattr(mujoco, "mj_step", spy)
+    sim._step("test", target)
+    monkeypatch.undo()
+    assert len(seen) == 4 and sim.model.opt.timestep == sim._dt
+    np.testing.assert_allclose(seen[-1], target)
+    np.testing.assert_allclose(seen[0], target - [[0.0075, 0.0, 0.0], [0.0, -0.015, 0.0]])
+    for bad in ({"substep_travel": 0.0}, {"substep_band": -1.0}, {"max_substeps": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ClothConfig(**bad)

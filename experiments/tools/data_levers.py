@@ -68,12 +68,12 @@ class _LeverSim(ClothSim):
         self._settle_iterations = settle_iterations
         self.physics_seconds = 0.0  # wall seconds inside mj_step
 
-    def _step(self, where):
+    def _step(self, where, grippers=None):
         if self._settle_iterations is not None:
             settle = where == "settle"
             self.model.opt.iterations = self._settle_iterations if settle else self._iterations
         t0 = time.perf_counter()
-        super()._step(where)
+        super()._step(where, grippers)
         self.physics_seconds += time.perf_counter() - t0
 
 
@@ -108,6 +108,15 @@ LEVERS = {
     "stability settings": {"cfg": dict(STABILITY_OVERRIDES)},
     "stability settings + gripper speed 0.75 m/s": {"cfg": {**STABILITY_OVERRIDES, "speed": 0.75}},
     "stability settings + gripper speed 1 m/s": {"cfg": {**STABILITY_OVERRIDES, "speed": 1.0}},
+    # Sub-steps near the table with a stiffer table still (tried as stability settings on
+    # 2026-12-23 and not kept; docs/simulator.md, "Sub-steps near the table").
+    "stability settings + sub-steps + table 0.97": {
+        "cfg": {
+            **STABILITY_OVERRIDES,
+            "table_solimp": (0.97, 0.995, 0.001),
+            "substep_travel": 0.0015,
+        }
+    },
     # The integration step (8 ms at 25 x 25, chosen with `ffan bench sim`): fewer steps for the
     # same gripper path, if the solve per step does not grow and the folds land the same.
     "timestep 10 ms": {"cfg": {"timestep": 0.010}},
@@ -144,7 +153,7 @@ def _measure(name, lever, cases, reference):
     except (ValueError, mujoco.FatalError) as e:
         return {**row, "error": str(e).splitlines()[0]}
     secs = {"first": 0.0, "later": 0.0}
-    steps = settle = slipped = 0
+    steps = settle = slipped = split = 0
     ends = []
     for step, state, pick, place in cases:
         sim.set_state(state)
@@ -157,12 +166,13 @@ def _measure(name, lever, cases, reference):
         steps += res.steps
         settle += res.settle_steps
         slipped += int(res.slipped.any())
+        split += res.split_steps
         ends.append(sim.positions())
     row.update(seconds_first=round(secs["first"], 2), seconds_later=round(secs["later"], 2))
     # The rest is the primitive's Python control (gripper targets, guards, grasp forces): what
     # mujoco.rollout or several episodes per process could at most save.
     row["physics_share"] = round(sim.physics_seconds / (secs["first"] + secs["later"]), 4)
-    row.update(steps=steps, settle_steps=settle, slipped_actions=slipped)
+    row.update(steps=steps, settle_steps=settle, slipped_actions=slipped, split_steps=split)
     if reference is not None:
         d = [
             1000 * np.linalg.norm(a - b, axis=1).mean()

@@ -30,8 +30,8 @@ class _ForceSim(ClothSim):
 
     peak: dict
 
-    def _step(self, where):
-        super()._step(where)
+    def _step(self, where, grippers=None):
+        super()._step(where, grippers)
         self.peak[where] = max(self.peak.get(where, 0.0), float(self._grasp_forces().max()))
 
 

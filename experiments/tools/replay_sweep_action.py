@@ -94,8 +94,8 @@ def main() -> None:
     dt = sim.cfg.resolved_timestep
     recent: list[np.ndarray] = []  # vertex heights of the last 4 steps, oldest first
 
-    def watched_step(where):
-        step(where)
+    def watched_step(where, grippers=None):
+        step(where, grippers)
         p = sim.data.flexvert_xpos[sim._vertadr : sim._vertadr + sim._nvert]
         recent.append(p[:, 2].copy())
         del recent[:-4]
@@ -140,6 +140,8 @@ def main() -> None:
         row["replay"] = "ok"
         row["replay_min_z_mm"] = round(res.min_z * 1000, 2)
         row["replay_slipped"] = res.slipped.tolist()  # which arms' grasps let go
+        row["replay_steps"] = res.steps
+        row["replay_split_steps"] = res.split_steps  # taken as sub-steps (`substep_travel`)
         row["replay_final_stretch"] = round(
             float((np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1) / rest).max()), 2
         )

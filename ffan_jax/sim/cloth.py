@@ -97,6 +97,17 @@ class ClothConfig:
     # cloth's size pull harder (the stability sweep's action 937: 0.052 N), stretching edges
     # that whip the cloth into the table once released. STABILITY_OVERRIDES sets 0.05 N.
     grasp_max_force: float = math.inf
+    # Sub-steps near the table. A contact is found at the start of a step and pushes back from
+    # the next, so a vertex that reaches the table at v passes about v x timestep below it
+    # (0.5-0.8 m/s in the stability sweeps' deepest actions: 4-7 mm at 8 ms; docs/simulator.md,
+    # "What the tail is made of"). A step in which a descending vertex would end within
+    # `substep_band` of the table after falling more than `substep_travel` is taken as
+    # ceil(fall / substep_travel) equal sub-steps, at most `max_substeps`, the grippers moved
+    # along in between. inf = never (the default; with a stiffer table it was measured as a
+    # stability setting and not kept: docs/simulator.md, "Sub-steps near the table").
+    substep_travel: float = math.inf
+    substep_band: float = 0.006
+    max_substeps: int = 4
     # Primitive (FFN protocol).
     lift_height: float = 0.075  # m above the table while carrying
     place_height: float = 0.006  # m above the table where grippers release
@@ -129,6 +140,12 @@ class ClothConfig:
             raise ValueError(f"grasp_max_force must be > 0, got {self.grasp_max_force}")
         if not (math.isfinite(self.vertical_drag) and self.vertical_drag >= 0):
             raise ValueError(f"vertical_drag must be finite and >= 0, got {self.vertical_drag}")
+        if not self.substep_travel > 0:
+            raise ValueError(f"substep_travel must be > 0 (inf = off), got {self.substep_travel}")
+        if not (math.isfinite(self.substep_band) and self.substep_band >= 0):
+            raise ValueError(f"substep_band must be finite and >= 0, got {self.substep_band}")
+        if not (isinstance(self.max_substeps, int) and self.max_substeps >= 1):
+            raise ValueError(f"max_substeps must be an integer >= 1, got {self.max_substeps}")
 
     @property
     def resolved_timestep(self) -> float:
@@ -199,6 +216,7 @@ class ActionResult:
     min_z: float  # m, the lowest vertex height seen at any physics step of the action
     # (2,) bool: the arm's grasp let go before the release (`ClothConfig.grasp_max_force`)
     slipped: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(2, dtype=bool))
+    split_steps: int = 0  # steps taken as sub-steps near the table (`substep_travel`)
 
 
 def _fmt(v) -> str:
@@ -275,10 +293,16 @@ class ClothSim:
         if self._nvert != self.cfg.num_vertices:
             raise RuntimeError(f"flex has {self._nvert} vertices, expected {self.cfg.num_vertices}")
         self._vert_body = m.flex_vertbodyid[self._vertadr : self._vertadr + self._nvert].copy()
+        # Each vertex body has three slide joints (x, y, z): the z one's dof per vertex.
+        self._zdof = m.jnt_dofadr[m.body_jntadr[self._vert_body]] + 2
+        # A vertex's height: its body's rest height plus its z slide (the bodies hang off the
+        # world, unrotated).
+        self._zq = m.jnt_qposadr[m.body_jntadr[self._vert_body]] + 2
+        self._z0 = m.body_pos[self._vert_body, 2].copy()
         if self.cfg.vertical_drag > 0:
-            # Each vertex body has three slide joints (x, y, z); damp the z one.
-            z_dof = m.jnt_dofadr[m.body_jntadr[self._vert_body]] + 2
-            m.dof_damping[z_dof] = m.body_mass[self._vert_body] * self.cfg.vertical_drag
+            m.dof_damping[self._zdof] = m.body_mass[self._vert_body] * self.cfg.vertical_drag
+        self._dt = float(m.opt.timestep)
+        self.substeps_taken = 0  # steps split into sub-steps since construction
         self._grasp_eq = np.array(
             [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp{k}") for k in range(2)]
         )
@@ -420,22 +444,55 @@ class ClothSim:
                     f"t={d.time:.3f}s (too many contacts)"
                 )
 
-    def _step(self, where: str) -> None:
+    def _substeps(self) -> int:
+        """How many sub-steps the next step takes (`ClothConfig.substep_travel`)."""
+        cfg = self.cfg
+        if cfg.substep_travel == math.inf:
+            return 1
+        d, dt = self.data, self._dt
+        vz = d.qvel[self._zdof]
+        # The heights from qpos, not flexvert_xpos (one step old after mj_step, current after
+        # set_state), so that a restored run splits the same steps as the live one.
+        z = self._z0 + d.qpos[self._zq]
+        near = (vz < 0) & (z + vz * dt < cfg.substep_band)
+        if not near.any():
+            return 1
+        fall = float(-vz[near].min()) * dt
+        return int(min(cfg.max_substeps, max(1, math.ceil(fall / cfg.substep_travel))))
+
+    def _step(self, where: str, grippers: np.ndarray | None = None) -> None:
+        """One physics step (several sub-steps near the table, see `_substeps`), with the
+        grippers moved to `grippers` (2, 3) if given; tracks the lowest vertex."""
+        d = self.data
+        n = self._substeps()
         try:
-            mujoco.mj_step(self.model, self.data)
+            if n == 1:
+                if grippers is not None:
+                    d.mocap_pos[self._mocap] = grippers
+                mujoco.mj_step(self.model, d)
+            else:
+                self.substeps_taken += 1
+                start = d.mocap_pos[self._mocap].copy()
+                self.model.opt.timestep = self._dt / n
+                try:
+                    for k in range(1, n + 1):
+                        if grippers is not None:
+                            d.mocap_pos[self._mocap] = start + (grippers - start) * (k / n)
+                        mujoco.mj_step(self.model, d)
+                        self._track_min_z()
+                finally:
+                    self.model.opt.timestep = self._dt
         except mujoco.FatalError as e:  # arena overflow: contacts exploded
             raise SimulationDiverged(
                 f"MuJoCo aborted during {where} at "
                 f"t={self.data.time:.3f}s: {str(e).splitlines()[0]}"
             ) from e
+        self._track_min_z()
 
     def _follow(self, path: np.ndarray, where: str, on_step=None) -> int:
         """Step the physics with the grippers along path (T, 2, 3). Returns steps taken."""
-        d = self.data
         for i, q in enumerate(path):
-            d.mocap_pos[self._mocap] = q
-            self._step(where)
-            self._track_min_z()
+            self._step(where, q)
             if self.cfg.grasp_max_force < math.inf:
                 self._check_grasp_force()
             if i % 10 == 9:
@@ -494,6 +551,7 @@ class ClothSim:
             raise ValueError("at least one arm must be active")
         self._min_z = float(pos[:, 2].min())
         self._slipped = np.zeros(2, dtype=bool)
+        split_before = self.substeps_taken
         m, d = self.model, self.data
         for w in range(len(d.warning)):
             d.warning[w].number = 0
@@ -531,7 +589,6 @@ class ClothSim:
         settle, settled = 0, False
         while settle < cfg.settle_max_steps:
             self._step("settle")
-            self._track_min_z()
             settle += 1
             if settle % 5 == 0:
                 self._check_stable("settle")
@@ -556,6 +613,7 @@ class ClothSim:
             sim_time=steps * cfg.resolved_timestep,
             min_z=self._min_z,
             slipped=self._slipped.copy(),
+            split_steps=self.substeps_taken - split_before,
         )
 
     def _parse_action(self, pick, place, pos):
