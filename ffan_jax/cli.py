@@ -690,8 +690,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--stable",
         action="store_true",
         help="sim, data: fold or make the data under issue 15's stability settings "
-        "(ffan_jax.sim.STABILITY_OVERRIDES: vertical drag, a stiffer table, grasps that slip); "
-        "--set items override them",
+        "(ffan_jax.sim.STABILITY_OVERRIDES: vertical drag, a stiffer table, grasps that slip, "
+        "sub-steps near the table); --set items override them",
     )
     b.add_argument("--no-reference", action="store_true", help="skip the reference/peer")
     b.add_argument(
@@ -1019,7 +1019,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--stable",
         action="store_true",
         help="run the sweep under issue 15's stability settings (ffan_jax.sim.STABILITY_OVERRIDES: "
-        "vertical drag, a stiffer table, grasps that slip); --set items override them",
+        "vertical drag, a stiffer table, grasps that slip, sub-steps near the table); --set items "
+        "override them",
     )
     sw.set_defaults(func=_cmd_sim_sweep)
 

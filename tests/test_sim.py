@@ -411,8 +411,9 @@ def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
     take whole steps. The default never splits, and a split step moves the grippers to their
     target too, through the points in between."""
     on = {"substep_travel": 0.0015, "substep_band": 0.006}
+    stiff = {**on, "substep_solref": (0.004, 1.0)}
     deep = {}
-    for name, kw in (("whole", {}), ("split", on)):
+    for name, kw in (("whole", {}), ("split", on), ("stiff", stiff)):
         sim = ClothSim(ClothConfig(grid=8, **kw))
         sim.reset(sim.flat_positions + [0.0, 0.0, 0.05])
         sim._min_z, splits = np.inf, []
@@ -427,8 +428,14 @@ def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
             assert 1 <= sum(splits) <= 5, splits
             assert not any(splits[:5]) and not any(splits[-20:]), splits  # high up; at rest
             assert sim._substeps() == 1
+        # Whole steps keep the table's own solref, whatever the sub-steps took.
+        np.testing.assert_array_equal(sim.model.geom_solref[sim._table], sim.cfg.solref)
         sim.close()
     assert deep["whole"] < -0.004 and deep["split"] > deep["whole"] + 0.001, deep
+    # With a 4 ms contact time constant in the sub-steps (`substep_solref`) the arrival at
+    # about 1 m/s stops within the vertices' 2 mm contact radius: the overshoot of a critically
+    # damped contact is about v x tau / e (7 mm at 0.02 s, 1.5 mm at 0.004 s).
+    assert deep["stiff"] > 0.0 and deep["stiff"] > deep["split"] + 0.003, deep
     # A state saved just before the arrival, continued live and restored in a fresh simulator:
     # the same steps split, bit for bit the same positions (a rule that read the heights from
     # flexvert_xpos, one step old after mj_step but current after set_state, split one more).
@@ -468,6 +475,12 @@ def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
     assert len(seen) == 4 and sim.model.opt.timestep == sim._dt
     np.testing.assert_allclose(seen[-1], target)
     np.testing.assert_allclose(seen[0], target - [[0.0075, 0.0, 0.0], [0.0, -0.015, 0.0]])
-    for bad in ({"substep_travel": 0.0}, {"substep_band": -1.0}, {"max_substeps": 0}):
+    for bad in (
+        {"substep_travel": 0.0},
+        {"substep_band": -1.0},
+        {"max_substeps": 0},
+        {"substep_solref": (0.0, 1.0)},
+        {"substep_solref": (0.004, float("nan"))},
+    ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ClothConfig(**bad)

@@ -121,16 +121,11 @@ def test_thousand_random_actions_at_default_resolution():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known: 0 divergences and 0 invalid states, but 7 of the 2,000 actions (six uniform "
-    "drags and one data-sampler action; the deepest 4.0 mm) take a vertex more than 3 mm below "
-    "the table at some step (docs/simulator.md, Stability settings)",
-)
 def test_two_thousand_random_actions_with_the_stability_settings():
     """Issue 15, item 1: under the stability settings, 2,000 random actions from another seed
     than the defaults' sweep: no divergence, no invalid state, and no vertex ever more than
-    3 mm below the table (docs/simulator.md, "Stability settings"). About 65 min on 2 cores."""
+    3 mm below the table (docs/simulator.md, "Stability settings"; the deepest 2.15 mm). About
+    40 min on 2 cores."""
     from ffan_jax.sim.cloth import STABILITY_OVERRIDES
 
     res = stability_sweep(2000, grid=25, seed=1, workers=2, sim_overrides=STABILITY_OVERRIDES)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import time
 
@@ -45,6 +46,14 @@ from ffan_jax.sim.cloth import (
     SimulationDiverged,
     build_mjcf,
 )
+
+# The stability settings as they were until 2026-12-24 (docs/simulator.md, "Stability settings").
+FIRST_STABILITY = {
+    **STABILITY_OVERRIDES,
+    "table_solimp": (0.95, 0.99, 0.001),
+    "substep_travel": math.inf,
+    "substep_solref": None,
+}
 
 
 class _LeverSim(ClothSim):
@@ -104,15 +113,22 @@ LEVERS = {
     # lift, carry and lower phases, if the cloth follows as well.
     "gripper speed 0.75 m/s": {"cfg": {"speed": 0.75}},
     "gripper speed 1 m/s": {"cfg": {"speed": 1.0}},
-    # Issue 15 item 1's fix (vertical drag, a stiffer table, grasps that slip): its speed.
+    # Issue 15 item 1's fix (vertical drag, a stiffer table, grasps that slip, sub-steps with a
+    # short table contact near the table): its speed.
     "stability settings": {"cfg": dict(STABILITY_OVERRIDES)},
-    "stability settings + gripper speed 0.75 m/s": {"cfg": {**STABILITY_OVERRIDES, "speed": 0.75}},
-    "stability settings + gripper speed 1 m/s": {"cfg": {**STABILITY_OVERRIDES, "speed": 1.0}},
-    # Sub-steps near the table with a stiffer table still (tried as stability settings on
-    # 2026-12-23 and not kept; docs/simulator.md, "Sub-steps near the table").
-    "stability settings + sub-steps + table 0.97": {
+    # The first stability settings (until 2026-12-24: the first three alone, the table at
+    # 0.95, 0.99), which docs/data.md's lever table measured.
+    "first stability settings": {"cfg": dict(FIRST_STABILITY)},
+    "first stability settings + gripper speed 0.75 m/s": {
+        "cfg": {**FIRST_STABILITY, "speed": 0.75}
+    },
+    "first stability settings + gripper speed 1 m/s": {"cfg": {**FIRST_STABILITY, "speed": 1.0}},
+    # Sub-steps near the table with a stiffer table still, the table keeping the cloth's contact
+    # time constant in them (tried on 2026-12-23 and not kept; docs/simulator.md, "Sub-steps
+    # near the table").
+    "first stability settings + sub-steps + table 0.97": {
         "cfg": {
-            **STABILITY_OVERRIDES,
+            **FIRST_STABILITY,
             "table_solimp": (0.97, 0.995, 0.001),
             "substep_travel": 0.0015,
         }

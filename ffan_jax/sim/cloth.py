@@ -33,13 +33,17 @@ __all__ = [
 SIM_REVISION = 1
 
 # The settings of issue 15's stability fix (docs/simulator.md, "Stability settings"): vertical air
-# drag, a stiffer table contact and grasps that slip. Not the defaults yet: switching them
+# drag, a stiffer table contact, grasps that slip, and sub-steps with a short table contact
+# time constant where cloth reaches the table fast (since 2026-12-24; the first three alone,
+# with the table at (0.95, 0.99, 0.001), until then). Not the defaults yet: switching them
 # changes every fold, so the goal sets, the dataset, the bundled checkpoints and the README's
 # closed-loop figures are rebuilt with the switch.
 STABILITY_OVERRIDES = {
     "vertical_drag": 50.0,
-    "table_solimp": (0.95, 0.99, 0.001),
+    "table_solimp": (0.97, 0.995, 0.001),
     "grasp_max_force": 0.05,
+    "substep_travel": 0.0015,
+    "substep_solref": (0.004, 1.0),
 }
 
 
@@ -108,6 +112,13 @@ class ClothConfig:
     substep_travel: float = math.inf
     substep_band: float = 0.006
     max_substeps: int = 4
+    # The table's contact solref during sub-steps; None = `solref`, as in whole steps. A
+    # critically damped contact of time constant tau stops a vertex arriving at v about
+    # v x tau / e below the surface (0.82 m/s with 0.02 s: 6 mm), and MuJoCo keeps tau at two
+    # steps or more, so only a sub-step can take a shorter one: (0.004, 1) is two 2 ms
+    # sub-steps (longer sub-steps get their own two). It acts in sub-steps alone, so without
+    # `substep_travel` it changes nothing; when set, the table takes priority for its contacts.
+    substep_solref: tuple[float, float] | None = None
     # Primitive (FFN protocol).
     lift_height: float = 0.075  # m above the table while carrying
     place_height: float = 0.006  # m above the table where grippers release
@@ -146,6 +157,13 @@ class ClothConfig:
             raise ValueError(f"substep_band must be finite and >= 0, got {self.substep_band}")
         if not (isinstance(self.max_substeps, int) and self.max_substeps >= 1):
             raise ValueError(f"max_substeps must be an integer >= 1, got {self.max_substeps}")
+        if self.substep_solref is not None:
+            tau, ratio = self.substep_solref
+            if not (tau > 0 and ratio > 0 and math.isfinite(tau) and math.isfinite(ratio)):
+                raise ValueError(
+                    f"substep_solref wants a positive time constant and damping ratio, "
+                    f"got {self.substep_solref}"
+                )
 
     @property
     def resolved_timestep(self) -> float:
@@ -230,9 +248,12 @@ def build_mjcf(cfg: ClothConfig) -> str:
     selfcollide = "auto" if cfg.self_collision else "none"
     contact = f'solref="{_fmt(cfg.solref)}" solimp="{_fmt(cfg.solimp)}" friction="{cfg.friction:g}"'
     table = contact
-    if cfg.table_solimp is not None:
+    if cfg.table_solimp is not None or cfg.substep_solref is not None:
+        # The table's own parameters govern the cloth-table pairs (equal to the cloth's unless
+        # table_solimp is set), so that a sub-step's solref reaches them alone.
+        table_solimp = cfg.solimp if cfg.table_solimp is None else cfg.table_solimp
         table = (
-            f'solref="{_fmt(cfg.solref)}" solimp="{_fmt(cfg.table_solimp)}" '
+            f'solref="{_fmt(cfg.solref)}" solimp="{_fmt(table_solimp)}" '
             f'friction="{cfg.friction:g}" priority="1"'
         )
     # The camera looks down -z by default; fovy is vertical.
@@ -313,6 +334,7 @@ class ClothSim:
             ]
         )
         self._camera = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "top")
+        self._table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
         # INTEGRATION covers eq_active and mocap poses (FULLPHYSICS does not); WARMSTART makes a
         # restored run repeat bit for bit, since the solver starts from the saved accelerations.
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION | mujoco.mjtState.mjSTATE_WARMSTART
@@ -474,6 +496,8 @@ class ClothSim:
                 self.substeps_taken += 1
                 start = d.mocap_pos[self._mocap].copy()
                 self.model.opt.timestep = self._dt / n
+                if self.cfg.substep_solref is not None:
+                    self.model.geom_solref[self._table] = self.cfg.substep_solref
                 try:
                     for k in range(1, n + 1):
                         if grippers is not None:
@@ -482,6 +506,7 @@ class ClothSim:
                         self._track_min_z()
                 finally:
                     self.model.opt.timestep = self._dt
+                    self.model.geom_solref[self._table] = self.cfg.solref
         except mujoco.FatalError as e:  # arena overflow: contacts exploded
             raise SimulationDiverged(
                 f"MuJoCo aborted during {where} at "
