@@ -102,22 +102,23 @@ class ClothConfig:
     # that whip the cloth into the table once released. STABILITY_OVERRIDES sets 0.05 N.
     grasp_max_force: float = math.inf
     # Sub-steps near the table. A contact is found at the start of a step and pushes back from
-    # the next, so a vertex that reaches the table at v passes about v x timestep below it
+    # the next, so a vertex that reaches the table at v passes up to v x timestep below it
     # (0.5-0.8 m/s in the stability sweeps' deepest actions: 4-7 mm at 8 ms; docs/simulator.md,
     # "What the tail is made of"). A step in which a descending vertex would end within
     # `substep_band` of the table after falling more than `substep_travel` is taken as
     # ceil(fall / substep_travel) equal sub-steps, at most `max_substeps`, the grippers moved
-    # along in between. inf = never (the default; with a stiffer table it was measured as a
-    # stability setting and not kept: docs/simulator.md, "Sub-steps near the table").
+    # along in between. inf = never (the default; STABILITY_OVERRIDES sets 1.5 mm, with
+    # `substep_solref`: docs/simulator.md, "A contact time constant of two sub-steps").
     substep_travel: float = math.inf
     substep_band: float = 0.006
     max_substeps: int = 4
     # The table's contact solref during sub-steps; None = `solref`, as in whole steps. A
     # critically damped contact of time constant tau stops a vertex arriving at v about
-    # v x tau / e below the surface (0.82 m/s with 0.02 s: 6 mm), and MuJoCo keeps tau at two
-    # steps or more, so only a sub-step can take a shorter one: (0.004, 1) is two 2 ms
-    # sub-steps (longer sub-steps get their own two). It acts in sub-steps alone, so without
-    # `substep_travel` it changes nothing; when set, the table takes priority for its contacts.
+    # v x tau / e past where the contact begins (0.82 m/s with 0.02 s: 6 mm), and MuJoCo keeps
+    # tau at two steps or more, so only a sub-step can take a shorter one: (0.004, 1) is two
+    # 2 ms sub-steps (longer sub-steps get their own two). It acts in sub-steps alone, so
+    # without `substep_travel` it changes nothing; when set, the table takes priority for its
+    # contacts.
     substep_solref: tuple[float, float] | None = None
     # Primitive (FFN protocol).
     lift_height: float = 0.075  # m above the table while carrying
