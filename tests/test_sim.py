@@ -10,10 +10,12 @@ from ffan_jax.sim import (
     ClothConfig,
     ClothSim,
     SimulationDiverged,
+    build_mjcf,
     corner_indices,
     diagonal_fold_action,
     half_fold_action,
 )
+from ffan_jax.sim.cloth import config_overrides
 
 
 def test_mesh_layout(sim25):
@@ -408,8 +410,9 @@ def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
     """`substep_travel`: a cloth dropped 5 cm reaches the table at about 1 m/s, 8 mm in one
     8 ms step; the steps of its arrival are split (four 2 ms sub-steps at most) and it sinks
     less deep than with whole steps, while the fall high above the table and the resting cloth
-    take whole steps. The default never splits, and a split step moves the grippers to their
-    target too, through the points in between."""
+    take whole steps; with the table's short contact time constant in the sub-steps
+    (`substep_solref`) it stays above the table. The default never splits, and a split step
+    moves the grippers to their target too, through the points in between."""
     on = {"substep_travel": 0.0015, "substep_band": 0.006}
     stiff = {**on, "substep_solref": (0.004, 1.0)}
     deep = {}
@@ -481,6 +484,18 @@ def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
         {"max_substeps": 0},
         {"substep_solref": (0.0, 1.0)},
         {"substep_solref": (0.004, float("nan"))},
+        {"substep_solref": (0.004,)},
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ClothConfig(**bad)
+    # docs/simulator.md's $FIRST (the first stability settings under today's --stable) builds
+    # the very model of the first settings: the sub-step fields are inert without sub-steps.
+    first = {"vertical_drag": 50.0, "table_solimp": (0.95, 0.99, 0.001), "grasp_max_force": 0.05}
+    again = {
+        **STABILITY_OVERRIDES,
+        **config_overrides(
+            ["table_solimp=0.95,0.99,0.001", "substep_travel=inf", "substep_solref=0.02,1"]
+        ),
+    }
+    assert build_mjcf(ClothConfig(**again)) == build_mjcf(ClothConfig(**first))
+    assert ClothSim(ClothConfig(grid=8, **again))._substeps() == 1

@@ -159,7 +159,12 @@ class ClothConfig:
         if not (isinstance(self.max_substeps, int) and self.max_substeps >= 1):
             raise ValueError(f"max_substeps must be an integer >= 1, got {self.max_substeps}")
         if self.substep_solref is not None:
-            tau, ratio = self.substep_solref
+            if len(self.substep_solref) != 2:
+                raise ValueError(
+                    "substep_solref wants (time constant, damping ratio), "
+                    f"got {self.substep_solref}"
+                )
+            tau, ratio = (float(v) for v in self.substep_solref)
             if not (tau > 0 and ratio > 0 and math.isfinite(tau) and math.isfinite(ratio)):
                 raise ValueError(
                     f"substep_solref wants a positive time constant and damping ratio, "
