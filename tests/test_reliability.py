@@ -39,17 +39,28 @@ def test_training_killed_at_a_random_moment_resumes_exactly(tiny_data, tmp_path)
         _train_cmd(tiny_data, killed), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     ckpts = os.path.join(killed, "flownet", "checkpoints")
+    # A random moment: after a random checkpoint of the first half (every 3 steps of 24) is
+    # complete, then up to a quarter second later, which may cut the next save short. Waiting
+    # for a checkpoint, not for a time, keeps the kill part-way on a fast machine: a fixed
+    # delay of up to 1 s after the first checkpoint let all 24 steps finish there.
+    rng = random.Random(os.getpid())
+    target = rng.choice([3, 6, 9, 12])
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
-        if any(os.path.basename(p).isdigit() for p in glob.glob(os.path.join(ckpts, "*"))):
-            break  # a first checkpoint is complete
-        time.sleep(0.02)
-    time.sleep(random.Random(os.getpid()).uniform(0.0, 1.0))  # anywhere in the next steps
+        steps = [
+            int(os.path.basename(p))
+            for p in glob.glob(os.path.join(ckpts, "*"))
+            if os.path.basename(p).isdigit()
+        ]
+        if steps and max(steps) >= target:
+            break
+        time.sleep(0.01)
+    time.sleep(rng.uniform(0.0, 0.25))
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     names = [os.path.basename(p) for p in glob.glob(os.path.join(ckpts, "*"))]
     done = [int(n) for n in names if n.isdigit()]  # a save cut short leaves a *-tmp dir
-    assert done and max(done) < 24, done  # killed part-way, not after the end
+    assert done and max(done) < 24, (target, done)  # killed part-way, not after the end
     out = subprocess.run(
         _train_cmd(tiny_data, killed, resume=True), env=env, capture_output=True, text=True
     )
