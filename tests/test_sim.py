@@ -303,8 +303,10 @@ def test_sweep_action_937_stays_within_3_mm_of_the_table():
 def test_sweep_action_937_stays_within_3_mm_with_the_stability_settings():
     sim, res = _replay_937(**STABILITY_OVERRIDES)
     sim.close()
-    # Its first arm pulls 0.052 N, above the settings' 0.05 N: that grasp lets go.
-    assert list(res.grasped) == [618, 549] and res.slipped.tolist() == [True, False]
+    # Its grasps pull about the settings' 0.05 N (just under it in the carry with sub-steps
+    # from 2.5 mm, 0.052 N with 1.5 mm, which let the first arm go): held or slipped, the
+    # cloth stays within 3 mm of the table.
+    assert list(res.grasped) == [618, 549] and res.stable
     assert res.min_z >= -0.003, res.min_z
 
 

@@ -124,7 +124,7 @@ def test_thousand_random_actions_at_default_resolution():
 def test_two_thousand_random_actions_with_the_stability_settings():
     """Issue 15, item 1: under the stability settings, 2,000 random actions from another seed
     than the defaults' sweep: no divergence, no invalid state, and no vertex ever more than
-    3 mm below the table (docs/simulator.md, "Stability settings"; the deepest 2.15 mm). About
+    3 mm below the table (docs/simulator.md, "Stability settings"; the deepest 1.97 mm). About
     40 min on 2 cores."""
     from ffan_jax.sim.cloth import STABILITY_OVERRIDES
 

@@ -34,15 +34,16 @@ SIM_REVISION = 1
 
 # The settings of issue 15's stability fix (docs/simulator.md, "Stability settings"): vertical air
 # drag, a stiffer table contact, grasps that slip, and sub-steps with a short table contact
-# time constant where cloth reaches the table fast (since 2026-12-24; the first three alone,
-# with the table at (0.95, 0.99, 0.001), until then). Not the defaults yet: switching them
+# time constant where cloth reaches the table fast (since 2026-12-24, with sub-steps from a
+# fall of 2.5 mm in a step, 1.5 mm earlier that day; the first three alone, with the table at
+# (0.95, 0.99, 0.001), until then). Not the defaults yet: switching them
 # changes every fold, so the goal sets, the dataset, the bundled checkpoints and the README's
 # closed-loop figures are rebuilt with the switch.
 STABILITY_OVERRIDES = {
     "vertical_drag": 50.0,
     "table_solimp": (0.97, 0.995, 0.001),
     "grasp_max_force": 0.05,
-    "substep_travel": 0.0015,
+    "substep_travel": 0.0025,
     "substep_solref": (0.004, 1.0),
 }
 
@@ -107,8 +108,9 @@ class ClothConfig:
     # "What the tail is made of"). A step in which a descending vertex would end within
     # `substep_band` of the table after falling more than `substep_travel` is taken as
     # ceil(fall / substep_travel) equal sub-steps, at most `max_substeps`, the grippers moved
-    # along in between. inf = never (the default; STABILITY_OVERRIDES sets 1.5 mm, with
-    # `substep_solref`: docs/simulator.md, "A contact time constant of two sub-steps").
+    # along in between. inf = never (the default; STABILITY_OVERRIDES sets 2.5 mm, with
+    # `substep_solref`: docs/simulator.md, "A contact time constant of two sub-steps" and "A
+    # cheaper trigger").
     substep_travel: float = math.inf
     substep_band: float = 0.006
     max_substeps: int = 4
