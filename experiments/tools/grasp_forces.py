@@ -8,6 +8,12 @@ action 937. `--set FIELD=V` runs them under `ClothConfig` overrides, `--stable` 
 `STABILITY_OVERRIDES` (no grasp force limit is applied unless given, so the forces are not cut).
 
     python experiments/tools/grasp_forces.py --grids 12,25,32 --episodes 3
+
+`--goals` measures instead every action of the committed goal sets' scripts (the aligned and
+the multi-step folds, run from flat as `ffan goals build` runs them), one line per action,
+then the largest pulls and how many actions pull more than 0.05 and 0.1 N:
+
+    python experiments/tools/grasp_forces.py --stable --goals
 """
 
 from __future__ import annotations
@@ -54,16 +60,49 @@ def _run(sim, label, state, pick, place):
     )
 
 
+def _goals(over: dict) -> None:
+    from ffan_jax.data.goals import multistep_goals, scripted_goals
+
+    grid = 25
+    sim = _ForceSim(ClothConfig(grid=grid, **over))
+    peaks = []
+    for name, script in {**scripted_goals(grid), **multistep_goals(grid)}.items():
+        sim.reset()
+        for k, (pick_ij, place_xy) in enumerate(script):
+            pos = sim.positions()
+            pick, place = np.full((2, 3), np.nan), np.full((2, 3), np.nan)
+            for a, ((i, j), (x, y)) in enumerate(zip(pick_ij, place_xy, strict=True)):
+                pick[a], place[a] = pos[i * grid + j], (x, y, 0.0)
+            _run(sim, f"goal {name} action {k}", sim.get_state(), pick, place)
+            peaks.append((round(max(sim.peak.values()), 4), f"{name} action {k}"))
+    sim.close()
+    peaks.sort(reverse=True)
+    print(
+        json.dumps(
+            {
+                "goal_actions": len(peaks),
+                "largest_N": peaks[:5],
+                "over_0.05_N": sum(p > 0.05 for p, _ in peaks),
+                "over_0.1_N": sum(p > 0.1 for p, _ in peaks),
+            }
+        )
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grids", default="12,25,32", help="half folds at these grid sides")
     ap.add_argument("--episodes", type=int, default=3, help="data-sampler episodes (25 x 25)")
     ap.add_argument("--stable", action="store_true", help="under STABILITY_OVERRIDES")
     ap.add_argument("--set", action="append", default=[], dest="sets", metavar="FIELD=V")
+    ap.add_argument("--goals", action="store_true", help="the goal sets' scripted actions")
     args = ap.parse_args()
     over = {**(STABILITY_OVERRIDES if args.stable else {}), **config_overrides(args.sets)}
     if "grasp_max_force" not in config_overrides(args.sets):
         over["grasp_max_force"] = float("inf")  # measure the pull, do not cut it
+    if args.goals:
+        _goals(over)
+        return
     for g in (int(x) for x in args.grids.split(",")):
         sim = _ForceSim(ClothConfig(grid=g, **over))
         _run(sim, f"half fold {g}x{g}", None, *half_fold_action(g))
