@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: bench-procedural bench-ffn paper train-ffn train-ffn-procedural ablation-aligned-flow sim-sweep sim-sweep-stable setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard clean
+.PHONY: bench-procedural bench-ffn paper train-ffn train-ffn-procedural ablation-aligned-flow sim-sweep sim-sweep-legacy setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard clean
 
 setup: $(STAMP)
 
@@ -132,15 +132,15 @@ ablation-aligned-flow: setup
 	$(BIN)/ffan bundle runs/aligned_flow --out runs/aligned_flow_bundle
 	$(BIN)/ffan eval --set aligned --method ffan-noalign --ckpt runs/aligned_flow_bundle --iterations 1 --out results/ablation
 
-# Simulator stability: 1,000 random actions from random folded states (results/stability.json).
+# Simulator stability (issue 15, item 1): 2,000 random actions from random folded states, seed 1
+# (results/stability.json; docs/simulator.md, "Stability settings"). Resumable: finished tasks
+# are kept in FFAN_HOME/sweeps.
 sim-sweep: setup
-	$(BIN)/ffan sim-sweep --actions 1000
-
-# The sweep under issue 15's stability settings (ffan_jax.sim.STABILITY_OVERRIDES), 2,000
-# actions from another seed: docs/simulator.md, "Stability settings".
-sim-sweep-stable: setup
-	$(BIN)/ffan sim-sweep --actions 2000 --seed 1 --stable --out results/stability_stable_seed1.json
-
+	$(BIN)/ffan sim-sweep --actions 2000 --seed 1
+# The same with the simulator before the stability settings became the defaults: the 1,000-action
+# sweep of seed 0 that found the divergences (docs/simulator.md, "Known limits").
+sim-sweep-legacy: setup
+	$(BIN)/ffan sim-sweep --actions 1000 --legacy --out results/stability_legacy.json
 bench-ransac: setup
 	$(BIN)/ffan bench ransac --json
 

@@ -2,8 +2,10 @@
 
 `$FFAN_HOME` (default `~/.cache/ffan_jax`) holds:
 
-    FFAN_HOME/datasets/folds-HASH/   a fold dataset; HASH = config_hash(DataConfig.to_json())
-    FFAN_HOME/runs/NAME-HASH/        a training run; HASH = config_hash(the experiment config)
+    FFAN_HOME/datasets/folds-HASH/   a fold dataset; HASH = `dataset_key` (the DataConfig and
+                                     every simulator setting)
+    FFAN_HOME/runs/NAME-HASH/        a training run; HASH = config_hash(the experiment config,
+                                     its cached dataset's key included)
 
 so a deleted or re-cloned checkout loses neither, and a change of config gets a new directory
 instead of silently reusing the old one. Every cached directory records its config (the
@@ -25,6 +27,7 @@ __all__ = [
     "config_hash",
     "differing_keys",
     "dataset_dir",
+    "dataset_key",
     "ffan_home",
     "locate_data_dir",
     "resolve_data_dir",
@@ -84,11 +87,21 @@ def data_config(data: dict):
     return DataConfig(**kw)
 
 
+def dataset_key(data: dict) -> str:
+    """The cache key of an experiment's `data` section: the hash of its DataConfig together
+    with every setting of the simulator that makes it (`ffan_jax.sim.simulator_record`: the
+    resolved ClothConfig, defaults included, the MuJoCo version and SIM_REVISION). So a change
+    of a simulator default, of MuJoCo or of the physics code gets a new directory, as a change
+    of the config does, and the old data stays where it was."""
+    from ffan_jax.data.generate import simulator_record
+
+    dcfg = data_config(data)
+    return config_hash({"data": dcfg.to_json(), "simulator": simulator_record(dcfg)})
+
+
 def dataset_dir(data: dict) -> str:
-    """FFAN_HOME/datasets/folds-HASH for an experiment's `data` section."""
-    return os.path.join(
-        ffan_home(), "datasets", f"folds-{config_hash(data_config(data).to_json())}"
-    )
+    """FFAN_HOME/datasets/folds-HASH for an experiment's `data` section (`dataset_key`)."""
+    return os.path.join(ffan_home(), "datasets", f"folds-{dataset_key(data)}")
 
 
 def resolve_data_dir(cfg: dict) -> dict:
@@ -123,6 +136,10 @@ def locate_data_dir(path: str) -> str:
 
 
 def run_dir(cfg: dict) -> str:
-    """FFAN_HOME/runs/NAME-HASH for an experiment config."""
+    """FFAN_HOME/runs/NAME-HASH for an experiment config. With `data.dir` "cache" the hash
+    covers the dataset's key too, so a run on data of another simulator gets its own
+    directory."""
     body = {k: v for k, v in cfg.items() if k != "config_path"}
+    if body.get("data", {}).get("dir") == CACHE:
+        body["data"] = dict(body["data"], dir=f"{CACHE}:folds-{dataset_key(body['data'])}")
     return os.path.join(ffan_home(), "runs", f"{cfg['name']}-{config_hash(body)}")

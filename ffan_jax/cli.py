@@ -20,8 +20,8 @@ SEARCH_SCORES = ("inliers", "shape", "chamfer", "shape-chamfer")
 
 
 def _cmd_bench(args) -> None:
-    if (args.sets or args.stable) and args.what not in ("sim", "data"):
-        raise ValueError(f"--set and --stable apply to bench sim and bench data, not {args.what}")
+    if (args.sets or args.legacy) and args.what not in ("sim", "data"):
+        raise ValueError(f"--set and --legacy apply to bench sim and bench data, not {args.what}")
     if args.what == "sim":
         from tqdm import tqdm
 
@@ -588,11 +588,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _sim_overrides(args) -> dict:
-    """`ClothConfig` overrides from --stable (issue 15's stability settings) and the --set
-    items, which take precedence."""
-    from ffan_jax.sim.cloth import STABILITY_OVERRIDES, config_overrides
+    """`ClothConfig` overrides from --legacy (the simulator before issue 15's stability
+    settings became the defaults) and the --set items, which take precedence."""
+    from ffan_jax.sim.cloth import LEGACY_OVERRIDES, config_overrides
 
-    return {**(STABILITY_OVERRIDES if args.stable else {}), **config_overrides(args.sets)}
+    return {**(LEGACY_OVERRIDES if args.legacy else {}), **config_overrides(args.sets)}
 
 
 def _cmd_sim_sweep(args) -> None:
@@ -687,11 +687,12 @@ def build_parser() -> argparse.ArgumentParser:
         "solref=0.02,0.7 (data: the defaults are measured beside it)",
     )
     b.add_argument(
-        "--stable",
+        "--legacy",
         action="store_true",
-        help="sim, data: fold or make the data under issue 15's stability settings "
-        "(ffan_jax.sim.STABILITY_OVERRIDES: vertical drag, a stiffer table, grasps that slip, "
-        "sub-steps near the table); --set items override them",
+        help="sim, data: fold or make the data with the simulator before issue 15's stability "
+        "settings became the defaults (ffan_jax.sim.LEGACY_OVERRIDES: no vertical drag, the "
+        "cloth's own table contact, grasps that never slip, no sub-steps); --set items "
+        "override them",
     )
     b.add_argument("--no-reference", action="store_true", help="skip the reference/peer")
     b.add_argument(
@@ -1016,11 +1017,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="a ClothConfig override, e.g. --set solref=0.02,0.7 (repeatable)",
     )
     sw.add_argument(
-        "--stable",
+        "--legacy",
         action="store_true",
-        help="run the sweep under issue 15's stability settings (ffan_jax.sim.STABILITY_OVERRIDES: "
-        "vertical drag, a stiffer table, grasps that slip, sub-steps near the table); --set items "
-        "override them",
+        help="run the sweep with the simulator before issue 15's stability settings became the "
+        "defaults (ffan_jax.sim.LEGACY_OVERRIDES); --set items override them",
     )
     sw.set_defaults(func=_cmd_sim_sweep)
 

@@ -56,6 +56,26 @@ def test_the_data_sections_action_keys_the_dataset_and_unknown_keys_are_refused(
         cache.data_config({**base, "sim": {"drag": 50.0}})
 
 
+def test_another_simulator_gets_another_dataset_and_run_directory(monkeypatch):
+    """The key covers every simulator setting, not only the config's: a changed ClothConfig
+    default, MuJoCo version or physics revision (here SIM_REVISION) moves both the dataset's
+    and the run's directory, so a stale cache is never opened for the new simulator."""
+    import ffan_jax.sim.cloth as cloth
+
+    data = {"dir": "cache", "grid": 25, "episodes": {"train": 10, "val": 2, "test": 0}}
+    cfg = {"name": "x", "data": data, "flownet": {"lr": 1e-3}}
+    before = cache.dataset_dir(data), cache.run_dir(cfg)
+    monkeypatch.setattr(cloth, "SIM_REVISION", cloth.SIM_REVISION + 1)
+    after = cache.dataset_dir(data), cache.run_dir(cfg)
+    assert before[0] != after[0] and before[1] != after[1]
+    monkeypatch.undo()
+    assert (cache.dataset_dir(data), cache.run_dir(cfg)) == before
+    # A run on data outside the cache keeps the config's own hash.
+    local = {**cfg, "data": {**data, "dir": "datasets/folds"}}
+    body = {k: v for k, v in local.items()}
+    assert cache.run_dir(local).endswith(cache.config_hash(body))
+
+
 def test_a_cache_made_with_another_config_is_refused_naming_both_hashes(tmp_path):
     d = str(tmp_path / "data")
     old, new = DataConfig(seed=1, grid=10), DataConfig(seed=2, grid=10)

@@ -123,23 +123,23 @@ def test_bundle_alignment_source_choices_and_errors(capsys):
     assert "--identity-tolerance needs --choose-k" in capsys.readouterr().err
 
 
-def test_stable_applies_the_stability_settings_and_set_overrides_them():
+def test_legacy_gives_back_the_simulator_before_the_switch_and_set_overrides_it():
     from ffan_jax.cli import _sim_overrides, build_parser
-    from ffan_jax.sim import STABILITY_OVERRIDES
+    from ffan_jax.sim import LEGACY_OVERRIDES
 
     parser = build_parser()
-    for cmd in (["sim-sweep"], ["bench", "sim"]):
+    for cmd in (["sim-sweep"], ["bench", "sim"], ["bench", "data"]):
         assert _sim_overrides(parser.parse_args(cmd)) == {}
-        assert _sim_overrides(parser.parse_args([*cmd, "--stable"])) == STABILITY_OVERRIDES
-        got = _sim_overrides(parser.parse_args([*cmd, "--stable", "--set", "vertical_drag=20"]))
-        assert got == {**STABILITY_OVERRIDES, "vertical_drag": 20.0}
+        assert _sim_overrides(parser.parse_args([*cmd, "--legacy"])) == LEGACY_OVERRIDES
+        got = _sim_overrides(parser.parse_args([*cmd, "--legacy", "--set", "vertical_drag=20"]))
+        assert got == {**LEGACY_OVERRIDES, "vertical_drag": 20.0}
 
 
 def test_bench_data_measures_a_lever_against_the_defaults_in_the_same_call(monkeypatch, capsys):
     import json
 
     from ffan_jax.data import bench
-    from ffan_jax.sim import STABILITY_OVERRIDES
+    from ffan_jax.sim import LEGACY_OVERRIDES
 
     seen = []
 
@@ -153,10 +153,10 @@ def test_bench_data_measures_a_lever_against_the_defaults_in_the_same_call(monke
     row = json.loads(capsys.readouterr().out)
     assert seen == [({}, 2), ({}, 1)] and "ratio_vs_defaults" not in row
     seen.clear()
-    args = ["bench", "data", "--json", "--episodes", "2", "--workers", "2", "--stable"]
+    args = ["bench", "data", "--json", "--episodes", "2", "--workers", "2", "--legacy"]
     assert main([*args, "--set", "speed=1.0"]) == 0
     row = json.loads(capsys.readouterr().out)
-    lever = {**STABILITY_OVERRIDES, "speed": 1.0}
+    lever = {**LEGACY_OVERRIDES, "speed": 1.0}
     assert seen == [(lever, 2), (lever, 1), ({}, 2)]  # the defaults on as many workers
     assert row["ratio_vs_defaults"] == pytest.approx(2.0)
     assert row["sim"]["speed"] == 1.0 and row["defaults_samples_per_second"] == 1.0
@@ -164,7 +164,7 @@ def test_bench_data_measures_a_lever_against_the_defaults_in_the_same_call(monke
 
 def test_bench_refuses_a_simulator_override_it_would_ignore_or_does_not_know(capsys):
     assert main(["bench", "procedural", "--set", "speed=1.0"]) == 2
-    assert "--set and --stable apply to bench sim and bench data" in capsys.readouterr().err
+    assert "--set and --legacy apply to bench sim and bench data" in capsys.readouterr().err
     assert main(["bench", "data", "--set", "no_such_field=1"]) == 2
     assert "numeric ClothConfig field" in capsys.readouterr().err
     assert main(["bench", "data", "--episodes", "0"]) == 2

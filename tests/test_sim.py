@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ffan_jax.sim import (
+    LEGACY_OVERRIDES,
     STABILITY_OVERRIDES,
     ClothConfig,
     ClothSim,
@@ -281,8 +282,8 @@ def _replay_937(**overrides):
     return sim, sim.pick_and_place(d["pick"], d["place"])
 
 
-def test_sweep_action_937_replays_without_diverging():
-    sim, res = _replay_937()
+def test_sweep_action_937_replays_without_diverging_with_the_legacy_simulator():
+    sim, res = _replay_937(**LEGACY_OVERRIDES)
     assert res.stable and list(res.grasped) == [618, 549]
     assert np.isfinite(sim.positions()).all()
     assert res.min_z > sim.cfg.min_z  # above the divergence guard at every step
@@ -291,21 +292,23 @@ def test_sweep_action_937_replays_without_diverging():
 
 @pytest.mark.xfail(
     strict=True,
-    reason="known: the replay dips to -3.24 mm while the stretched cloth springs back after "
-    "release, against issue 15's 3 mm (docs/simulator.md, Known limits)",
+    reason="known: with the simulator before the stability settings the replay dips to "
+    "-3.24 mm while the stretched cloth springs back after release, against issue 15's 3 mm "
+    "(docs/simulator.md, Known limits)",
 )
-def test_sweep_action_937_stays_within_3_mm_of_the_table():
-    sim, res = _replay_937()
+def test_sweep_action_937_stays_within_3_mm_with_the_legacy_simulator():
+    sim, res = _replay_937(**LEGACY_OVERRIDES)
     sim.close()
     assert res.min_z >= -0.003, res.min_z
 
 
-def test_sweep_action_937_stays_within_3_mm_with_the_stability_settings():
-    sim, res = _replay_937(**STABILITY_OVERRIDES)
+def test_sweep_action_937_stays_within_3_mm_of_the_table():
+    """Issue 15, item 1: the action that diverged replays within 3 mm of the table."""
+    sim, res = _replay_937()
     sim.close()
-    # Its grasps pull about the settings' 0.05 N (just under it in the carry with sub-steps
-    # from 2.5 mm, 0.052 N with 1.5 mm, which let the first arm go): held or slipped, the
-    # cloth stays within 3 mm of the table.
+    # Its grasps pull about the 0.05 N limit (just under it in the carry with sub-steps from
+    # 2.5 mm; 0.052 N with 1.5 mm, which let the first arm go): held or slipped, the cloth
+    # stays within 3 mm of the table.
     assert list(res.grasped) == [618, 549] and res.stable
     assert res.min_z >= -0.003, res.min_z
 
@@ -406,6 +409,11 @@ def test_a_grasp_pulled_too_hard_slips():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="grasp_max_force"):
             ClothConfig(grasp_max_force=bad)
+    # The default is the stability settings' limit from 12 x 12 up, none below.
+    assert ClothConfig(grid=12).resolved_grasp_max_force == STABILITY_OVERRIDES["grasp_max_force"]
+    assert ClothConfig(grid=25).resolved_grasp_max_force == 0.05
+    assert ClothConfig(grid=8).resolved_grasp_max_force == np.inf
+    assert ClothConfig(grid=8, grasp_max_force=0.2).resolved_grasp_max_force == 0.2
 
 
 def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
@@ -490,14 +498,17 @@ def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ClothConfig(**bad)
-    # docs/simulator.md's $FIRST (the first stability settings under today's --stable) builds
-    # the very model of the first settings: the sub-step fields are inert without sub-steps.
-    first = {"vertical_drag": 50.0, "table_solimp": (0.95, 0.99, 0.001), "grasp_max_force": 0.05}
-    again = {
-        **STABILITY_OVERRIDES,
-        **config_overrides(
-            ["table_solimp=0.95,0.99,0.001", "substep_travel=inf", "substep_solref=0.02,1"]
-        ),
+    # docs/simulator.md's $FIRST (the first stability settings on today's defaults) builds
+    # the very model of the first settings, which were the legacy simulator with three
+    # settings: the sub-step fields are inert without sub-steps.
+    first = {
+        **LEGACY_OVERRIDES,
+        "vertical_drag": 50.0,
+        "table_solimp": (0.95, 0.99, 0.001),
+        "grasp_max_force": 0.05,
     }
+    again = config_overrides(
+        ["table_solimp=0.95,0.99,0.001", "substep_travel=inf", "substep_solref=0.02,1"]
+    )
     assert build_mjcf(ClothConfig(**again)) == build_mjcf(ClothConfig(**first))
     assert ClothSim(ClothConfig(grid=8, **again))._substeps() == 1

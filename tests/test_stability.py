@@ -109,26 +109,26 @@ def test_short_sweep_default_resolution():
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="known: 2 of 1,000 actions diverge (uniform drags from folded states push the cloth "
-    "11.7 and 23.3 mm through the table while lowering or holding; each is reported as "
-    "`diverged` and the state before it restored), and 312 completed actions take a vertex "
-    "more than 3 mm below the table at some step. README, Reliability.",
+    reason="known, with the simulator before the stability settings became the defaults: 2 of "
+    "1,000 actions diverge (uniform drags from folded states push the cloth 11.7 and 23.3 mm "
+    "through the table while lowering or holding; each is reported as `diverged` and the "
+    "state before it restored), and 312 completed actions take a vertex more than 3 mm below "
+    "the table at some step. docs/simulator.md, Known limits.",
 )
-def test_thousand_random_actions_at_default_resolution():
-    res = stability_sweep(1000, grid=25, workers=2)
+def test_thousand_random_actions_with_the_legacy_simulator():
+    from ffan_jax.sim.cloth import LEGACY_OVERRIDES
+
+    res = stability_sweep(1000, grid=25, workers=2, sim_overrides=LEGACY_OVERRIDES)
     _check(res, 1000)
     assert res["below_3mm_during"] == 0, res["deepest_mm"]  # issue 15: never 3 mm under
 
 
 @pytest.mark.slow
-def test_two_thousand_random_actions_with_the_stability_settings():
-    """Issue 15, item 1: under the stability settings, 2,000 random actions from another seed
-    than the defaults' sweep: no divergence, no invalid state, and no vertex ever more than
-    3 mm below the table (docs/simulator.md, "Stability settings"; the deepest 1.97 mm). About
-    40 min on 2 cores."""
-    from ffan_jax.sim.cloth import STABILITY_OVERRIDES
-
-    res = stability_sweep(2000, grid=25, seed=1, workers=2, sim_overrides=STABILITY_OVERRIDES)
+def test_two_thousand_random_actions_at_default_resolution():
+    """Issue 15, item 1: 2,000 random actions from another seed than the legacy simulator's
+    sweep: no divergence, no invalid state, and no vertex ever more than 3 mm below the table
+    (docs/simulator.md, "Stability settings"; the deepest 1.97 mm). About 40 min on 2 cores."""
+    res = stability_sweep(2000, grid=25, seed=1, workers=2)
     _check(res, 2000)
     assert res["invalid"] == 0, res["invalid_reasons"]
     assert res["below_3mm_during"] == 0, res["deepest_mm"]

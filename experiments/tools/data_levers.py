@@ -40,6 +40,7 @@ import numpy as np
 from ffan_jax.data.generate import DataConfig, sample_action
 from ffan_jax.sim.bench import time_half_fold
 from ffan_jax.sim.cloth import (
+    LEGACY_OVERRIDES,
     STABILITY_OVERRIDES,
     ClothConfig,
     ClothSim,
@@ -145,9 +146,9 @@ LEVERS = {
 }
 
 
-def _cases(episodes: int):
+def _cases(episodes: int, base: dict):
     dc = DataConfig(seed=1234)
-    sim = ClothSim(ClothConfig(grid=dc.grid))
+    sim = ClothSim(ClothConfig(grid=dc.grid, **base))
     out = []
     for e in range(episodes):
         rng = np.random.default_rng([dc.seed, 0, e])
@@ -212,7 +213,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--levers", default=",".join(LEVERS), help="comma-separated lever names")
+    ap.add_argument(
+        "--legacy",
+        action="store_true",
+        help="the cases and every lever on the simulator before the stability settings became "
+        "the defaults (LEGACY_OVERRIDES under each lever's own settings): how the tables "
+        "dated before 2026-12-24 were measured",
+    )
     args = ap.parse_args()
+    base = dict(LEGACY_OVERRIDES) if args.legacy else {}
     if args.episodes < 1:
         raise SystemExit(f"--episodes must be at least 1, got {args.episodes}")
     names = [n.strip() for n in args.levers.split(",")]
@@ -221,13 +230,14 @@ def main() -> None:
     unknown = [n for n in names if n not in LEVERS]
     if unknown:
         raise SystemExit(f"unknown levers {unknown}; choose from {list(LEVERS)}")
-    cases = _cases(args.episodes)
+    cases = _cases(args.episodes, base)
     print(
         json.dumps({"cases": len(cases), "from_flat": sum(s == 0 for s, *_ in cases)}), flush=True
     )
     reference, rows, default_total = None, [], []
     for name in names:
-        out = _measure(name, LEVERS[name], cases, reference)
+        lever = dict(LEVERS[name], cfg={**base, **LEVERS[name].get("cfg", {})})
+        out = _measure(name, lever, cases, reference)
         if isinstance(out, dict):
             rows.append(out)
             print(json.dumps(out), flush=True)

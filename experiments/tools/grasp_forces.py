@@ -4,8 +4,9 @@ the grasps, against the sweep's uniform drags, to set `ClothConfig.grasp_max_for
 Prints one JSON line per action, with the largest force of either grasp's constraint in each
 phase (N) and the lowest vertex (mm): half folds at several grids, the data sampler's actions
 (`ffan bench data`'s first episodes, as `data_levers.py` replays them), and the saved sweep
-action 937. `--set FIELD=V` runs them under `ClothConfig` overrides, `--stable` under
-`STABILITY_OVERRIDES` (no grasp force limit is applied unless given, so the forces are not cut).
+action 937. `--set FIELD=V` runs them under `ClothConfig` overrides, `--legacy` with the
+simulator before the stability settings became the defaults (`LEGACY_OVERRIDES`). No grasp
+force limit is applied unless given, so the forces are not cut.
 
     python experiments/tools/grasp_forces.py --grids 12,25,32 --episodes 3
 
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ffan_jax.data.generate import DataConfig, sample_action
-from ffan_jax.sim.cloth import STABILITY_OVERRIDES, ClothConfig, ClothSim, config_overrides
+from ffan_jax.sim.cloth import LEGACY_OVERRIDES, ClothConfig, ClothSim, config_overrides
 from ffan_jax.sim.folds import half_fold_action
 
 FIXTURE = Path(__file__).parents[2] / "tests" / "data" / "sweep_action_937.npz"
@@ -93,11 +94,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--grids", default="12,25,32", help="half folds at these grid sides")
     ap.add_argument("--episodes", type=int, default=3, help="data-sampler episodes (25 x 25)")
-    ap.add_argument("--stable", action="store_true", help="under STABILITY_OVERRIDES")
+    ap.add_argument("--legacy", action="store_true", help="under LEGACY_OVERRIDES")
     ap.add_argument("--set", action="append", default=[], dest="sets", metavar="FIELD=V")
     ap.add_argument("--goals", action="store_true", help="the goal sets' scripted actions")
     args = ap.parse_args()
-    over = {**(STABILITY_OVERRIDES if args.stable else {}), **config_overrides(args.sets)}
+    over = {**(LEGACY_OVERRIDES if args.legacy else {}), **config_overrides(args.sets)}
     if "grasp_max_force" not in config_overrides(args.sets):
         over["grasp_max_force"] = float("inf")  # measure the pull, do not cut it
     if args.goals:

@@ -13,20 +13,21 @@ Used for docs/simulator.md, "Known limits" (issue 15, item 1):
         --set grasp_solimp=0.9,0.95,0.001
 
 Any other sweep action: `--action N --seed S` replays action N of `ffan sim-sweep --seed S`
-(its state rebuilt by rerunning the actions before it in its task of 20), and `--stable`
-applies the stability settings (ffan_jax.sim.STABILITY_OVERRIDES, under the --set items) to
-the state's making and to the replay, as `ffan sim-sweep --stable` does:
+(its state rebuilt by rerunning the actions before it in its task of 20), and `--legacy`
+applies the simulator before the stability settings became the defaults
+(ffan_jax.sim.LEGACY_OVERRIDES, under the --set items) to the state's making and to the
+replay, as `ffan sim-sweep --legacy` does:
 
-    python experiments/tools/replay_sweep_action.py --stable --seed 1 --action 1195 --grids ""
+    python experiments/tools/replay_sweep_action.py --seed 1 --action 1195 --grids ""
 
 `--replay-set FIELD=V` changes a setting for the replay alone (the state is made as the sweep
 made it), e.g. a shorter integration step on the very state and action that went deep:
 
-    python experiments/tools/replay_sweep_action.py --stable --seed 2 --action 1972 --grids "" \
+    python experiments/tools/replay_sweep_action.py --seed 2 --action 1972 --grids "" \
         --replay-set timestep=0.004
 
 Usage: replay_sweep_action.py [--set FIELD=V[,V...]]... [--replay-set FIELD=V]...
-                              [--grids 25,32,40] [--action N --seed S] [--stable]
+                              [--grids 25,32,40] [--action N --seed S] [--legacy]
 """
 
 import argparse
@@ -35,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ffan_jax.sim import STABILITY_OVERRIDES
+from ffan_jax.sim import LEGACY_OVERRIDES
 from ffan_jax.sim.bench import time_half_fold
 from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged, config_overrides
 from ffan_jax.sim.stability import sweep_action
@@ -56,7 +57,9 @@ def main() -> None:
     ap.add_argument("--grids", default="25,32,40", help='half folds at these grids ("": none)')
     ap.add_argument("--action", type=int, help="a sweep action's index (default: the fixture)")
     ap.add_argument("--seed", type=int, default=0, help="the sweep's seed, with --action")
-    ap.add_argument("--stable", action="store_true", help="under the stability settings")
+    ap.add_argument(
+        "--legacy", action="store_true", help="the simulator before the stability settings"
+    )
     ap.add_argument(
         "--replay-set",
         action="append",
@@ -65,7 +68,7 @@ def main() -> None:
         help="FIELD=V for the replay only: the state is made as the sweep made it",
     )
     args = ap.parse_args()
-    over = {**(STABILITY_OVERRIDES if args.stable else {}), **_overrides(args.sets)}
+    over = {**(LEGACY_OVERRIDES if args.legacy else {}), **_overrides(args.sets)}
     replay_over = {**over, **_overrides(args.replay_sets)}
     try:
         grids = [int(x) for x in args.grids.split(",") if x.strip()]

@@ -5,7 +5,7 @@ ratio is the parallel speed-up; the target (10,000 samples in 3 hours = 0.93 sam
 printed beside the measured rate. First actions (from flat) and later ones (from folded states)
 are timed separately, as physics seconds per action inside the workers.
 
-With simulator overrides (`ffan bench data --set FIELD=V`, `--stable`; a lever of issue 15,
+With simulator overrides (`ffan bench data --set FIELD=V`, `--legacy`; a lever of issue 15,
 item 3) the data is made under them, and the defaults are measured on as many workers in the
 same call, so `ratio_vs_defaults` is the lever's speed-up of the whole generator.
 """

@@ -75,7 +75,8 @@ class DataConfig:
     depth_size: int = 0  # > 0 also stores top-down depth images of obs and goal (uint16, 0.01 mm)
     action: ActionConfig = ActionConfig()
     # ClothConfig overrides for the simulator that makes the data (not the grid, which is
-    # `grid`), e.g. ffan_jax.sim.STABILITY_OVERRIDES. Part of the cache key when not empty.
+    # `grid`), e.g. ffan_jax.sim.LEGACY_OVERRIDES. Part of the cache key when not empty (the
+    # key covers every simulator setting: `ffan_jax.cache.dataset_key`).
     sim: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):

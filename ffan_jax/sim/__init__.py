@@ -1,6 +1,7 @@
 """MuJoCo flex-cloth simulation: the cloth, the pick-and-place primitive and the camera."""
 
 from ffan_jax.sim.cloth import (
+    LEGACY_OVERRIDES,
     STABILITY_OVERRIDES,
     ActionResult,
     Camera,
@@ -13,6 +14,7 @@ from ffan_jax.sim.cloth import (
 from ffan_jax.sim.folds import corner_indices, diagonal_fold_action, half_fold_action
 
 __all__ = [
+    "LEGACY_OVERRIDES",
     "STABILITY_OVERRIDES",
     "ActionResult",
     "Camera",

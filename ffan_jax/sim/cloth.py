@@ -18,6 +18,7 @@ import numpy as np
 
 __all__ = [
     "SIM_REVISION",
+    "LEGACY_OVERRIDES",
     "STABILITY_OVERRIDES",
     "ActionResult",
     "ClothConfig",
@@ -32,19 +33,26 @@ __all__ = [
 # by an older simulator is refused rather than reused.
 SIM_REVISION = 1
 
-# The settings of issue 15's stability fix (docs/simulator.md, "Stability settings"): vertical air
-# drag, a stiffer table contact, grasps that slip, and sub-steps with a short table contact
-# time constant where cloth reaches the table fast (since 2026-12-24, with sub-steps from a
-# fall of 2.5 mm in a step, 1.5 mm earlier that day; the first three alone, with the table at
-# (0.95, 0.99, 0.001), until then). Not the defaults yet: switching them
-# changes every fold, so the goal sets, the dataset, the bundled checkpoints and the README's
-# closed-loop figures are rebuilt with the switch.
+# Issue 15's stability fix (docs/simulator.md, "Stability settings"), the defaults since
+# 2026-12-24: vertical air drag, a stiffer table contact, grasps that slip, and sub-steps with
+# a short table contact time constant where cloth reaches the table fast (from a fall of
+# 2.5 mm in a step; 1.5 mm earlier that day; the first three alone, with the table at (0.95,
+# 0.99, 0.001), before). STABILITY_OVERRIDES
+# names those five settings (at their defaults); LEGACY_OVERRIDES gives back the simulator
+# before the switch, with which the figures dated before it were measured.
 STABILITY_OVERRIDES = {
     "vertical_drag": 50.0,
     "table_solimp": (0.97, 0.995, 0.001),
     "grasp_max_force": 0.05,
     "substep_travel": 0.0025,
     "substep_solref": (0.004, 1.0),
+}
+LEGACY_OVERRIDES = {
+    "vertical_drag": 0.0,
+    "table_solimp": None,
+    "grasp_max_force": math.inf,
+    "substep_travel": math.inf,
+    "substep_solref": None,
 }
 
 
@@ -81,12 +89,13 @@ class ClothConfig:
     # The table's impedance for cloth-table contacts, given priority over the cloth's; None =
     # the shared `solimp`. MuJoCo's soft contacts are scaled by the vertex mass, so a vertex
     # under a pile of n layers sinks about n times as deep as one carrying only itself:
-    # (0.95, 0.99, 0.001) keeps piles above the table (docs/simulator.md, "Stability settings").
-    table_solimp: tuple[float, float, float] | None = None
+    # (0.97, 0.995, 0.001) keeps piles above the table (docs/simulator.md, "Stability
+    # settings").
+    table_solimp: tuple[float, float, float] | None = (0.97, 0.995, 0.001)
     # Vertical air drag, 1/s: a damping of (vertex mass x this) on each vertex's z motion,
     # so that a falling flat cloth tends to g / vertical_drag. A near-horizontal sheet's drag
     # acts along its normal; a horizontal damping would make the carried cloth trail.
-    vertical_drag: float = 0.0
+    vertical_drag: float = 50.0
     edge_damping: float = 0.002
     # Edge-length equalities: soft ones add up along the mesh, so on fine grids a held cloth
     # stretches and springs back after release. None = by grid: see `resolved_edge_solimp`.
@@ -100,18 +109,18 @@ class ClothConfig:
     # pinch grasp does; inf = never. Folds pull with at most 0.037 N (a 12 x 12 half fold; the
     # cloth weighs 0.053 N; experiments/tools/grasp_forces.py); arms dragged apart beyond the
     # cloth's size pull harder (the stability sweep's action 937: 0.052 N), stretching edges
-    # that whip the cloth into the table once released. STABILITY_OVERRIDES sets 0.05 N.
-    grasp_max_force: float = math.inf
+    # that whip the cloth into the table once released. None = by grid: see
+    # `resolved_grasp_max_force`.
+    grasp_max_force: float | None = None
     # Sub-steps near the table. A contact is found at the start of a step and pushes back from
     # the next, so a vertex that reaches the table at v passes up to v x timestep below it
     # (0.5-0.8 m/s in the stability sweeps' deepest actions: 4-7 mm at 8 ms; docs/simulator.md,
     # "What the tail is made of"). A step in which a descending vertex would end within
     # `substep_band` of the table after falling more than `substep_travel` is taken as
     # ceil(fall / substep_travel) equal sub-steps, at most `max_substeps`, the grippers moved
-    # along in between. inf = never (the default; STABILITY_OVERRIDES sets 2.5 mm, with
-    # `substep_solref`: docs/simulator.md, "A contact time constant of two sub-steps" and "A
-    # cheaper trigger").
-    substep_travel: float = math.inf
+    # along in between. inf = never. 2.5 mm, with `substep_solref`: docs/simulator.md, "A
+    # contact time constant of two sub-steps" and "A cheaper trigger".
+    substep_travel: float = 0.0025
     substep_band: float = 0.006
     max_substeps: int = 4
     # The table's contact solref during sub-steps; None = `solref`, as in whole steps. A
@@ -121,7 +130,7 @@ class ClothConfig:
     # 2 ms sub-steps (longer sub-steps get their own two). It acts in sub-steps alone, so
     # without `substep_travel` it changes nothing; when set, the table takes priority for its
     # contacts.
-    substep_solref: tuple[float, float] | None = None
+    substep_solref: tuple[float, float] | None = (0.004, 1.0)
     # Primitive (FFN protocol).
     lift_height: float = 0.075  # m above the table while carrying
     place_height: float = 0.006  # m above the table where grippers release
@@ -150,7 +159,7 @@ class ClothConfig:
             raise ValueError("side and mass must be positive")
         if self.timestep is not None and not self.timestep > 0:
             raise ValueError(f"timestep must be positive, got {self.timestep}")
-        if not self.grasp_max_force > 0:
+        if self.grasp_max_force is not None and not self.grasp_max_force > 0:
             raise ValueError(f"grasp_max_force must be > 0, got {self.grasp_max_force}")
         if not (math.isfinite(self.vertical_drag) and self.vertical_drag >= 0):
             raise ValueError(f"vertical_drag must be finite and >= 0, got {self.vertical_drag}")
@@ -187,6 +196,14 @@ class ClothConfig:
         if self.edge_solimp is not None:
             return self.edge_solimp
         return (0.9, 0.95, 0.001) if self.grid <= self.FINE_GRID else (0.95, 0.99, 0.001)
+
+    @property
+    def resolved_grasp_max_force(self) -> float:
+        """0.05 N (about the cloth's weight) from 12 x 12 up; never below, where a vertex is
+        heavy enough for an ordinary fold to pull more (an 8 x 8 half fold: 0.121 N)."""
+        if self.grasp_max_force is not None:
+            return self.grasp_max_force
+        return 0.05 if self.grid >= 12 else math.inf
 
     @property
     def num_vertices(self) -> int:
@@ -359,6 +376,14 @@ class ClothSim:
 
     # ------------------------------------------------------------------ mesh and state
     @property
+    def resolved_grasp_max_force(self) -> float:
+        """0.05 N (about the cloth's weight) from 12 x 12 up; never below, where a vertex is
+        heavy enough for an ordinary fold to pull more (an 8 x 8 half fold: 0.121 N)."""
+        if self.grasp_max_force is not None:
+            return self.grasp_max_force
+        return 0.05 if self.grid >= 12 else math.inf
+
+    @property
     def num_vertices(self) -> int:
         return self._nvert
 
@@ -526,7 +551,7 @@ class ClothSim:
         """Step the physics with the grippers along path (T, 2, 3). Returns steps taken."""
         for i, q in enumerate(path):
             self._step(where, q)
-            if self.cfg.grasp_max_force < math.inf:
+            if self.cfg.resolved_grasp_max_force < math.inf:
                 self._check_grasp_force()
             if i % 10 == 9:
                 self._check_stable(where)
@@ -548,7 +573,7 @@ class ClothSim:
         return out
 
     def _check_grasp_force(self) -> None:
-        over = self._grasp_forces() > self.cfg.grasp_max_force
+        over = self._grasp_forces() > self.cfg.resolved_grasp_max_force
         if over.any():
             self.data.eq_active[self._grasp_eq[over]] = 0
             self._slipped |= over
