@@ -100,10 +100,10 @@ eval-hard: setup
 eval: setup
 	$(BIN)/ffan eval --set all --method all --ckpt checkpoints/ffan --out results/eval
 
-# The FabricFlowNet baseline (experiments/ffn.py: the simulator-only FFAN run's data), copied to
-# checkpoints/ffn. Resumable.
+# The FabricFlowNet baseline (experiments/ffn.py: 632 training episodes, the first 79 shards of
+# `make data`'s dataset, in the cache), copied to checkpoints/ffn. Resumable.
 train-ffn: setup
-	@test -f datasets/folds/config.json || $(MAKE) data
+	$(BIN)/ffan data generate --config ffn
 	$(BIN)/ffan train --config ffn --resume --host-devices 2
 	$(BIN)/ffan plot-train runs/ffn
 	$(BIN)/ffan bundle runs/ffn --out checkpoints/ffn

@@ -5,10 +5,13 @@ batch 32, +-5 deg / +-5 px scene augmentation, PickNet on predicted flow with th
 permutation-min BCE. Differences, for CPU time: 64 x 64 images (8.4 mm/px; FFN 200 px at
 2.7 mm/px) and a few thousand steps, not 300 epochs.
 
-`train_shards: 79` trains on the same shards as the simulator-only FFAN checkpoint that was
-bundled until 2026-12-16 (experiments/sim_only.py). Today's FFAN (experiments/default.py)
-pretrains its FlowNet on procedural folds as well; the README's Results say which data each
-method saw.
+Its data: 632 training episodes (79 shards of 8, about 2,500 samples) and 125 validation
+episodes, in the cache (`ffan data generate --config ffn`). An episode is drawn from its own
+index, so these are the first 632 episodes of the 2,500-episode dataset of `make data`, on
+whose first 79 shards the simulator-only FFAN checkpoint bundled until 2026-12-16 trained
+(experiments/sim_only.py) and FFN trained until the stability settings became the
+simulator's defaults (2026-12-24). Today's FFAN (experiments/default.py) pretrains its FlowNet
+on procedural folds as well; the README's Results say which data each method saw.
 """
 
 
@@ -17,10 +20,9 @@ def get_config() -> dict:
         "name": "ffn",
         "seed": 0,
         "data": {
-            "dir": "datasets/folds",
+            "dir": "cache",
             "grid": 25,
-            "episodes": {"train": 2500, "val": 125, "test": 125},
-            "train_shards": 79,
+            "episodes": {"train": 632, "val": 125, "test": 0},
         },
         "ffn_flownet": {
             "model": {"image_size": 64},

@@ -274,8 +274,8 @@ def test_the_data_config_names_its_simulator_and_a_dataset_of_another_is_refused
     from ffan_jax.data.generate import check_simulator, generate_shard, simulator_record
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
-    drag = DataConfig(**{**SMALL.__dict__, "sim": {"vertical_drag": 50.0}})
-    assert "sim" not in SMALL.to_json() and drag.to_json()["sim"] == {"vertical_drag": 50.0}
+    drag = DataConfig(**{**SMALL.__dict__, "sim": {"vertical_drag": 20.0}})
+    assert "sim" not in SMALL.to_json() and drag.to_json()["sim"] == {"vertical_drag": 20.0}
     assert config_hash(drag.to_json()) != config_hash(SMALL.to_json())
     assert DataConfig.from_json(drag.to_json()) == drag
     stable = DataConfig(sim={"table_solimp": [0.95, 0.99, 0.001]})  # JSON lists as tuples
@@ -287,17 +287,17 @@ def test_the_data_config_names_its_simulator_and_a_dataset_of_another_is_refused
         DataConfig(sim={"vertical_drag": -1.0})
     # The generator wrote the record; a simulator with other settings is refused by name.
     rec = json.load(open(os.path.join(small_dataset, "simulator.json")))
-    assert rec == simulator_record(SMALL) and rec["grid"] == 10 and rec["vertical_drag"] == 0.0
+    assert rec == simulator_record(SMALL) and rec["grid"] == 10 and rec["vertical_drag"] == 50.0
     d = tmp_path / "other-sim"
     d.mkdir()
     for name in ("config.json", "train-00000.npz"):
         (d / name).write_bytes(open(os.path.join(small_dataset, name), "rb").read())
-    (d / "simulator.json").write_text(json.dumps({**rec, "vertical_drag": 50.0}))
+    (d / "simulator.json").write_text(json.dumps({**rec, "vertical_drag": 20.0}))
     for call in (
         lambda: generate(SMALL, str(d), workers=1),
         lambda: check_simulator(str(d), SMALL),
     ):
-        with pytest.raises(ValueError, match=r"other settings .*'vertical_drag': \(50.0, 0.0\)"):
+        with pytest.raises(ValueError, match=r"other settings .*'vertical_drag': \(20.0, 50.0\)"):
             call()
     # A setting added to ClothConfig since the record is not a difference at its default only.
     (d / "simulator.json").write_text(json.dumps({k: v for k, v in rec.items() if k != "mass"}))
@@ -309,7 +309,7 @@ def test_the_data_config_names_its_simulator_and_a_dataset_of_another_is_refused
     os.remove(d / "simulator.json")
     check_simulator(str(d), SMALL)
     assert json.load(open(d / "simulator.json")) == rec
-    sim = ClothSim(ClothConfig(grid=10, vertical_drag=50.0))
+    sim = ClothSim(ClothConfig(grid=10, vertical_drag=20.0))
     with pytest.raises(ValueError, match="not the one the data config asks for"):
         generate_shard(SMALL, "train", 0, str(tmp_path), sim=sim)
     sim.close()

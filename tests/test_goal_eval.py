@@ -36,10 +36,10 @@ def test_metrics_are_zero_for_the_exact_flow_and_the_zero_flow_for_none(pairs):
         assert exact[f"{name}_flow_error_mm"] == pytest.approx(0.0, abs=1e-6)
         assert zero[f"{name}_flow_error_mm"] == pytest.approx(zero[f"{name}_zero_flow_mm"])
     # The committed sets' zero-flow errors (docs/models.md).
-    assert zero["aligned_zero_flow_mm"] == pytest.approx(21.74, abs=0.01)
-    assert zero["multistep_zero_flow_mm"] == pytest.approx(34.22, abs=0.01)
+    assert zero["aligned_zero_flow_mm"] == pytest.approx(21.68, abs=0.01)
+    assert zero["multistep_zero_flow_mm"] == pytest.approx(34.13, abs=0.01)
     # At the scripted picks the flow is the whole action: far above the mean over vertices.
-    assert zero["aligned_pick_zero_flow_mm"] == pytest.approx(184.19, abs=0.01)
+    assert zero["aligned_pick_zero_flow_mm"] == pytest.approx(183.99, abs=0.01)
 
 
 def test_pick_error_is_taken_at_the_active_pick_vertices_alone():

@@ -144,3 +144,7 @@ def test_goal_set_from_scripts_matches_the_committed_fold(tmp_path):
         goal_set_from_scripts("x", {"g": [([(0, 0), (0, 24)], [(0.0, 0.0)])]})
     with pytest.raises(ValueError, match="finite"):
         goal_set_from_scripts("x", {"g": [([(0, 0)], [(float("nan"), 0.0)])]})
+    # Two corners dragged 1.2 m apart: the grasps let go, so there is no goal to keep.
+    torn = [([(0, 0), (11, 11)], [(-0.42, -0.42), (0.42, 0.42)])]
+    with pytest.raises(ValueError, match=r"goal 'torn', action 0: .* let go"):
+        goal_set_from_scripts("x", {"torn": torn}, grid=12)

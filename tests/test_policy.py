@@ -12,7 +12,7 @@ from ffan_jax.align import RansacConfig
 from ffan_jax.eval.closed_loop import single_graph
 from ffan_jax.models import create_model
 from ffan_jax.policy import PolicyConfig, iterative_flow, make_policy
-from ffan_jax.sim import ClothConfig, ClothSim
+from ffan_jax.sim import LEGACY_OVERRIDES, ClothConfig, ClothSim
 from ffan_jax.train.config import load_config
 
 GRID = 10
@@ -20,7 +20,11 @@ GRID = 10
 
 @pytest.fixture(scope="module")
 def scene():
-    sim = ClothSim(ClothConfig(grid=GRID))
+    # Made by the legacy simulator, whose fold turns this cloth by under 0.1 deg, the exact
+    # pose the tests' turns and moves are measured against; today's turns it by 0.24 deg (the
+    # mesh's diagonals are not symmetric), which a test of the policy's bookkeeping would have
+    # to carry through every angle and fit.
+    sim = ClothSim(ClothConfig(grid=GRID, **LEGACY_OVERRIDES))
     obs = sim.positions().astype(np.float32)
     v = [0, GRID - 1]
     sim.pick_and_place(obs[v], obs[v] + np.array([[0.1, 0.0, 0.0], [0.1, 0.0, 0.0]]))

@@ -203,13 +203,16 @@ def test_bad_reset_and_state_raise(sim25):
 
 
 def test_divergence_is_reported(sim25):
-    """A cloth pushed through the table is reported by name, not returned."""
-    below = sim25.flat_positions.copy()
+    """A cloth pushed through the table is reported by name, not returned. (Today's table
+    contact pushes a cloth put 5 cm under it back up within the guard's 10 steps, so this
+    half runs on the legacy simulator's softer one.)"""
+    legacy = ClothSim(ClothConfig(grid=25, **LEGACY_OVERRIDES))
+    below = legacy.flat_positions.copy()
     below[:, 2] = -0.05
-    sim25.reset(below)
+    legacy.reset(below)
     with pytest.raises(SimulationDiverged, match="through the table"):
-        sim25.pick_and_place(np.array([0, -1]), np.array([600, -1]))
-    sim25.reset()
+        legacy.pick_and_place(np.array([0, -1]), np.array([600, -1]))
+    legacy.close()
     sim25.data.qvel[:] = 500.0
     with pytest.raises(SimulationDiverged, match="velocity|acceleration|aborted|table"):
         sim25.pick_and_place(np.array([0, -1]), np.array([600, -1]))
@@ -306,9 +309,8 @@ def test_sweep_action_937_stays_within_3_mm_of_the_table():
     """Issue 15, item 1: the action that diverged replays within 3 mm of the table."""
     sim, res = _replay_937()
     sim.close()
-    # Its grasps pull about the 0.05 N limit (just under it in the carry with sub-steps from
-    # 2.5 mm; 0.052 N with 1.5 mm, which let the first arm go): held or slipped, the cloth
-    # stays within 3 mm of the table.
+    # Its grasps pull 0.05 N at most, under the 0.1 N limit: both hold, and the cloth stays
+    # within 3 mm of the table.
     assert list(res.grasped) == [618, 549] and res.stable
     assert res.min_z >= -0.003, res.min_z
 
@@ -370,7 +372,8 @@ def test_table_solimp_takes_priority_on_the_table_only():
     over = config_overrides(["table_solimp=0.95,0.99,0.001"])
     assert over == {"table_solimp": (0.95, 0.99, 0.001)}
     for cfg, prio, imp in (
-        (ClothConfig(grid=6), 0, (0.9, 0.95, 0.001)),
+        (ClothConfig(grid=6, **LEGACY_OVERRIDES), 0, (0.9, 0.95, 0.001)),
+        (ClothConfig(grid=6), 1, (0.97, 0.995, 0.001)),
         (ClothConfig(grid=6, **over), 1, (0.95, 0.99, 0.001)),
     ):
         m = ClothSim(cfg).model
@@ -411,7 +414,7 @@ def test_a_grasp_pulled_too_hard_slips():
             ClothConfig(grasp_max_force=bad)
     # The default is the stability settings' limit from 12 x 12 up, none below.
     assert ClothConfig(grid=12).resolved_grasp_max_force == STABILITY_OVERRIDES["grasp_max_force"]
-    assert ClothConfig(grid=25).resolved_grasp_max_force == 0.05
+    assert ClothConfig(grid=25).resolved_grasp_max_force == 0.1
     assert ClothConfig(grid=8).resolved_grasp_max_force == np.inf
     assert ClothConfig(grid=8, grasp_max_force=0.2).resolved_grasp_max_force == 0.2
 
@@ -421,12 +424,14 @@ def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
     8 ms step; the steps of its arrival are split (four 2 ms sub-steps at most) and it sinks
     less deep than with whole steps, while the fall high above the table and the resting cloth
     take whole steps; with the table's short contact time constant in the sub-steps
-    (`substep_solref`) it stays above the table. The default never splits, and a split step
-    moves the grippers to their target too, through the points in between."""
-    on = {"substep_travel": 0.0015, "substep_band": 0.006}
+    (`substep_solref`) it stays above the table. All on the legacy simulator (no vertical drag,
+    which would slow the fall to 0.2 m/s); with today's defaults the drop stays above the
+    table too. A split step moves the grippers to their target too, through the points in
+    between."""
+    on = {**LEGACY_OVERRIDES, "substep_travel": 0.0015, "substep_band": 0.006}
     stiff = {**on, "substep_solref": (0.004, 1.0)}
     deep = {}
-    for name, kw in (("whole", {}), ("split", on), ("stiff", stiff)):
+    for name, kw in (("whole", LEGACY_OVERRIDES), ("split", on), ("stiff", stiff)):
         sim = ClothSim(ClothConfig(grid=8, **kw))
         sim.reset(sim.flat_positions + [0.0, 0.0, 0.05])
         sim._min_z, splits = np.inf, []
@@ -449,6 +454,13 @@ def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):
     # about 1 m/s stops within the vertices' 2 mm contact radius: the overshoot of a critically
     # damped contact is about v x tau / e (7 mm at 0.02 s, 1.5 mm at 0.004 s).
     assert deep["stiff"] > 0.0 and deep["stiff"] > deep["split"] + 0.003, deep
+    sim = ClothSim(ClothConfig(grid=8))
+    sim.reset(sim.flat_positions + [0.0, 0.0, 0.05])
+    sim._min_z = np.inf
+    for _ in range(40):
+        sim._step("fall")
+    assert sim._min_z > 0.0, sim._min_z
+    sim.close()
     # A state saved just before the arrival, continued live and restored in a fresh simulator:
     # the same steps split, bit for bit the same positions (a rule that read the heights from
     # flexvert_xpos, one step old after mj_step but current after set_state, split one more).

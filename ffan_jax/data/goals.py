@@ -180,8 +180,9 @@ def multistep_goals(grid: int) -> dict[str, list[Action]]:
     }
 
 
-def _execute(sim: ClothSim, script: list[Action]):
-    """Run a script from flat; returns per-step goals, pick/place points and pick vertices."""
+def _execute(sim: ClothSim, script: list[Action], name: str = "script"):
+    """Run a script from flat; returns per-step goals, pick/place points and pick vertices.
+    A grasp that lets go (`ClothConfig.grasp_max_force`) makes no goal: it raises."""
     sim.reset()
     start = sim.positions()
     goals, picks, places, verts = [], [], [], []
@@ -195,7 +196,14 @@ def _execute(sim: ClothSim, script: list[Action]):
             pv[k] = v
             pick[k] = pos[v]
             place[k] = (x, y, 0.0)
-        sim.pick_and_place(pick, place)
+        res = sim.pick_and_place(pick, place)
+        if res.slipped.any():
+            raise ValueError(
+                f"goal {name!r}, action {len(goals)}: the grasp of arm(s) "
+                f"{np.flatnonzero(res.slipped).tolist()} let go (pulled harder than "
+                f"{sim.cfg.resolved_grasp_max_force} N), so the fold is not the script's; "
+                "shorten the move or raise grasp_max_force"
+            )
         goals.append(sim.positions())
         picks.append(pick)
         places.append(place)
@@ -215,7 +223,7 @@ def _rotate_about_centre(x: np.ndarray, deg: float, t: np.ndarray) -> np.ndarray
 def _assemble(name, scripts, sim, progress) -> GoalSet:
     rows = []
     for goal_name, script in scripts.items():
-        rows.append((goal_name, *_execute(sim, script)))
+        rows.append((goal_name, *_execute(sim, script, goal_name)))
         if progress:
             progress()
     g, s = len(rows), max(len(r[2]) for r in rows)

@@ -43,7 +43,7 @@ SIM_REVISION = 1
 STABILITY_OVERRIDES = {
     "vertical_drag": 50.0,
     "table_solimp": (0.97, 0.995, 0.001),
-    "grasp_max_force": 0.05,
+    "grasp_max_force": 0.1,
     "substep_travel": 0.0025,
     "substep_solref": (0.004, 1.0),
 }
@@ -106,10 +106,11 @@ class ClothConfig:
     grasp_solref: tuple[float, float] = (0.016, 1.0)
     grasp_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)
     # N: a grasp pulled harder than this lets go (the cloth slips out of the gripper), as a
-    # pinch grasp does; inf = never. Folds pull with at most 0.037 N (a 12 x 12 half fold; the
-    # cloth weighs 0.053 N; experiments/tools/grasp_forces.py); arms dragged apart beyond the
-    # cloth's size pull harder (the stability sweep's action 937: 0.052 N), stretching edges
-    # that whip the cloth into the table once released. None = by grid: see
+    # pinch grasp does; inf = never. Folds from flat pull with at most 0.037 N (a 12 x 12 half
+    # fold; the cloth weighs 0.053 N; experiments/tools/grasp_forces.py), a fold of a cloth
+    # with its corners folded in 0.056 N (a multi-step goal); arms dragged apart beyond the
+    # cloth's size stretch its edges several-fold, which whips it into the table once
+    # released, unless the grasp lets go first. None = by grid: see
     # `resolved_grasp_max_force`.
     grasp_max_force: float | None = None
     # Sub-steps near the table. A contact is found at the start of a step and pushes back from
@@ -199,11 +200,11 @@ class ClothConfig:
 
     @property
     def resolved_grasp_max_force(self) -> float:
-        """0.05 N (about the cloth's weight) from 12 x 12 up; never below, where a vertex is
-        heavy enough for an ordinary fold to pull more (an 8 x 8 half fold: 0.121 N)."""
+        """0.1 N (about twice the cloth's weight) from 12 x 12 up; never below, where a vertex
+        is heavy enough for an ordinary fold to pull more (an 8 x 8 half fold: 0.121 N)."""
         if self.grasp_max_force is not None:
             return self.grasp_max_force
-        return 0.05 if self.grid >= 12 else math.inf
+        return 0.1 if self.grid >= 12 else math.inf
 
     @property
     def num_vertices(self) -> int:
@@ -377,11 +378,11 @@ class ClothSim:
     # ------------------------------------------------------------------ mesh and state
     @property
     def resolved_grasp_max_force(self) -> float:
-        """0.05 N (about the cloth's weight) from 12 x 12 up; never below, where a vertex is
-        heavy enough for an ordinary fold to pull more (an 8 x 8 half fold: 0.121 N)."""
+        """0.1 N (about twice the cloth's weight) from 12 x 12 up; never below, where a vertex
+        is heavy enough for an ordinary fold to pull more (an 8 x 8 half fold: 0.121 N)."""
         if self.grasp_max_force is not None:
             return self.grasp_max_force
-        return 0.05 if self.grid >= 12 else math.inf
+        return 0.1 if self.grid >= 12 else math.inf
 
     @property
     def num_vertices(self) -> int:
