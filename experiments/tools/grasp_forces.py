@@ -14,7 +14,7 @@ force limit is applied unless given, so the forces are not cut.
 the multi-step folds, run from flat as `ffan goals build` runs them), one line per action,
 then the largest pulls and how many actions pull more than 0.05 and 0.1 N:
 
-    python experiments/tools/grasp_forces.py --stable --goals
+    python experiments/tools/grasp_forces.py --goals
 """
 
 from __future__ import annotations
