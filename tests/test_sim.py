@@ -16,7 +16,7 @@ from ffan_jax.sim import (
     diagonal_fold_action,
     half_fold_action,
 )
-from ffan_jax.sim.cloth import config_overrides
+from ffan_jax.sim.cloth import config_overrides, simulator_record
 
 
 def test_mesh_layout(sim25):
@@ -309,7 +309,7 @@ def test_sweep_action_937_stays_within_3_mm_of_the_table():
     """Issue 15, item 1: the action that diverged replays within 3 mm of the table."""
     sim, res = _replay_937()
     sim.close()
-    # Its grasps pull 0.05 N at most, under the 0.1 N limit: both hold, and the cloth stays
+    # Its grasps pull 0.05 N at most, under the 0.06 N limit: both hold, and the cloth stays
     # within 3 mm of the table.
     assert list(res.grasped) == [618, 549] and res.stable
     assert res.min_z >= -0.003, res.min_z
@@ -414,9 +414,15 @@ def test_a_grasp_pulled_too_hard_slips():
             ClothConfig(grasp_max_force=bad)
     # The default is the stability settings' limit from 12 x 12 up, none below.
     assert ClothConfig(grid=12).resolved_grasp_max_force == STABILITY_OVERRIDES["grasp_max_force"]
-    assert ClothConfig(grid=25).resolved_grasp_max_force == 0.1
+    assert ClothConfig(grid=25).resolved_grasp_max_force == 0.06
     assert ClothConfig(grid=8).resolved_grasp_max_force == np.inf
     assert ClothConfig(grid=8, grasp_max_force=0.2).resolved_grasp_max_force == 0.2
+    # The simulator's record (a dataset's key) holds the limit in force, not None.
+    assert simulator_record(ClothConfig(grid=25))["grasp_max_force"] == 0.06
+    assert simulator_record(ClothConfig(grid=8))["grasp_max_force"] == np.inf
+    assert simulator_record(ClothConfig(grid=25)) == simulator_record(
+        ClothConfig(grid=25, grasp_max_force=0.06)
+    )
 
 
 def test_sub_steps_split_a_fast_arrival_at_the_table_only(monkeypatch):

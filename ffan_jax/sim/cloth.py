@@ -43,7 +43,7 @@ SIM_REVISION = 1
 STABILITY_OVERRIDES = {
     "vertical_drag": 50.0,
     "table_solimp": (0.97, 0.995, 0.001),
-    "grasp_max_force": 0.1,
+    "grasp_max_force": 0.06,
     "substep_travel": 0.0025,
     "substep_solref": (0.004, 1.0),
 }
@@ -200,11 +200,13 @@ class ClothConfig:
 
     @property
     def resolved_grasp_max_force(self) -> float:
-        """0.1 N (about twice the cloth's weight) from 12 x 12 up; never below, where a vertex
-        is heavy enough for an ordinary fold to pull more (an 8 x 8 half fold: 0.121 N)."""
+        """0.06 N (a little over the cloth's weight, 0.053 N) from 12 x 12 up; never below,
+        where a vertex is heavy enough for an ordinary fold to pull more (an 8 x 8 half fold:
+        0.121 N). 0.07 and 0.1 N let a dragged cloth reach 3.9 mm into the table; 0.05 N lets
+        go in a committed multi-step goal's fold (0.056 N): docs/simulator.md."""
         if self.grasp_max_force is not None:
             return self.grasp_max_force
-        return 0.1 if self.grid >= 12 else math.inf
+        return STABILITY_OVERRIDES["grasp_max_force"] if self.grid >= 12 else math.inf
 
     @property
     def num_vertices(self) -> int:
@@ -376,14 +378,6 @@ class ClothSim:
         self._flat = self.positions()
 
     # ------------------------------------------------------------------ mesh and state
-    @property
-    def resolved_grasp_max_force(self) -> float:
-        """0.1 N (about twice the cloth's weight) from 12 x 12 up; never below, where a vertex
-        is heavy enough for an ordinary fold to pull more (an 8 x 8 half fold: 0.121 N)."""
-        if self.grasp_max_force is not None:
-            return self.grasp_max_force
-        return 0.1 if self.grid >= 12 else math.inf
-
     @property
     def num_vertices(self) -> int:
         return self._nvert
@@ -824,12 +818,14 @@ class Camera:
 
 def simulator_record(cfg: ClothConfig) -> dict:
     """Every setting of this simulator (the ClothConfig's fields, defaults included, tuples as
-    lists), the MuJoCo version and SIM_REVISION, as JSON-ready values: what a dataset's
-    simulator.json and a stability sweep's key record, so that the output of another
-    simulator is refused rather than reused."""
+    lists, the grasp limit as resolved for the grid), the MuJoCo version and SIM_REVISION, as
+    JSON-ready values: what a dataset's simulator.json and a stability sweep's key record, so
+    that the output of another simulator is refused rather than reused."""
     import json
 
     rec = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    # None = by grid: the limit in force, so that a change of that choice is a new record.
+    rec["grasp_max_force"] = cfg.resolved_grasp_max_force
     rec["mujoco"] = mujoco.__version__
     rec["sim_revision"] = SIM_REVISION
     return rec
