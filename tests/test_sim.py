@@ -303,10 +303,10 @@ def test_sweep_action_937_stays_within_3_mm_of_the_table():
 def test_sweep_action_937_stays_within_3_mm_with_the_stability_settings():
     sim, res = _replay_937(**STABILITY_OVERRIDES)
     sim.close()
-    # Its grasps pull about the settings' 0.05 N (just under it in the carry with sub-steps
-    # from 2.5 mm, 0.052 N with 1.5 mm, which let the first arm go): held or slipped, the
-    # cloth stays within 3 mm of the table.
-    assert list(res.grasped) == [618, 549] and res.stable
+    # Its grasps pull about 0.05 N (0.050 N in the carry with sub-steps from 2.5 mm, 0.052 N
+    # with 1.5 mm), under the settings' 0.06 N limit: both hold, and the cloth stays within
+    # 3 mm of the table (at a 0.05 N limit, with 1.5 mm, the first arm let go: the same).
+    assert list(res.grasped) == [618, 549] and res.stable and not res.slipped.any()
     assert res.min_z >= -0.003, res.min_z
 
 

@@ -35,14 +35,15 @@ SIM_REVISION = 1
 # The settings of issue 15's stability fix (docs/simulator.md, "Stability settings"): vertical air
 # drag, a stiffer table contact, grasps that slip, and sub-steps with a short table contact
 # time constant where cloth reaches the table fast (since 2026-12-24, with sub-steps from a
-# fall of 2.5 mm in a step, 1.5 mm earlier that day; the first three alone, with the table at
-# (0.95, 0.99, 0.001), until then). Not the defaults yet: switching them
+# fall of 2.5 mm in a step, 1.5 mm earlier that day, and grasps that let go above 0.06 N, 0.05
+# N earlier that day; the first three alone, with the table at (0.95, 0.99, 0.001), until
+# then). Not the defaults yet: switching them
 # changes every fold, so the goal sets, the dataset, the bundled checkpoints and the README's
 # closed-loop figures are rebuilt with the switch.
 STABILITY_OVERRIDES = {
     "vertical_drag": 50.0,
     "table_solimp": (0.97, 0.995, 0.001),
-    "grasp_max_force": 0.05,
+    "grasp_max_force": 0.06,
     "substep_travel": 0.0025,
     "substep_solref": (0.004, 1.0),
 }
@@ -100,7 +101,8 @@ class ClothConfig:
     # pinch grasp does; inf = never. Folds pull with at most 0.037 N (a 12 x 12 half fold; the
     # cloth weighs 0.053 N; experiments/tools/grasp_forces.py); arms dragged apart beyond the
     # cloth's size pull harder (the stability sweep's action 937: 0.052 N), stretching edges
-    # that whip the cloth into the table once released. STABILITY_OVERRIDES sets 0.05 N.
+    # that whip the cloth into the table once released. STABILITY_OVERRIDES sets 0.06 N, above
+    # a committed multi-step goal's fold of a cloth with its corners folded in (0.056 N).
     grasp_max_force: float = math.inf
     # Sub-steps near the table. A contact is found at the start of a step and pushes back from
     # the next, so a vertex that reaches the table at v passes up to v x timestep below it
