@@ -36,10 +36,10 @@ SIM_REVISION = 1
 # Issue 15's stability fix (docs/simulator.md, "Stability settings"), the defaults since
 # 2026-12-24: vertical air drag, a stiffer table contact, grasps that slip, and sub-steps with
 # a short table contact time constant where cloth reaches the table fast (from a fall of
-# 2.5 mm in a step; 1.5 mm earlier that day; the first three alone, with the table at (0.95,
-# 0.99, 0.001), before). STABILITY_OVERRIDES
-# names those five settings (at their defaults); LEGACY_OVERRIDES gives back the simulator
-# before the switch, with which the figures dated before it were measured.
+# 2.5 mm in a step, 1.5 mm earlier that day; grasps that let go above 0.06 N, 0.05 N earlier
+# that day; the first three alone, with the table at (0.95, 0.99, 0.001), before).
+# STABILITY_OVERRIDES names those five settings (at their defaults); LEGACY_OVERRIDES gives
+# back the simulator before the switch, with which the figures dated before it were measured.
 STABILITY_OVERRIDES = {
     "vertical_drag": 50.0,
     "table_solimp": (0.97, 0.995, 0.001),
