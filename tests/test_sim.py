@@ -303,9 +303,8 @@ def test_sweep_action_937_stays_within_3_mm_of_the_table():
 def test_sweep_action_937_stays_within_3_mm_with_the_stability_settings():
     sim, res = _replay_937(**STABILITY_OVERRIDES)
     sim.close()
-    # Its grasps pull about 0.05 N (0.050 N in the carry with sub-steps from 2.5 mm, 0.052 N
-    # with 1.5 mm), under the settings' 0.06 N limit: both hold, and the cloth stays within
-    # 3 mm of the table (at a 0.05 N limit, with 1.5 mm, the first arm let go: the same).
+    # Its grasps pull about 0.05 N (0.050 N in the carry with sub-steps from 2.5 mm), under
+    # the settings' 0.06 N limit: both hold, and the cloth stays within 3 mm of the table.
     assert list(res.grasped) == [618, 549] and res.stable and not res.slipped.any()
     assert res.min_z >= -0.003, res.min_z
 
@@ -375,6 +374,20 @@ def test_table_solimp_takes_priority_on_the_table_only():
         assert m.geom_priority[g] == prio
         np.testing.assert_allclose(m.geom_solimp[g, :3], imp)
         np.testing.assert_allclose(m.flex_solimp[0, :3], cfg.solimp)  # the cloth's own
+
+
+def test_a_limit_no_grasp_reaches_leaves_the_fold_bit_for_bit():
+    """A half fold pulls 0.037 N at most (12 x 12): under the stability settings it lands on
+    the same bits with grasps that let go above 0.05 N as above 0.06 N (docs/simulator.md, "A
+    grasp limit of 0.06 N": why the half folds were not measured again)."""
+    ends = []
+    for limit in (0.05, STABILITY_OVERRIDES["grasp_max_force"]):
+        sim = ClothSim(ClothConfig(grid=12, **{**STABILITY_OVERRIDES, "grasp_max_force": limit}))
+        assert not sim.pick_and_place(*half_fold_action(12)).slipped.any()
+        ends.append(sim.positions())
+        sim.close()
+    assert STABILITY_OVERRIDES["grasp_max_force"] != 0.05
+    np.testing.assert_array_equal(ends[0], ends[1])
 
 
 def test_a_grasp_pulled_too_hard_slips():

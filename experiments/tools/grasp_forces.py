@@ -11,7 +11,8 @@ action 937. `--set FIELD=V` runs them under `ClothConfig` overrides, `--stable` 
 
 `--goals` measures instead every action of the committed goal sets' scripts (the aligned and
 the multi-step folds, run from flat as `ffan goals build` runs them), one line per action,
-then the largest pulls and how many actions pull more than 0.05 and 0.1 N:
+then the largest pulls and how many actions pull more than 0.05 and 0.1 N and more than the
+stability settings' limit:
 
     python experiments/tools/grasp_forces.py --stable --goals
 """
@@ -84,6 +85,10 @@ def _goals(over: dict) -> None:
                 "largest_N": peaks[:5],
                 "over_0.05_N": sum(p > 0.05 for p, _ in peaks),
                 "over_0.1_N": sum(p > 0.1 for p, _ in peaks),
+                "stability_limit_N": STABILITY_OVERRIDES["grasp_max_force"],
+                "over_stability_limit": sum(
+                    p > STABILITY_OVERRIDES["grasp_max_force"] for p, _ in peaks
+                ),
             }
         )
     )
