@@ -5,7 +5,7 @@ images inside the train step (`ffn_flownet.procedural`), 192,000 samples (6,000 
 32): as many as FFAN's FlowNet saw until 2026-12-18 (24,000 steps of 8), and more than its
 16,000 steps of 8 since; then FFN's PickNet on `default.py`'s cached simulator dataset, as
 FFAN's PickNet. The other FFN variant, `experiments/ffn.py` (`checkpoints/ffn`), trained on
-2,511 simulator samples alone.
+2,510 simulator samples alone.
 
     ffan data generate --config default        # the cached dataset (make train makes it too)
     ffan train --config ffn_procedural --resume --host-devices 2
