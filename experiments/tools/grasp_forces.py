@@ -27,7 +27,13 @@ from pathlib import Path
 import numpy as np
 
 from ffan_jax.data.generate import DataConfig, sample_action
-from ffan_jax.sim.cloth import LEGACY_OVERRIDES, ClothConfig, ClothSim, config_overrides
+from ffan_jax.sim.cloth import (
+    LEGACY_OVERRIDES,
+    STABILITY_OVERRIDES,
+    ClothConfig,
+    ClothSim,
+    config_overrides,
+)
 from ffan_jax.sim.folds import half_fold_action
 
 FIXTURE = Path(__file__).parents[2] / "tests" / "data" / "sweep_action_937.npz"
