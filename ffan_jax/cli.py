@@ -193,6 +193,8 @@ def _cmd_eval(args) -> None:
         overrides["turns"] = args.turns
     if args.flow_average is not None:
         overrides["flow_average"] = args.flow_average
+    if args.pick_average is not None:
+        overrides["pick_average"] = args.pick_average
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -948,6 +950,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="FFAN: average the second pass's flow over the cloth mesh's symmetries, 'mesh' "
         "(4 maps) or 'half-turn' (2) (PolicyConfig.flow_average; default: the checkpoint's, "
         "or none)",
+    )
+    e.add_argument(
+        "--pick-average",
+        choices=("none", "half-turn", "mesh"),
+        default=None,
+        help="FFAN: average both PickNets' logits over the cloth mesh's symmetries, so that "
+        "poses of a fold that they map onto each other get the mapped picks "
+        "(PolicyConfig.pick_average; default: the checkpoint's, or none)",
     )
     e.add_argument(
         "--shape-guard",

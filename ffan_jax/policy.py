@@ -167,6 +167,13 @@ class PolicyConfig:
     # were it equivariant to the cloth mesh's symmetries. len(maps) times those passes.
     # "none" = the paper's single pass.
     flow_average: str = "none"
+    # Both PickNets' logits averaged over the scene mapped by each of
+    # `FLOW_AVERAGES[pick_average]` (composed with `turns`' turns), the logits kept per vertex:
+    # the mean is what PickNet would give were it equivariant to the cloth mesh's symmetries,
+    # so that two poses of one fold that the symmetries map onto each other (a goal aligned a
+    # half turn off, say, which the aligned metric counts as right) get the mapped picks.
+    # len(maps) times the PickNet passes. "none" = the paper's single pass.
+    pick_average: str = "none"
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -202,6 +209,10 @@ class PolicyConfig:
         if self.flow_average not in FLOW_AVERAGES:
             raise ValueError(
                 f"unknown flow_average {self.flow_average!r}; choose from {tuple(FLOW_AVERAGES)}"
+            )
+        if self.pick_average not in FLOW_AVERAGES:
+            raise ValueError(
+                f"unknown pick_average {self.pick_average!r}; choose from {tuple(FLOW_AVERAGES)}"
             )
         if self.flow not in FLOWS:
             raise ValueError(f"unknown flow {self.flow!r}; choose from {FLOWS}")
@@ -302,14 +313,15 @@ def flow_averaged(flow_fn: Callable, obs: jax.Array, goal: jax.Array, maps) -> j
     return sum(out) / len(maps)
 
 
-def second_pass_maps(cfg: PolicyConfig) -> list[np.ndarray]:
+def second_pass_maps(cfg: PolicyConfig, average: str | None = None) -> list[np.ndarray]:
     """The maps the second pass's flow is averaged over: each of `cfg.turns` evenly spaced turns
-    composed with each of `FLOW_AVERAGES[cfg.flow_average]`."""
+    composed with each of `FLOW_AVERAGES[average]` (default `cfg.flow_average`; the picks'
+    maps pass `cfg.pick_average`)."""
     turns = [2.0 * np.pi * k / cfg.turns for k in range(cfg.turns)]
     return [
         np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) @ np.asarray(m)
         for a in turns
-        for m in FLOW_AVERAGES[cfg.flow_average]
+        for m in FLOW_AVERAGES[cfg.flow_average if average is None else average]
     ]
 
 
@@ -569,6 +581,7 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
     agd = graphdefs.get("align_flownet")
     second_maps = second_pass_maps(cfg)
+    pick_maps = second_pass_maps(cfg, cfg.pick_average)
 
     def policy(params, obs, goal, graph: jraph.GraphsTuple, key) -> Action:
         check_scene(obs, goal)
@@ -635,8 +648,8 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
             f2 = picknet2_features(o[None], f[None], p[None], cfg.gaussian_sigma)
             return picknets["picknet2"].logits(graph, f2)[0]
 
-        v1 = jnp.argmax(turn_averaged(logits1, obs, cfg.turns)(flow))
-        v2 = jnp.argmax(turn_averaged(logits2, obs, cfg.turns)(flow, obs[v1]))
+        v1 = jnp.argmax(map_averaged(logits1, obs, pick_maps)(flow))
+        v2 = jnp.argmax(map_averaged(logits2, obs, pick_maps)(flow, obs[v1]))
 
         verts = jnp.stack([v1, v2]).astype(jnp.int32)  # (2,)
         pick = obs[verts]  # (2, 3)

@@ -388,6 +388,10 @@ def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
     with pytest.raises(ValueError, match="unknown flow_average 'quarter'"):
         bundled_policy(d)
     with open(os.path.join(d, "policy.json"), "w") as f:
+        json.dump({"_why": "test", "pick_average": "quarter"}, f)
+    with pytest.raises(ValueError, match="unknown pick_average 'quarter'"):
+        bundled_policy(d)
+    with open(os.path.join(d, "policy.json"), "w") as f:
         json.dump({"_why": "test", "flow_average": "mesh", "iterations": 1}, f)
     assert bundled_policy(d) == {"flow_average": "mesh", "iterations": 1}
     assert bundled_policy(tiny_ckpt) == {}  # no policy.json

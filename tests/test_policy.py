@@ -687,3 +687,61 @@ def test_flow_average_mesh_makes_the_flow_equivariant_to_the_mesh_symmetries(sce
     assert edge_set(flat @ quarter.T) != base
     with pytest.raises(ValueError, match="flow_average"):
         PolicyConfig(flow_average="quarter")
+
+
+def test_pick_average_mesh_makes_the_picks_equivariant_to_the_mesh_symmetries(scene, nets):
+    """pick_average="mesh" (with the flow averaged too): the scene mapped by each of the mesh's
+    symmetries gives the same pick vertices, and so the pick and place points mapped along;
+    the PickNets alone do not (untrained here: their logits move with the map, which is
+    checked on the logits, so the test is not vacuous where the argmax happens to agree)."""
+    from ffan_jax.models.picknet import picknet1_features
+    from ffan_jax.policy import FLOW_AVERAGES, map_averaged
+
+    obs, goal, graph = scene
+    gds, params, _ = nets
+    c = obs[:, :2].mean(0)
+    key = jax.random.key(0)
+
+    def mapped(x, m):
+        return np.concatenate([(x[:, :2] - c) @ np.asarray(m).T + c, x[:, 2:]], -1)
+
+    cfg = PolicyConfig(
+        align=False,
+        iterations=1,
+        flow_average="mesh",
+        pick_average="mesh",
+        min_action=0.0,  # untrained flows are short: keep both arms, so every pick is compared
+        min_pick_separation=0.0,
+    )
+    policy = jax.jit(make_policy(gds, cfg))
+    a = policy(params, obs, goal, graph, key)
+    for m in FLOW_AVERAGES["mesh"][1:]:
+        b = policy(params, mapped(obs, m), mapped(goal, m), graph, key)
+        np.testing.assert_array_equal(np.asarray(b.pick_vertex), np.asarray(a.pick_vertex))
+        active = np.asarray(a.arms)
+        np.testing.assert_allclose(
+            np.asarray(b.pick)[active], mapped(np.asarray(a.pick)[active], m), atol=1e-5
+        )
+        np.testing.assert_allclose(
+            np.asarray(b.place)[active], mapped(np.asarray(a.place)[active], m), atol=1e-4
+        )
+
+    # The logits of one PickNet pass move with the map; their mean over the maps does not.
+    picknets = nnx.merge(gds["picknet"], params["picknet"])
+    flow = jnp.asarray(a.flow)
+
+    def logits1(o, f, _):
+        return picknets["picknet1"].logits(graph, picknet1_features(o[None], f[None]))[0]
+
+    maps = FLOW_AVERAGES["mesh"]
+    single, averaged = [], []
+    for m in maps:
+        o = jnp.asarray(mapped(np.asarray(obs), m))
+        f = flow.at[:, :2].set(flow[:, :2] @ jnp.asarray(m, jnp.float32).T)
+        single.append(np.asarray(logits1(o, f, None)))
+        averaged.append(np.asarray(map_averaged(logits1, o, maps)(f)))
+    assert max(np.abs(x - single[0]).max() for x in single[1:]) > 1e-3
+    assert max(np.abs(x - averaged[0]).max() for x in averaged[1:]) < 1e-4
+    assert np.asarray(a.arms).all()
+    with pytest.raises(ValueError, match="pick_average"):
+        PolicyConfig(pick_average="quarter")

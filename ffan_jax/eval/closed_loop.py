@@ -71,13 +71,15 @@ BUNDLED_POLICY_FIELDS = frozenset(
         "identity_tolerance",
         "turns",
         "flow_average",
+        "pick_average",
     }
 )
 
 
 def bundled_policy(ckpt_dir: str) -> dict:
     """The `PolicyConfig` fields of CKPT/policy.json ({} without one; its "_" notes left out).
-    Raises ValueError on a field PolicyConfig has not, or an unknown `flow_average`."""
+    Raises ValueError on a field PolicyConfig has not, or an unknown `flow_average` or
+    `pick_average`."""
     from ffan_jax.policy import FLOW_AVERAGES
 
     path = os.path.join(ckpt_dir, "policy.json")
@@ -88,8 +90,9 @@ def bundled_policy(ckpt_dir: str) -> dict:
     unknown = set(bundled) - BUNDLED_POLICY_FIELDS
     if unknown:
         raise ValueError(f"{path}: unknown policy fields {sorted(unknown)}")
-    if bundled.get("flow_average", "none") not in FLOW_AVERAGES:
-        raise ValueError(f"{path}: unknown flow_average {bundled['flow_average']!r}")
+    for field in ("flow_average", "pick_average"):
+        if bundled.get(field, "none") not in FLOW_AVERAGES:
+            raise ValueError(f"{path}: unknown {field} {bundled[field]!r}")
     return bundled
 
 
