@@ -640,6 +640,16 @@ def test_turn_averaged_second_pass_is_equivariant_to_the_turns(scene, nets):
         PolicyConfig(turns=0)
 
 
+def _mapper(obs):
+    """x (N, 3) -> x mapped in-plane by the 2 x 2 matrix m about obs's xy centroid."""
+    c = np.asarray(obs)[:, :2].mean(0)
+
+    def mapped(x, m):
+        return np.concatenate([(x[:, :2] - c) @ np.asarray(m).T + c, x[:, 2:]], -1)
+
+    return mapped
+
+
 def test_flow_average_mesh_makes_the_flow_equivariant_to_the_mesh_symmetries(scene, nets):
     """flow_average="mesh": the scene mapped by each of the mesh's symmetries (half turn, the
     reflections across x = y and x = -y, about obs's centroid) gives the flow mapped along; the
@@ -651,11 +661,8 @@ def test_flow_average_mesh_makes_the_flow_equivariant_to_the_mesh_symmetries(sce
 
     obs, goal, graph = scene
     gds, params, _ = nets
-    c = obs[:, :2].mean(0)
     key = jax.random.key(0)
-
-    def mapped(x, m):
-        return np.concatenate([(x[:, :2] - c) @ np.asarray(m).T + c, x[:, 2:]], -1)
+    mapped = _mapper(obs)
 
     moved = {}
     for avg in ("none", "mesh"):
@@ -699,11 +706,8 @@ def test_pick_average_mesh_makes_the_picks_equivariant_to_the_mesh_symmetries(sc
 
     obs, goal, graph = scene
     gds, params, _ = nets
-    c = obs[:, :2].mean(0)
     key = jax.random.key(0)
-
-    def mapped(x, m):
-        return np.concatenate([(x[:, :2] - c) @ np.asarray(m).T + c, x[:, 2:]], -1)
+    mapped = _mapper(obs)
 
     cfg = PolicyConfig(
         align=False,
