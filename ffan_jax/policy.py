@@ -154,7 +154,7 @@ class PolicyConfig:
     identity_tolerance: float = 0.0
     # > 1: the second pass (the flow to the aligned goal and both PickNets' logits) is the
     # mean over the scene turned in-plane by `turns` evenly spaced angles about the
-    # observation's centroid, each flow turned back (`turn_averaged`). Turning the whole scene
+    # observation's centroid, each flow turned back (`second_pass_maps`). Turning the whole scene
     # changes nothing physical, so the mean is what the networks, which read absolute
     # positions, would give were they equivariant to those turns; with 2, a goal aligned a
     # half turn off (as good a goal for a flat cloth) gets the same action. `turns` times the
@@ -260,14 +260,6 @@ def _turn(x, angle, centre):
     c, sn = jnp.cos(angle), jnp.sin(angle)
     rot = jnp.array([[c, -sn], [sn, c]])
     return jnp.concatenate([(x[:, :2] - centre) @ rot.T + centre, x[:, 2:]], axis=-1)
-
-
-def turn_averaged(fn: Callable, obs: jax.Array, turns: int) -> Callable:
-    """`PolicyConfig.turns`: `map_averaged` over the scene turned by 2 pi k / turns (k < turns)
-    in-plane about obs's centroid. turns = 1 is fn itself, untouched by float rounding."""
-    angles = [2.0 * np.pi * k / turns for k in range(turns)]
-    maps = [((np.cos(a), -np.sin(a)), (np.sin(a), np.cos(a))) for a in angles]
-    return map_averaged(fn, obs, maps)
 
 
 def map_averaged(fn: Callable, obs: jax.Array, maps) -> Callable:
