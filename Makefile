@@ -65,7 +65,7 @@ train: setup
 # identity check (a goal kept as given when that explains it as well; docs/alignment.md).
 # `ffan bundle checkpoints/ffan --out checkpoints/ffan ...` re-chooses a bundle's policy.json.
 bundle: setup
-	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4 --choose-flow-average --choose-alignment --keep-identity --identity-tolerance 0.003 --alignment-on procedural
+	$(BIN)/ffan bundle runs/default --out checkpoints/ffan --choose-k 1,2,3,4 --choose-flow-average --choose-alignment --keep-identity --identity-tolerance 0.003 --alignment-on procedural --pick-average mesh --pick-combine best
 
 goals: setup
 	$(BIN)/ffan goals build

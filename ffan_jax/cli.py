@@ -195,6 +195,8 @@ def _cmd_eval(args) -> None:
         overrides["flow_average"] = args.flow_average
     if args.pick_average is not None:
         overrides["pick_average"] = args.pick_average
+    if args.pick_combine is not None:
+        overrides["pick_combine"] = args.pick_combine
     summaries = []
     for s in sets:
         gs = load_goal_set(os.path.join(args.goals_dir, f"{s}.npz"))
@@ -286,6 +288,8 @@ def _cmd_bundle(args) -> None:
         raise ValueError("--choose-flow-average needs --choose-k (it is chosen with K)")
     if args.identity_tolerance is not None and not ks:
         raise ValueError("--identity-tolerance needs --choose-k (it is written to policy.json)")
+    if (args.pick_average is not None or args.pick_combine is not None) and not ks:
+        raise ValueError("--pick-average and --pick-combine need --choose-k (policy.json)")
     if (args.alignment_on != "val" or args.alignment_samples is not None) and not (
         args.choose_alignment
     ):
@@ -306,6 +310,8 @@ def _cmd_bundle(args) -> None:
         alignment_source=args.alignment_on,
         alignment_samples=args.alignment_samples,
         identity_tolerance=args.identity_tolerance,
+        pick_average=args.pick_average,
+        pick_combine=args.pick_combine,
     )
     out = {"out": args.out, "steps": steps}
     if ks:
@@ -882,6 +888,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="choose K together with the second pass's flow average (none, half-turn, mesh: "
         "PolicyConfig.flow_average) on the same validation flow error",
     )
+    bu.add_argument(
+        "--pick-average",
+        choices=("none", "half-turn", "mesh"),  # policy.FLOW_AVERAGES
+        default=None,
+        help="policy.json also gets pick_average: the maps the PickNets run on",
+    )
+    bu.add_argument(
+        "--pick-combine",
+        choices=("mean", "best"),  # policy.PICK_COMBINES
+        default=None,
+        help="policy.json also gets pick_combine: the maps' logits averaged, or the surest map's "
+        "picks kept",
+    )
     bu.set_defaults(func=_cmd_bundle)
 
     pt = sub.add_parser("plot-train", help="draw a run's loss curves to PNG")
@@ -958,6 +977,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="FFAN: average both PickNets' logits over the cloth mesh's symmetries, so that "
         "poses of a fold that they map onto each other get the mapped picks "
         "(PolicyConfig.pick_average; default: the checkpoint's, or none)",
+    )
+    e.add_argument(
+        "--pick-combine",
+        choices=("mean", "best"),  # policy.PICK_COMBINES
+        default=None,
+        help="FFAN: over --pick-average's maps, average the logits ('mean') or keep the picks "
+        "of the map whose pick pair PickNet scores most likely ('best') "
+        "(PolicyConfig.pick_combine; default: the checkpoint's, or mean)",
     )
     e.add_argument(
         "--shape-guard",

@@ -58,6 +58,7 @@ __all__ = [
     "SearchCandidates",
     "rotation_search",
     "search_candidates",
+    "map_best_picks",
     "second_pass_maps",
     "shape_refine",
 ]
@@ -67,6 +68,7 @@ FLOWS = ("predicted", "gt")
 FIRST_PASSES = ("flow", "search")
 SEARCH_PLACES = ("centroid", "box", "edges", "outline")
 SEARCH_SCORES = ("inliers", "shape", "chamfer", "shape-chamfer")
+PICK_COMBINES = ("mean", "best")
 # `PolicyConfig.flow_average`: the in-plane linear maps (about the observation's centroid) whose
 # flows the shape rounds and the second pass average. "mesh": the symmetries of the simulator's
 # triangulated square grid that keep its diagonal edges diagonal in the same direction: the
@@ -174,6 +176,12 @@ class PolicyConfig:
     # half turn off, say, which the aligned metric counts as right) get the mapped picks.
     # len(maps) times the PickNet passes. "none" = the paper's single pass.
     pick_average: str = "none"
+    # How the PickNets' outputs over `pick_average`'s maps become one pair of picks: "mean"
+    # (the logits averaged, above) or "best" (`map_best_picks`: each mapped scene's own picks,
+    # pick 1 by PickNet1's argmax and pick 2 by PickNet2's given it, and the pair of the map
+    # whose two picks PickNet scores most likely, the sum of their log-sigmoid logits). "best"
+    # keeps one map's whole decision, where the mean can blend two maps' different grasps.
+    pick_combine: str = "mean"
 
     def __post_init__(self):
         if self.iterations < 1:
@@ -213,6 +221,10 @@ class PolicyConfig:
         if self.pick_average not in FLOW_AVERAGES:
             raise ValueError(
                 f"unknown pick_average {self.pick_average!r}; choose from {tuple(FLOW_AVERAGES)}"
+            )
+        if self.pick_combine not in PICK_COMBINES:
+            raise ValueError(
+                f"unknown pick_combine {self.pick_combine!r}; choose from {PICK_COMBINES}"
             )
         if self.flow not in FLOWS:
             raise ValueError(f"unknown flow {self.flow!r}; choose from {FLOWS}")
@@ -287,6 +299,34 @@ def map_averaged(fn: Callable, obs: jax.Array, maps) -> Callable:
         return sum(outs) / len(maps)
 
     return g
+
+
+def map_best_picks(logits1: Callable, logits2: Callable, obs, flow, maps):
+    """`PolicyConfig.pick_combine` "best": the picks (v1, v2) of the scene mapped in-plane by
+    the one orthogonal 2 x 2 matrix M of `maps` (x -> M (x - c) + c, c obs's xy centroid; flow
+    -> M flow) on which PickNet is surest of its pair.
+
+    logits1(o, f, None) and logits2(o, f, p1) -> (N,) logits, as `map_averaged`'s fn. On each
+    mapped scene v1 = argmax logits1 and v2 = argmax logits2 given the mapped pick obs[v1]; the
+    map kept is the one with the largest log sigmoid(logits1[v1]) + log sigmoid(logits2[v2]),
+    PickNet's (trained as per-vertex probabilities) log-likelihood of its two picks. The maps
+    move positions only, so a vertex id means the same vertex under every map. A single
+    identity map gives the plain argmax picks."""
+    maps = [np.asarray(m, np.float32) for m in maps]
+    centre = jnp.mean(obs[:, :2], axis=0)
+    zero = jnp.zeros(2)
+    v1s, v2s, scores = [], [], []
+    for m in maps:
+        o, f = _mapped(obs, m, centre), _mapped(flow, m, zero)
+        l1 = logits1(o, f, None)
+        v1 = jnp.argmax(l1)
+        l2 = logits2(o, f, o[v1])
+        v2 = jnp.argmax(l2)
+        v1s.append(v1)
+        v2s.append(v2)
+        scores.append(jax.nn.log_sigmoid(l1[v1]) + jax.nn.log_sigmoid(l2[v2]))
+    best = jnp.argmax(jnp.stack(scores))
+    return jnp.stack(v1s)[best], jnp.stack(v2s)[best]
 
 
 def flow_averaged(flow_fn: Callable, obs: jax.Array, goal: jax.Array, maps) -> jax.Array:
@@ -640,8 +680,11 @@ def make_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig()) -> Callable
             f2 = picknet2_features(o[None], f[None], p[None], cfg.gaussian_sigma)
             return picknets["picknet2"].logits(graph, f2)[0]
 
-        v1 = jnp.argmax(map_averaged(logits1, obs, pick_maps)(flow))
-        v2 = jnp.argmax(map_averaged(logits2, obs, pick_maps)(flow, obs[v1]))
+        if cfg.pick_combine == "best":
+            v1, v2 = map_best_picks(logits1, logits2, obs, flow, pick_maps)
+        else:
+            v1 = jnp.argmax(map_averaged(logits1, obs, pick_maps)(flow))
+            v2 = jnp.argmax(map_averaged(logits2, obs, pick_maps)(flow, obs[v1]))
 
         verts = jnp.stack([v1, v2]).astype(jnp.int32)  # (2,)
         pick = obs[verts]  # (2, 3)

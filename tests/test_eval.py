@@ -246,6 +246,20 @@ def test_bundle_in_place_rechooses_only_the_policy(tiny_ckpt, tiny_goals, tmp_pa
     ):
         with pytest.raises(ValueError, match=msg):
             bundle_run(out, out, **{"choose_k": [1], "identity_tolerance": 0.003, **bad})
+    # the pick settings likewise: written as given, reaching the policy, and checked first
+    bundle_run(out, out, choose_k=[1], pick_average="mesh", pick_combine="best")
+    with open(os.path.join(out, "policy.json")) as f:
+        policy = json.load(f)
+    assert (policy["pick_average"], policy["pick_combine"]) == ("mesh", "best")
+    assert "_why_picks" in policy
+    res = evaluate("aligned", out, "ffan-noalign", goals_dir=tiny_goals, workers=1, limit=1)
+    assert (res.summary["policy"]["pick_average"], res.summary["policy"]["pick_combine"]) == (
+        "mesh",
+        "best",
+    )
+    for bad, msg in (({"pick_combine": "max"}, "pick_combine"), ({"choose_k": None}, "choose_k")):
+        with pytest.raises(ValueError, match=msg):
+            bundle_run(out, out, **{"choose_k": [1], "pick_average": "mesh", **bad})
 
 
 def test_bundle_chooses_the_alignment_on_validation(tiny_ckpt, tiny_goals, tmp_path, monkeypatch):
@@ -614,3 +628,47 @@ def test_alignment_floor_separates_the_committed_aligned_and_turned_goals():
     assert 0.0 < aligned.min() and aligned.max() < tol, aligned.max()
     _, _, hard = mod.set_shifts("datasets/goals", "hard")
     assert hard.min() > 2 * tol, hard.min()
+
+
+def test_validation_goals_tool_makes_goal_sets_of_a_split_and_of_procedural_folds(
+    tiny_data, tmp_path, monkeypatch, capsys
+):
+    """experiments/tools/validation_goals.py: a split's samples become one-action goals (the
+    observation the start, the next state the goal, the sample's picks the script); --steps
+    keeps those steps; procedural goals start flat and are one fold away."""
+    import importlib.util
+    import sys
+
+    from ffan_jax.data.goals import load_goal_set
+    from ffan_jax.data.loader import load_split
+    from ffan_jax.train.trainer import flat_cloth
+
+    spec = importlib.util.spec_from_file_location(
+        "validation_goals", "experiments/tools/validation_goals.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def run(*argv):
+        monkeypatch.setattr(sys, "argv", ["validation_goals.py", *argv])
+        mod.main()
+        return load_goal_set(os.path.join(argv[argv.index("--out") + 1], "aligned.npz"))
+
+    val = load_split(tiny_data, "val").arrays
+    gs = run(tiny_data, "--out", str(tmp_path / "all"), "--splits", "val", "--steps", "all")
+    assert len(gs.names) == len(val["obs"]) and gs.grid == 10
+    np.testing.assert_allclose(gs.start, val["obs"], atol=1e-6)
+    np.testing.assert_allclose(gs.final_goals, val["goal"], atol=1e-6)
+    np.testing.assert_array_equal(gs.pick_vertex[:, 0] >= 0, val["arms"])
+    first = run(tiny_data, "--out", str(tmp_path / "first"), "--splits", "val")
+    assert len(first.names) == int((val["step"] == 0).sum()) > 0
+    assert all(n.endswith("-step0") for n in first.names)
+    with pytest.raises(SystemExit, match="no samples"):
+        run(tiny_data, "--out", str(tmp_path / "none"), "--splits", "val", "--steps", "9")
+
+    proc = run("--out", str(tmp_path / "proc"), "--procedural", "5")
+    assert len(proc.names) == 5 and proc.grid == 25
+    np.testing.assert_array_equal(proc.start, np.broadcast_to(flat_cloth(25), proc.start.shape))
+    assert (np.abs(proc.final_goals - proc.start).max(axis=(1, 2)) > 0.01).all()
+    assert (proc.pick_vertex[:, 0, 0] >= 0).all()  # every fold has its grasp
+    capsys.readouterr()

@@ -749,3 +749,51 @@ def test_pick_average_mesh_makes_the_picks_equivariant_to_the_mesh_symmetries(sc
     assert np.asarray(a.arms).all()
     with pytest.raises(ValueError, match="pick_average"):
         PolicyConfig(pick_average="quarter")
+
+
+def test_pick_combine_best_keeps_the_surest_maps_picks(scene, nets):
+    """pick_combine="best": the picks are one mapped scene's own argmax pair, from the map on
+    which PickNet's log-likelihood of that pair is largest; that makes them equivariant to the
+    mesh's symmetries (the maps form a group, so a mapped scene has the same candidates).
+    With the identity map alone it is the plain single pass."""
+    from ffan_jax.models.picknet import picknet1_features, picknet2_features
+    from ffan_jax.policy import FLOW_AVERAGES
+
+    obs, goal, graph = scene
+    gds, params, _ = nets
+    key = jax.random.key(0)
+    mapped = _mapper(obs)
+    loose = dict(align=False, iterations=1, min_action=0.0, min_pick_separation=0.0)
+
+    plain = jax.jit(make_policy(gds, PolicyConfig(**loose)))(params, obs, goal, graph, key)
+    alone = jax.jit(make_policy(gds, PolicyConfig(**loose, pick_combine="best")))(
+        params, obs, goal, graph, key
+    )
+    np.testing.assert_array_equal(np.asarray(alone.pick_vertex), np.asarray(plain.pick_vertex))
+
+    cfg = PolicyConfig(**loose, flow_average="mesh", pick_average="mesh", pick_combine="best")
+    policy = jax.jit(make_policy(gds, cfg))
+    a = policy(params, obs, goal, graph, key)
+
+    # Each map's own pair and its score, by hand.
+    picknets = nnx.merge(gds["picknet"], params["picknet"])
+    flow = np.asarray(a.flow)
+    pairs, scores = [], []
+    for m in FLOW_AVERAGES["mesh"]:
+        o = jnp.asarray(mapped(np.asarray(obs), m))
+        f = jnp.asarray(flow).at[:, :2].set(jnp.asarray(flow[:, :2] @ np.asarray(m).T))
+        l1 = picknets["picknet1"].logits(graph, picknet1_features(o[None], f[None]))[0]
+        v1 = int(jnp.argmax(l1))
+        f2 = picknet2_features(o[None], f[None], o[v1][None], cfg.gaussian_sigma)
+        l2 = picknets["picknet2"].logits(graph, f2)[0]
+        v2 = int(jnp.argmax(l2))
+        pairs.append((v1, v2))
+        scores.append(float(jax.nn.log_sigmoid(l1[v1]) + jax.nn.log_sigmoid(l2[v2])))
+    assert len(set(pairs)) > 1, pairs  # the maps disagree, so the choice is not vacuous
+    assert tuple(np.asarray(a.pick_vertex).tolist()) == pairs[int(np.argmax(scores))]
+
+    for m in FLOW_AVERAGES["mesh"][1:]:
+        b = policy(params, mapped(obs, m), mapped(goal, m), graph, key)
+        np.testing.assert_array_equal(np.asarray(b.pick_vertex), np.asarray(a.pick_vertex))
+    with pytest.raises(ValueError, match="pick_combine"):
+        PolicyConfig(pick_combine="max")

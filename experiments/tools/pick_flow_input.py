@@ -6,6 +6,10 @@ Usage: python experiments/tools/pick_flow_input.py CKPT [--split val] [--by-step
        python experiments/tools/pick_flow_input.py CKPT --procedural 400 [--by-step]
 (--by-step: one more row per episode step, 0 being the action from the flat cloth.)
 (CKPT holds flownet/ and picknet/; DATA_DIR defaults to the default config's cached dataset.)
+(--policy: one more column, pick 1 of the bundle's own policy without alignment (`ffan-noalign`:
+its policy.json's flow average and pick settings, the argmax within 2 cm as above), with
+--pick-average / --pick-combine overriding the bundle's; the min_action and pick separation
+rules, which may drop arm 2 but never arm 1, do not matter here.)
 (--procedural N: N single procedural folds of the 25 x 25 cloth with the grasps that make
 them, `procedural_pick_samples` with the default config's fold range and a fixed key, in
 place of a dataset split; with --by-step, step 0 is a fold of the flat cloth and step 1 a fold
@@ -48,6 +52,9 @@ def main() -> None:
     ap.add_argument("--split", default="val")
     ap.add_argument("--by-step", action="store_true", help="also a row per episode step")
     ap.add_argument("--procedural", type=int, default=0, metavar="N", help="N procedural folds")
+    ap.add_argument("--policy", action="store_true", help="also the bundled policy's pick 1")
+    ap.add_argument("--pick-average", choices=("none", "half-turn", "mesh"), default=None)
+    ap.add_argument("--pick-combine", choices=("mean", "best"), default=None)
     args = ap.parse_args()
     if args.procedural < 0 or (args.procedural and args.data_dir is not None):
         raise SystemExit("error: --procedural takes N >= 1 folds, in place of DATA_DIR")
@@ -83,11 +90,30 @@ def main() -> None:
             out.append(o[jnp.argmax(logits)])
         return jnp.stack(out)  # (2, 3): predicted-flow pick, ground-truth-flow pick
 
-    hit = np.zeros((len(obs), 2), bool)
+    policy_pick = None
+    if args.policy:
+        from ffan_jax.eval.closed_loop import load_policy
+
+        over = {
+            k: v
+            for k, v in (("pick_average", args.pick_average), ("pick_combine", args.pick_combine))
+            if v is not None
+        }
+        policy, params, info = load_policy(args.ckpt, "ffan-noalign", **over)
+        act = jax.jit(lambda o, g, k: policy(params, o, g, graph, k).pick_vertex[0])
+        fields = ("flow_average", "pick_average", "pick_combine")
+        policy_info = {k: info["policy"][k] for k in fields}
+
+        def policy_pick(i):
+            return obs[i][int(act(obs[i], goal[i], jax.random.PRNGKey(i)))]
+
+    hit = np.zeros((len(obs), 3), bool)
     for i in range(len(obs)):
         p = np.asarray(picks(obs[i], goal[i], flow[i]))
+        if policy_pick is not None:
+            p = np.concatenate([p, policy_pick(i)[None]])
         true = obs[i][pv[i][pv[i] >= 0]]  # (arms, 3)
-        hit[i] = np.linalg.norm(p[:, None] - true[None], axis=-1).min(-1) < 0.02
+        hit[i, : len(p)] = np.linalg.norm(p[:, None] - true[None], axis=-1).min(-1) < 0.02
     groups = [("all", np.ones(len(obs), bool))]
     if args.by_step:
         groups += [(int(s), steps == s) for s in np.unique(steps)]
@@ -101,6 +127,8 @@ def main() -> None:
             pick1_within2cm_predicted_flow=float(hit[m, 0].mean()),
             pick1_within2cm_gt_flow=float(hit[m, 1].mean()),
         )
+        if policy_pick is not None:
+            row.update(pick1_within2cm_policy=float(hit[m, 2].mean()), policy=policy_info)
         print(json.dumps(row))
 
 

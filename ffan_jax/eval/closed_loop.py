@@ -72,6 +72,7 @@ BUNDLED_POLICY_FIELDS = frozenset(
         "turns",
         "flow_average",
         "pick_average",
+        "pick_combine",
     }
 )
 

@@ -36,6 +36,12 @@ IDENTITY_TOLERANCE_WHY = (
     "it alone (python experiments/tools/alignment_floor.py; docs/alignment.md, 'A fit too small "
     "to apply')"
 )
+PICKS_WHY = (
+    "pick_average / pick_combine: set by --pick-average and --pick-combine after a closed-loop "
+    "comparison on 40 procedural folds of the flat cloth, goals in no goal set (python "
+    "experiments/tools/validation_goals.py --procedural 40; docs/alignment.md, 'The picks of the "
+    "surest map')"
+)
 
 
 def bundle_run(
@@ -48,6 +54,8 @@ def bundle_run(
     alignment_source: str = "val",
     alignment_samples: int | None = None,
     identity_tolerance: float | None = None,
+    pick_average: str | None = None,
+    pick_combine: str | None = None,
 ) -> dict:
     """Returns {stage: step} of the checkpoints copied.
 
@@ -63,7 +71,8 @@ def bundle_run(
     alignment_source (with choose_alignment_too): where the turned goals come from, "val" (the
     run's validation split) or "procedural" (`alignment_samples` held-out procedural folds;
     `validation_alignment`). identity_tolerance (with choose_k, m >= 0): written to policy.json
-    as `PolicyConfig.identity_tolerance`, not chosen here.
+    as `PolicyConfig.identity_tolerance`, not chosen here. pick_average, pick_combine (with
+    choose_k): written to policy.json as those `PolicyConfig` fields, not chosen here.
     run_dir the same directory as out_dir (a bundle): nothing is copied and only policy.json is
     written (needs choose_k).
     """
@@ -75,6 +84,17 @@ def bundle_run(
         raise ValueError("identity_tolerance is written to policy.json, which needs choose_k")
     if identity_tolerance is not None and not identity_tolerance >= 0.0:
         raise ValueError(f"identity_tolerance must be >= 0 (m), got {identity_tolerance}")
+    picks = {
+        k: v
+        for k, v in (("pick_average", pick_average), ("pick_combine", pick_combine))
+        if v is not None
+    }
+    if picks and not choose_k:
+        raise ValueError(f"{', '.join(picks)} are written to policy.json, which needs choose_k")
+    if picks:
+        from ffan_jax.policy import PolicyConfig
+
+        PolicyConfig(**picks)  # an unknown value raises here, before anything is measured
     from ffan_jax.train.flow_eval import ALIGNMENT_SOURCES, PROCEDURAL_ALIGNMENT_SAMPLES
 
     if alignment_source not in ALIGNMENT_SOURCES:
@@ -160,6 +180,9 @@ def bundle_run(
         if identity_tolerance is not None:
             policy["identity_tolerance"] = float(identity_tolerance)
             policy["_why_identity_tolerance"] = IDENTITY_TOLERANCE_WHY
+        if picks:
+            policy.update(picks)
+            policy["_why_picks"] = PICKS_WHY
     policy_path = os.path.join(out_dir, "policy.json")
     if in_place:  # a bundle re-chosen: parameters and bundle.json as they are
         _write_json(policy_path, policy)
