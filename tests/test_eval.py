@@ -251,7 +251,7 @@ def test_bundle_in_place_rechooses_only_the_policy(tiny_ckpt, tiny_goals, tmp_pa
     with open(os.path.join(out, "policy.json")) as f:
         policy = json.load(f)
     assert (policy["pick_average"], policy["pick_combine"]) == ("mesh", "best")
-    assert "_why_picks" in policy
+    assert policy["_why_picks"].startswith("pick_average 'mesh', pick_combine 'best':")
     res = evaluate("aligned", out, "ffan-noalign", goals_dir=tiny_goals, workers=1, limit=1)
     assert (res.summary["policy"]["pick_average"], res.summary["policy"]["pick_combine"]) == (
         "mesh",
@@ -665,6 +665,8 @@ def test_validation_goals_tool_makes_goal_sets_of_a_split_and_of_procedural_fold
     assert all(n.endswith("-step0") for n in first.names)
     with pytest.raises(SystemExit, match="no samples"):
         run(tiny_data, "--out", str(tmp_path / "none"), "--splits", "val", "--steps", "9")
+    with pytest.raises(SystemExit, match="comma-separated integers"):
+        run(tiny_data, "--out", str(tmp_path / "bad"), "--splits", "val", "--steps", "first")
 
     proc = run("--out", str(tmp_path / "proc"), "--procedural", "5")
     assert len(proc.names) == 5 and proc.grid == 25

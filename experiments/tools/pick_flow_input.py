@@ -56,6 +56,8 @@ def main() -> None:
     ap.add_argument("--pick-average", choices=("none", "half-turn", "mesh"), default=None)
     ap.add_argument("--pick-combine", choices=("mean", "best"), default=None)
     args = ap.parse_args()
+    if (args.pick_average or args.pick_combine) and not args.policy:
+        raise SystemExit("error: --pick-average and --pick-combine set the --policy column")
     if args.procedural < 0 or (args.procedural and args.data_dir is not None):
         raise SystemExit("error: --procedural takes N >= 1 folds, in place of DATA_DIR")
     data_dir = args.data_dir

@@ -21,6 +21,7 @@ from ffan_jax.data.goals import GoalSet
 from ffan_jax.data.loader import load_split
 
 PROCEDURAL_KEY = 2027  # pick_flow_input.py's folds use 2026
+ROUNDS = 10  # batches of 4 N samples drawn at most, of which the flat starts are kept
 
 
 def _procedural_rows(n: int, grid: int = 25):
@@ -35,7 +36,9 @@ def _procedural_rows(n: int, grid: int = 25):
     gen = load_config("default")["flownet"]["procedural"]["generator"]
     flat = flat_cloth(grid)
     rows, key = [], jax.random.PRNGKey(PROCEDURAL_KEY)
-    while len(rows) < n:
+    for _ in range(ROUNDS):
+        if len(rows) == n:
+            break
         key, sub = jax.random.split(key)
         keys = jax.random.split(sub, 4 * n)
         obs, goal, pv, arms = (
@@ -45,9 +48,13 @@ def _procedural_rows(n: int, grid: int = 25):
             if len(rows) == n:
                 break
             v = np.where(arms[i], pv[i], -1)
-            pick = np.where(v[:, None] >= 0, obs[i][np.maximum(v, 0)], np.nan)
-            place = np.where(v[:, None] >= 0, goal[i][np.maximum(v, 0)], np.nan)
-            rows.append((f"procedural-{len(rows)}", obs[i], goal[i], pick, place, v))
+            at = np.maximum(v, 0)  # an inactive arm's row is masked by `_write`
+            rows.append((f"procedural-{len(rows)}", obs[i], goal[i], obs[i][at], goal[i][at], v))
+    if len(rows) < n:
+        raise SystemExit(
+            f"error: {len(rows)} of {n} procedural samples started flat in {ROUNDS} rounds; "
+            "the default config's generator draws too few flat observations"
+        )
     return rows, grid
 
 
@@ -71,7 +78,12 @@ def main() -> None:
         from ffan_jax.train.config import load_config
 
         data_dir = cache.resolve_data_dir(load_config("default"))["data"]["dir"]
-    steps = None if args.steps == "all" else {int(s) for s in args.steps.split(",")}
+    try:
+        steps = None if args.steps == "all" else {int(s) for s in args.steps.split(",")}
+    except ValueError:
+        raise SystemExit(
+            f'error: --steps wants "all" or comma-separated integers, got {args.steps!r}'
+        ) from None
     rows, grid = [], None
     for split in args.splits.split(","):
         ds = load_split(data_dir, split)

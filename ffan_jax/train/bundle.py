@@ -37,10 +37,10 @@ IDENTITY_TOLERANCE_WHY = (
     "to apply')"
 )
 PICKS_WHY = (
-    "pick_average / pick_combine: set by --pick-average and --pick-combine after a closed-loop "
-    "comparison on 40 procedural folds of the flat cloth, goals in no goal set (python "
-    "experiments/tools/validation_goals.py --procedural 40; docs/alignment.md, 'The picks of the "
-    "surest map')"
+    "{fields}: set by --pick-average / --pick-combine, not chosen here; `make bundle` sets "
+    "mesh / best after a closed-loop comparison on 40 procedural folds of the flat cloth, goals "
+    "in no goal set (python experiments/tools/validation_goals.py --procedural 40; "
+    "docs/alignment.md, 'The picks of the surest map')"
 )
 
 
@@ -182,7 +182,8 @@ def bundle_run(
             policy["_why_identity_tolerance"] = IDENTITY_TOLERANCE_WHY
         if picks:
             policy.update(picks)
-            policy["_why_picks"] = PICKS_WHY
+            fields = ", ".join(f"{k} {v!r}" for k, v in picks.items())
+            policy["_why_picks"] = PICKS_WHY.format(fields=fields)
     policy_path = os.path.join(out_dir, "policy.json")
     if in_place:  # a bundle re-chosen: parameters and bundle.json as they are
         _write_json(policy_path, policy)
