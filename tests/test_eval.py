@@ -674,3 +674,71 @@ def test_validation_goals_tool_makes_goal_sets_of_a_split_and_of_procedural_fold
     assert (np.abs(proc.final_goals - proc.start).max(axis=(1, 2)) > 0.01).all()
     assert (proc.pick_vertex[:, 0, 0] >= 0).all()  # every fold has its grasp
     capsys.readouterr()
+
+
+def test_pick_replay_tool_replays_each_candidate_pick(
+    tiny_ckpt, tiny_data, tmp_path, monkeypatch, capsys
+):
+    """experiments/tools/pick_replay.py: the corner patches are the vertices within `patch`
+    cells of each corner; every candidate replaces the recorded arm nearest it, places at its
+    vertex's goal position; the recorded action replayed from the observation lands near the
+    goal; bad arguments are refused."""
+    import importlib.util
+    import sys
+
+    from ffan_jax.data.loader import load_split
+
+    spec = importlib.util.spec_from_file_location("pick_replay", "experiments/tools/pick_replay.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    g = 10
+    assert sorted(mod.corner_candidates(g, 0).values()) == [0, g - 1, (g - 1) * g, g * g - 1]
+    patch = mod.corner_candidates(g, 2)
+    rc = np.array([divmod(v, g) for v in patch.values()])
+    assert len(set(patch.values())) == 36
+    assert (np.minimum(rc, g - 1 - rc) <= 2).all()
+
+    val = load_split(tiny_data, "val").arrays
+    i = int(np.flatnonzero(np.asarray(val["pick_vertex"])[:, 0] >= 0)[0])
+    obs, goal = (np.asarray(val[k][i], np.float64) for k in ("obs", "goal"))
+    pv = np.array([5, -1])  # one arm at vertex 5
+    hyps = mod._hypotheses(
+        obs, goal, pv, np.stack([obs[5], np.full(3, np.nan)]), np.zeros((2, 3)), {"c": 0}
+    )
+    np.testing.assert_array_equal(hyps["label"][1][0], goal[5])
+    np.testing.assert_array_equal(hyps["c"][0][0], obs[0])  # the only arm replaced
+    np.testing.assert_array_equal(hyps["c"][1][0], goal[0])
+    assert np.isnan(hyps["c"][0][1]).all()
+    two = mod._hypotheses(obs, goal, np.array([5, 90]), obs[[5, 90]], goal[[5, 90]], {"c": 99})
+    np.testing.assert_array_equal(two["c"][0], obs[[5, 99]])  # 99 is nearest arm 2's 90
+
+    out = tmp_path / "rows.json"
+    argv = [tiny_ckpt, tiny_data, "--limit", "2", "--workers", "1", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", ["pick_replay.py", *argv])
+    mod.main()
+    printed = capsys.readouterr().out
+    saved = json.loads(out.read_text())
+    assert saved["split"] == "val" and saved["patch"] == 0 and len(saved["rows"]) == 2
+    for r in saved["rows"]:
+        assert {"recorded", "label", "picknet", "policy", "corner:0"} <= set(r["mm"])
+        assert set(r["far"]) == {
+            "corner:0",
+            "corner:1",
+            "corner:2",
+            "corner:3",
+            "picknet",
+            "policy",
+        }
+        if r["step"] == 0:  # from the flat cloth the replay repeats the generator's action
+            assert r["mm"]["recorded"] < 2.0, r["mm"]
+    summary = json.loads(printed.splitlines()[0])
+    assert summary["samples"] == 2 and 0.0 <= summary["goal_tells_corner"] <= 1.0
+    # The saved rows summarise to the same figures without a replay.
+    argv = ["pick_replay.py", "--from-rows", str(out), tiny_data]
+    monkeypatch.setattr(sys, "argv", argv)
+    mod.main()
+    assert capsys.readouterr().out == printed
+    monkeypatch.setattr(sys, "argv", ["pick_replay.py", tiny_ckpt, "--patch", "-1"])
+    with pytest.raises(SystemExit, match="--patch"):
+        mod.main()

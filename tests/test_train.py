@@ -19,6 +19,7 @@ from ffan_jax.train.trainer import (
     flat_cloth,
     load_trained,
     make_picknet_step,
+    map_scenes,
     train_stage,
     turn_scenes,
 )
@@ -130,6 +131,38 @@ def test_turn_scenes_turns_each_sample_rigidly_about_its_own_centroid():
     for bad in (-1.0, float("nan"), 200.0, "90"):
         with pytest.raises(ValueError, match="scene_turn_deg"):
             make_picknet_step(None, None, {"picknet": {"scene_turn_deg": bad}}, None)
+
+
+def test_map_scenes_maps_each_sample_by_one_of_the_maps_about_its_centroid():
+    from ffan_jax.policy import FLOW_AVERAGES
+
+    rng = np.random.default_rng(2)
+    n = 16
+    obs = jnp.asarray(rng.uniform(-0.1, 0.1, (n, 30, 3)), jnp.float32)
+    goal = obs + jnp.asarray(rng.uniform(-0.05, 0.05, (n, 30, 3)), jnp.float32)
+    batch = {"obs": obs, "goal": goal, "flow": goal - obs, "pick_vertex": jnp.zeros((n, 2), int)}
+    keys = jax.random.split(jax.random.key(3), n)
+    maps = [np.asarray(m, np.float32) for m in FLOW_AVERAGES["mesh"]]
+    out = map_scenes(batch, keys, maps)
+    assert out["pick_vertex"] is batch["pick_vertex"]
+    np.testing.assert_allclose(out["flow"], out["goal"] - out["obs"], atol=1e-6)
+    np.testing.assert_array_equal(out["obs"][..., 2], obs[..., 2])  # in-plane only
+    used = []
+    for b in range(n):  # each sample is obs mapped by exactly one of the maps, about its centroid
+        c = np.asarray(obs[b, :, :2]).mean(0)
+        err = [np.abs((obs[b, :, :2] - c) @ m.T + c - out["obs"][b, :, :2]).max() for m in maps]
+        k = int(np.argmin(err))
+        assert err[k] < 1e-6, err
+        np.testing.assert_allclose(
+            out["goal"][b, :, :2], (goal[b, :, :2] - c) @ maps[k].T + c, atol=1e-6
+        )
+        used.append(k)
+    assert len(set(used)) > 1  # drawn per sample
+    np.testing.assert_array_equal(map_scenes(batch, keys, maps)["obs"], out["obs"])
+    ident = map_scenes(batch, keys, [np.eye(2, dtype=np.float32)])
+    np.testing.assert_allclose(ident["goal"], goal, atol=1e-7)
+    with pytest.raises(ValueError, match="scene_maps"):
+        make_picknet_step(None, None, {"picknet": {"scene_maps": "quarter"}}, None)
 
 
 def test_picknet_procedural_samples_replace_the_marked_ones_and_train(cfg, tmp_path):

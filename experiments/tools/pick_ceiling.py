@@ -6,7 +6,9 @@ picks are a cloth corner jittered by up to 2 grid cells 90% of the time, uniform
 - the grid corner nearest a true pick (an oracle that always chooses the right corner);
 - the vertex with the largest ground-truth flow;
 and one rule that needs no pick label, only the flow: the grid corner (of the 4) whose
-ground-truth flow is largest.
+ground-truth flow is largest. Each corner rule is scored twice: at the corner vertex itself,
+and at the vertex one grid cell in from it along both axes ("inner"), which lies within 2 cm
+of more of a jittered grasp's vertices.
 
 Usage: python experiments/tools/pick_ceiling.py [--by-step] [DATA_DIR]
 (DATA_DIR defaults to the default config's cache; --by-step adds a row per episode step.)
@@ -29,15 +31,18 @@ def oracle_rates(data_dir: str, split: str, step: int | None = None) -> dict:
         obs, flow, pv, pick = obs[m], flow[m], pv[m], pick[m]
     g = ds.grid
     corners = np.array([0, g - 1, (g - 1) * g, g * g - 1])
-    corner = maxflow = maxflow_corner = 0
+    inner = np.array([g + 1, 2 * g - 2, (g - 2) * g + 1, (g - 1) * g - 2])  # one cell in
+    corner = maxflow = maxflow_corner = corner_in = maxflow_corner_in = 0
     for i in range(len(obs)):
         true = pick[i][pv[i] >= 0]  # (arms, 3)
         d = np.linalg.norm(obs[i][corners][:, None] - true[None], axis=-1)
         corner += d.min() < 0.02
+        corner_in += np.linalg.norm(obs[i][inner][:, None] - true[None], axis=-1).min() < 0.02
         v = np.argmax(np.linalg.norm(flow[i][:, :2], axis=-1))
         maxflow += np.linalg.norm(true - obs[i][v], axis=-1).min() < 0.02
-        c = corners[np.argmax(np.linalg.norm(flow[i][corners, :2], axis=-1))]
-        maxflow_corner += np.linalg.norm(true - obs[i][c], axis=-1).min() < 0.02
+        k = np.argmax(np.linalg.norm(flow[i][corners, :2], axis=-1))
+        maxflow_corner += np.linalg.norm(true - obs[i][corners[k]], axis=-1).min() < 0.02
+        maxflow_corner_in += np.linalg.norm(true - obs[i][inner[k]], axis=-1).min() < 0.02
     n = len(obs)
     return {
         "split": split,
@@ -46,6 +51,8 @@ def oracle_rates(data_dir: str, split: str, step: int | None = None) -> dict:
         "corner_oracle_within2cm": corner / n,
         "max_flow_vertex_within2cm": maxflow / n,
         "max_flow_corner_within2cm": maxflow_corner / n,
+        "corner_oracle_inner_within2cm": corner_in / n,
+        "max_flow_corner_inner_within2cm": maxflow_corner_in / n,
     }
 
 

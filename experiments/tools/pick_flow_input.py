@@ -5,6 +5,10 @@ error is the flow's. The accuracy is the trainer's: the argmax within 2 cm of a 
 Usage: python experiments/tools/pick_flow_input.py CKPT [--split val] [--by-step] [DATA_DIR]
        python experiments/tools/pick_flow_input.py CKPT --procedural 400 [--by-step]
 (--by-step: one more row per episode step, 0 being the action from the flat cloth.)
+(Two more columns score corner rules at the vertex one grid cell in from a corner along both
+axes, the corner's "inner" vertex (`pick_ceiling.py`): the inner vertex of the grid quadrant
+of PickNet's predicted-flow pick, PickNet's choice of corner; and that of the corner whose
+predicted flow is largest, a rule with no PickNet.)
 (CKPT holds flownet/ and picknet/; DATA_DIR defaults to the default config's cached dataset.)
 (--policy: one more column, pick 1 of the bundle's own policy without alignment (`ffan-noalign`:
 its policy.json's flow average and pick settings, the argmax within 2 cm as above), with
@@ -83,14 +87,22 @@ def main() -> None:
         steps, grid, split = np.asarray(ds.arrays["step"]), ds.grid, args.split
     graph = batch_graph(obs[:1], flat_cloth_edges(grid))
 
+    corners = jnp.array([0, grid - 1, (grid - 1) * grid, grid * grid - 1])
+    inner = jnp.array([grid + 1, 2 * grid - 2, (grid - 2) * grid + 1, (grid - 1) * grid - 2])
+
     @jax.jit
     def picks(o, g, f_gt):
         f_pred = flownet(graph, o[None], g[None])[0]
         out = []
         for f in (f_pred, f_gt):
             logits = picknets["picknet1"].logits(graph, picknet1_features(o[None], f[None]))[0]
-            out.append(o[jnp.argmax(logits)])
-        return jnp.stack(out)  # (2, 3): predicted-flow pick, ground-truth-flow pick
+            out.append(jnp.argmax(logits))
+        v = out[0]  # the predicted-flow pick's grid quadrant, and that corner's inner vertex
+        quadrant = 2 * (v // grid >= grid / 2) + (v % grid >= grid / 2)
+        rule = jnp.argmax(jnp.linalg.norm(f_pred[corners, :2], axis=-1))
+        # (4, 3): predicted-flow pick, ground-truth-flow pick, the inner vertex of the predicted
+        # pick's quadrant's corner, and that of the corner with the largest predicted flow
+        return o[jnp.stack([out[0], out[1], inner[quadrant], inner[rule]])]
 
     policy_pick = None
     if args.policy:
@@ -109,7 +121,7 @@ def main() -> None:
         def policy_pick(i):
             return obs[i][int(act(obs[i], goal[i], jax.random.PRNGKey(i)))]
 
-    hit = np.zeros((len(obs), 3), bool)
+    hit = np.zeros((len(obs), 5), bool)
     for i in range(len(obs)):
         p = np.asarray(picks(obs[i], goal[i], flow[i]))
         if policy_pick is not None:
@@ -128,9 +140,11 @@ def main() -> None:
             samples=n,
             pick1_within2cm_predicted_flow=float(hit[m, 0].mean()),
             pick1_within2cm_gt_flow=float(hit[m, 1].mean()),
+            pick1_quadrant_inner_within2cm=float(hit[m, 2].mean()),
+            max_predicted_flow_corner_inner_within2cm=float(hit[m, 3].mean()),
         )
         if policy_pick is not None:
-            row.update(pick1_within2cm_policy=float(hit[m, 2].mean()), policy=policy_info)
+            row.update(pick1_within2cm_policy=float(hit[m, 4].mean()), policy=policy_info)
         print(json.dumps(row))
 
 

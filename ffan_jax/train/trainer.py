@@ -37,7 +37,7 @@ from ffan_jax.data.procedural import (
 )
 from ffan_jax.models import create_model
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
-from ffan_jax.policy import _turn
+from ffan_jax.policy import FLOW_AVERAGES, _mapped, _turn
 from ffan_jax.train.ffn import (
     camera_for,
     cloth_spacing,
@@ -252,6 +252,17 @@ def make_flownet_eval(graphdef, cfg: dict, grid: int, stage: str = "flownet") ->
     return evaluate
 
 
+def _scenes_moved(batch: dict, keys: jax.Array, one: Callable) -> dict:
+    """`batch` with one(key, obs, goal, flow) -> (obs, goal, flow) applied per sample; the
+    flow, when the batch has none, is goal - obs."""
+    flow = batch.get("flow", batch["goal"] - batch["obs"])
+    obs, goal, flow = jax.vmap(one)(keys, batch["obs"], batch["goal"], flow)
+    out = dict(batch, obs=obs, goal=goal)
+    if "flow" in batch:
+        out["flow"] = flow
+    return out
+
+
 def turn_scenes(batch: dict, keys: jax.Array, max_angle_deg: float) -> dict:
     """`batch` with each sample's scene turned in-plane by a uniform angle in +-max_angle_deg
     about its observation's centroid (xy): obs and goal as points, flow as vectors
@@ -263,12 +274,23 @@ def turn_scenes(batch: dict, keys: jax.Array, max_angle_deg: float) -> dict:
         centre = jnp.mean(obs[:, :2], axis=0)
         return _turn(obs, a, centre), _turn(goal, a, centre), _turn(flow, a, jnp.zeros(2))
 
-    flow = batch.get("flow", batch["goal"] - batch["obs"])
-    obs, goal, flow = jax.vmap(one)(keys, batch["obs"], batch["goal"], flow)
-    out = dict(batch, obs=obs, goal=goal)
-    if "flow" in batch:
-        out["flow"] = flow
-    return out
+    return _scenes_moved(batch, keys, one)
+
+
+def map_scenes(batch: dict, keys: jax.Array, maps) -> dict:
+    """`batch` with each sample's scene mapped in-plane by one of the orthogonal 2 x 2 matrices
+    `maps` (M: x -> M (x - c) + c about the observation's xy centroid c, flow -> M flow),
+    drawn uniformly per sample from its key (`jax.random.fold_in(key, 1)`, apart from the
+    draws of `turn_scenes` and the procedural mix). keys (B, 2) one PRNG key per sample. The
+    maps move positions only, so the labels (vertex indices) need no change."""
+    mats = jnp.asarray(np.asarray(maps, np.float32))  # (K, 2, 2)
+
+    def one(key, obs, goal, flow):
+        m = mats[jax.random.randint(jax.random.fold_in(key, 1), (), 0, mats.shape[0])]
+        centre = jnp.mean(obs[:, :2], axis=0)
+        return _mapped(obs, m, centre), _mapped(goal, m, centre), _mapped(flow, m, jnp.zeros(2))
+
+    return _scenes_moved(batch, keys, one)
 
 
 def make_picknet_step(
@@ -290,6 +312,11 @@ def make_picknet_step(
     turn = pcfg.get("scene_turn_deg", 0.0)
     if not (isinstance(turn, (int, float)) and 0.0 <= turn <= 180.0):
         raise ValueError(f"picknet.scene_turn_deg must be a number in [0, 180], got {turn!r}")
+    scene_maps = pcfg.get("scene_maps", "none")
+    if scene_maps not in FLOW_AVERAGES:
+        raise ValueError(
+            f"picknet.scene_maps must be one of {tuple(FLOW_AVERAGES)}, got {scene_maps!r}"
+        )
     gen = procedural_config(pcfg["procedural"].get("generator")) if pcfg.get("procedural") else None
     if gen is not None and (flat is None or grid is None):
         raise ValueError("picknet.procedural needs the flat cloth and its grid (flat=, grid=)")
@@ -316,6 +343,8 @@ def make_picknet_step(
             batch = _procedural_pick_mix(batch, keys, flat, grid, gen)
         if keys is not None and turn > 0.0:
             batch = turn_scenes(batch, keys, turn)
+        if keys is not None and scene_maps != "none":
+            batch = map_scenes(batch, keys, FLOW_AVERAGES[scene_maps])
         l1, l2a, l2b, _ = forward(params, graph, batch)
         loss = pick_loss_permutation_min(
             l1,
@@ -333,7 +362,10 @@ def make_picknet_step(
     # `scene_turn_deg` > 0: each training sample's whole scene (observation, goal and true
     # flow) is turned in-plane about the observation's centroid by a uniform angle in +-that
     # many degrees, a symmetry of the task (the pick labels are vertex indices); validation is
-    # unturned. 0 (the default): PickNet trains on the samples as stored.
+    # unturned. 0 (the default): PickNet trains on the samples as stored. `scene_maps` ("none",
+    # the default, "half-turn" or "mesh"): each training sample's scene is mapped by one of
+    # `ffan_jax.policy.FLOW_AVERAGES[scene_maps]`'s maps, drawn per sample (`map_scenes`), the
+    # maps over which the policy's `pick_average` runs PickNet; validation is unmapped.
     step = make_sgd_step(data_parallel_grads(loss_fn, mesh), tx)
 
     @jax.jit
