@@ -67,12 +67,14 @@ def _init(cloth_json: str) -> None:
     global _SIM
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
-    _SIM = ClothSim(ClothConfig(**json.loads(cloth_json)))
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(cloth_json).items()}
+    _SIM = ClothSim(ClothConfig(**fields))  # the dataset's simulator, tuples as they were
 
 
 def _replay(job):
-    """job: (sample, name, obs (N, 3), pick (2, 3), place (2, 3)) -> (sample, name, mean
-    vertex distance to nothing yet: the final positions, slipped)."""
+    """job: (sample, name, obs (N, 3), pick (2, 3), place (2, 3)) -> (sample, name, the final
+    (N, 3) positions, whether a grasp slipped); a diverged or refused action gives (sample,
+    name, None, the error's text)."""
     from ffan_jax.sim.cloth import SimulationDiverged
 
     i, name, obs, pick, place = job
