@@ -739,6 +739,31 @@ def test_pick_replay_tool_replays_each_candidate_pick(
     monkeypatch.setattr(sys, "argv", argv)
     mod.main()
     assert capsys.readouterr().out == printed
+    assert not os.path.exists(f"{out}.partial.jsonl")  # removed once the rows are written
+    # A run stopped part-way resumes from its partial file: the replay recorded there (here a
+    # marked value) is not run again, and a line torn by the kill is dropped.
+    header = {"split": "val", "patch": 0, "samples": 2, "data_dir": tiny_data}
+    header["ckpt"] = os.path.abspath(tiny_ckpt)
+    done = {"i": 0, "name": "corner:1", "mm": 123.0, "note": None}
+    with open(f"{out}.partial.jsonl", "w") as f:
+        f.write(json.dumps(header) + "\n" + json.dumps(done) + '\n{"i": 1, "na')
+    run = [tiny_ckpt, tiny_data, "--limit", "2", "--workers", "1", "--out", str(out)]
+    monkeypatch.setattr(sys, "argv", ["pick_replay.py", *run])
+    mod.main()
+    capsys.readouterr()
+    again = json.loads(out.read_text())["rows"]
+    assert again[0]["mm"]["corner:1"] == 123.0
+    assert again[0]["mm"]["label"] == saved["rows"][0]["mm"]["label"]
+    assert again[1]["mm"] == saved["rows"][1]["mm"]
+    with open(f"{out}.partial.jsonl", "w") as f:  # another run's partial file is refused
+        f.write(json.dumps({**header, "patch": 2}) + "\n")
+    with pytest.raises(SystemExit, match="differs in patch"):
+        mod.main()
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"rows": []}')
+    monkeypatch.setattr(sys, "argv", ["pick_replay.py", "--from-rows", str(bad)])
+    with pytest.raises(SystemExit, match="not a pick_replay --out file"):
+        mod.main()
     monkeypatch.setattr(sys, "argv", ["pick_replay.py", tiny_ckpt, "--patch", "-1"])
     with pytest.raises(SystemExit, match="--patch"):
         mod.main()

@@ -33,7 +33,8 @@ Usage: python experiments/tools/pick_replay.py CKPT [--split val] [--patch 2] [-
        python experiments/tools/pick_replay.py --from-rows FILE [--tolerance T] [DATA_DIR]
 (CKPT: a bundle from `ffan bundle`; DATA_DIR defaults to the default config's cached dataset.
 --out keeps every replay's distance, which --from-rows summarises again without the
-simulator, at another tolerance.)
+simulator, at another tolerance. With --out each replay is also appended to OUT.partial.jsonl
+as it ends, so a stopped run, rerun with the same arguments, replays only what is left.)
 """
 
 import argparse
@@ -168,6 +169,61 @@ def summarize(rows, obs, pv, grid, split, patch, tol) -> None:
         print(json.dumps(out))
 
 
+def _resume(path: str, header: dict, dist: list, note: list):
+    """Open `path` for appending finished replays. A file there from a run with the same
+    header has its replays read into dist / note (a torn last line, from a kill, is dropped);
+    one from another run is refused, naming what differs."""
+    if os.path.exists(path):
+        with open(path) as f:
+            lines = f.read().split("\n")
+        try:
+            have = json.loads(lines[0])
+        except json.JSONDecodeError:
+            raise SystemExit(
+                f"error: {path} is not a pick_replay partial file; remove it"
+            ) from None
+        if have != header:
+            diff = sorted(k for k in header.keys() | have.keys() if have.get(k) != header.get(k))
+            raise SystemExit(
+                f"error: {path} is from another run (differs in {', '.join(diff)}); "
+                "remove it or give another --out"
+            )
+        for line in lines[1:]:
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # the line a kill cut short (or the trailing empty one)
+            if r["mm"] is not None:
+                dist[r["i"]][r["name"]] = r["mm"]
+            if r["note"] is not None:
+                note[r["i"]][r["name"]] = r["note"]
+        f = open(path, "a")
+        if lines[-1] != "":
+            f.write("\n")  # end the torn line, so the next record starts a line of its own
+        return f
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    f = open(path, "w")
+    f.write(json.dumps(header) + "\n")
+    return f
+
+
+def _read_rows(path: str) -> dict:
+    """A saved --out file, checked: {"split", "patch", "data_dir", "rows"}."""
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"error: cannot read {path} as a pick_replay --out file: {e}") from None
+    missing = [
+        k
+        for k in ("split", "patch", "data_dir", "rows")
+        if not isinstance(saved, dict) or k not in saved
+    ]
+    if missing:
+        raise SystemExit(f"error: {path} is not a pick_replay --out file (no {', '.join(missing)})")
+    return saved
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("ckpt", nargs="?", default=None)
@@ -208,8 +264,7 @@ def main() -> None:
 
     data_dir = args.data_dir or cache.resolve_data_dir(load_config("default"))["data"]["dir"]
     if args.from_rows is not None:
-        with open(args.from_rows) as f:
-            saved = json.load(f)
+        saved = _read_rows(args.from_rows)
         # --from-rows FILE [DATA_DIR]: the one positional is the dataset (default: the run's)
         ds = load_split(args.ckpt or saved["data_dir"], saved["split"])
         obs, pv = np.asarray(ds.arrays["obs"]), np.asarray(ds.arrays["pick_vertex"])
@@ -259,6 +314,14 @@ def main() -> None:
 
     dist = [dict() for _ in range(n)]
     note = [dict() for _ in range(n)]
+    # With --out, every finished replay is appended to OUT.partial.jsonl at once, so a stopped
+    # run resumes where it was: a rerun with the same arguments replays only the rest.
+    partial = None
+    if args.out:
+        header = {"split": args.split, "patch": args.patch, "samples": n, "data_dir": data_dir}
+        header["ckpt"] = os.path.abspath(args.ckpt)
+        partial = _resume(f"{args.out}.partial.jsonl", header, dist, note)
+        jobs = [j for j in jobs if j[1] not in dist[j[0]] and j[1] not in note[j[0]]]
     from tqdm import tqdm
 
     with contextlib.ExitStack() as stack:
@@ -272,12 +335,17 @@ def main() -> None:
             _init(cloth_json)
             it = map(_replay, jobs)
         for i, name, pos, extra in tqdm(it, total=len(jobs), desc="replays", unit="action"):
-            if pos is None:
-                note[i][name] = extra
-                continue
-            dist[i][name] = float(np.linalg.norm(pos - goal[i], axis=-1).mean() * 1000)
-            if extra:
-                note[i][name] = "slipped"
+            mm = None if pos is None else float(np.linalg.norm(pos - goal[i], axis=-1).mean() * 1e3)
+            text = extra if pos is None else ("slipped" if extra else None)
+            if mm is not None:
+                dist[i][name] = mm
+            if text is not None:
+                note[i][name] = text
+            if partial is not None:
+                partial.write(json.dumps({"i": i, "name": name, "mm": mm, "note": text}) + "\n")
+                partial.flush()
+    if partial is not None:
+        partial.close()
 
     rows = [
         {**m, "mm": d, "notes": nt}
@@ -289,6 +357,7 @@ def main() -> None:
         with open(args.out, "w") as f:
             saved = {"split": args.split, "patch": args.patch, "data_dir": data_dir, "rows": rows}
             json.dump(saved, f, indent=1)
+        os.remove(f"{args.out}.partial.jsonl")
     summarize(rows, obs, pv, grid, args.split, args.patch, args.tolerance)
 
 
