@@ -8,7 +8,7 @@ rotated goals as well (`make ablation-aligned-flow`; results in README.md, Resul
 
 import os
 
-from ffan_jax.train.config import load_config
+from ffan_jax.config import load_config
 
 
 def get_config() -> dict:

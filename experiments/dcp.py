@@ -9,7 +9,7 @@ Its control is the same run with the default `"cross"`:
 
 import os
 
-from ffan_jax.train.config import load_config
+from ffan_jax.config import load_config
 
 
 def get_config() -> dict:

@@ -15,7 +15,7 @@ Each arm's run lives in the cache under its own config hash.
 
 import os
 
-from ffan_jax.train.config import load_config
+from ffan_jax.config import load_config
 
 
 def get_config() -> dict:

@@ -7,7 +7,7 @@ same hash):
     ffan train --config edge_features --resume --host-devices 2
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 
 def get_config() -> dict:

@@ -14,7 +14,7 @@ FFAN's PickNet. The other FFN variant, `experiments/ffn.py` (`checkpoints/ffn`),
 
 import os
 
-from ffan_jax.train.config import load_config
+from ffan_jax.config import load_config
 
 
 def get_config() -> dict:

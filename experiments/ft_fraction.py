@@ -11,7 +11,7 @@ control arm is `ft_top_flow` with its weighting off, the same steps, lr and seed
         --reuse flownet=checkpoints/ffan/flownet --set align_flownet.top_flow_weight=0.0
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 
 def get_config() -> dict:

@@ -9,7 +9,7 @@ shares default.py's cached dataset:
     ffan train --config narrow_folds --resume --host-devices 2
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 
 def get_config() -> dict:

@@ -13,7 +13,7 @@ against the bundle's own PickNet:
         --reuse align_flownet=checkpoints/ffan/align_flownet
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 
 def get_config() -> dict:

@@ -15,7 +15,7 @@ docs/models.md ("Procedural picks"), trained beside the default's PickNet stage:
     done; wait
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 WIDE = {"fraction": [0.1, 0.6], "corner_fraction": [0.1, 0.6]}
 

@@ -10,7 +10,7 @@ whose own PickNet is the control:
         --reuse align_flownet=runs/wide_folds/align_flownet
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 
 def get_config() -> dict:

@@ -13,7 +13,7 @@ Recorded beside `checkpoints/ffan` of 2026-12-18 (folds up to 50%, as narrow_fol
 git (`git worktree add OLD 3987de5`, then `--reuse flownet=OLD/checkpoints/ffan/flownet`).
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 
 def get_config() -> dict:

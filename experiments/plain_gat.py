@@ -5,7 +5,7 @@ control of docs/models.md, "The default run"). It shares default.py's cached dat
     ffan train --config plain_gat --resume --host-devices 2
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 
 def get_config() -> dict:

@@ -4,7 +4,7 @@ to generate and train in under an hour on the 2-core machine."""
 
 import os
 
-from ffan_jax.train.config import load_config
+from ffan_jax.config import load_config
 
 
 def _default_config() -> dict:

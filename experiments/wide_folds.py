@@ -12,7 +12,7 @@ PickNet on its own FlowNet's flow:
     ffan bundle runs/wide_folds --out OUT --choose-k 1,2,3,4 --choose-alignment --keep-identity
 """
 
-from ffan_jax.train.config import derive_config
+from ffan_jax.config import derive_config
 
 WIDE = {"fraction": [0.1, 0.6], "corner_fraction": [0.1, 0.6]}
 

@@ -60,7 +60,7 @@ def tiny_data(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_ckpt(tiny_data, tmp_path_factory):
     """A briefly trained FlowNet + PickNet on `tiny_data`, laid out as a bundled checkpoint."""
-    from ffan_jax.train.config import apply_overrides, load_config
+    from ffan_jax.config import apply_overrides, load_config
     from ffan_jax.train.trainer import train_stage
 
     cfg = apply_overrides(load_config("test"), ["flownet.steps=6", "picknet.steps=4"])
@@ -99,7 +99,7 @@ def tiny_goals(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_ffn_ckpt(tiny_data, tmp_path_factory):
     """A briefly trained FFN FlowNet + PickNet on `tiny_data` (32 px), as a bundled checkpoint."""
-    from ffan_jax.train.config import apply_overrides, load_config
+    from ffan_jax.config import apply_overrides, load_config
     from ffan_jax.train.trainer import train_stage
 
     cfg = apply_overrides(load_config("test"), ["ffn_flownet.steps=6", "ffn_picknet.steps=4"])

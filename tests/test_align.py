@@ -5,9 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ffan_jax.align import RansacConfig, fit_rigid, ransac_align, sample_triples, score_hypotheses
+from ffan_jax.align import RansacConfig, ransac_align, sample_triples, score_hypotheses
 from ffan_jax.align.bench import make_scene
 from ffan_jax.align.ransac import _fit_three
+from ffan_jax.geometry import fit_rigid
 
 
 def _rot_z(deg):

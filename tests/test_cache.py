@@ -10,9 +10,11 @@ import pytest
 
 from ffan_jax import cache
 from ffan_jax.cli import main
+from ffan_jax.config import apply_overrides, load_config
+from ffan_jax.data import cache as data_cache
 from ffan_jax.data.generate import DataConfig, _check_config
-from ffan_jax.train.config import apply_overrides, load_config
-from ffan_jax.train.trainer import _check_run_config, _stage_config, train_stage
+from ffan_jax.train.runs import check_run_config, stage_config
+from ffan_jax.train.trainer import train_stage
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -22,15 +24,15 @@ def test_hash_is_stable_and_keyed_by_content(monkeypatch, tmp_path):
     assert cache.config_hash(a) == cache.config_hash({"a": [1, 2], "b": 1})
     assert cache.config_hash(a) != cache.config_hash({"b": 2, "a": [1, 2]})
     monkeypatch.setenv("FFAN_HOME", str(tmp_path / "home"))
-    d1 = cache.dataset_dir({"grid": 25, "episodes": {"train": 10, "val": 2, "test": 0}})
-    d2 = cache.dataset_dir({"grid": 25, "episodes": {"train": 11, "val": 2, "test": 0}})
+    d1 = data_cache.dataset_dir({"grid": 25, "episodes": {"train": 10, "val": 2, "test": 0}})
+    d2 = data_cache.dataset_dir({"grid": 25, "episodes": {"train": 11, "val": 2, "test": 0}})
     assert d1.startswith(str(tmp_path / "home")) and d1 != d2
     cfg = {"name": "x", "data": {"dir": "cache", "grid": 25}, "flownet": {"lr": 1e-3}}
-    assert cache.resolve_data_dir(cfg)["data"]["dir"] == cache.dataset_dir(cfg["data"])
+    assert data_cache.resolve_data_dir(cfg)["data"]["dir"] == data_cache.dataset_dir(cfg["data"])
     assert cfg["data"]["dir"] == "cache"  # not modified in place
     other = {**cfg, "flownet": {"lr": 3e-4}}
-    assert cache.run_dir(cfg) != cache.run_dir(other)
-    assert cache.run_dir(cfg) == cache.run_dir({**cfg, "config_path": "/elsewhere/x.py"})
+    assert data_cache.run_dir(cfg) != data_cache.run_dir(other)
+    assert data_cache.run_dir(cfg) == data_cache.run_dir({**cfg, "config_path": "/elsewhere/x.py"})
 
 
 def test_the_data_sections_action_keys_the_dataset_and_unknown_keys_are_refused():
@@ -38,22 +40,22 @@ def test_the_data_sections_action_keys_the_dataset_and_unknown_keys_are_refused(
     # picks shared the default's directory. Now it keys the directory and reaches DataConfig.
     base = {"grid": 25, "episodes": {"train": 10, "val": 2, "test": 0}}
     mine = {**base, "action": {"corner_prob": 0.5}}
-    assert cache.dataset_dir(base) != cache.dataset_dir(mine)
-    assert cache.data_config(mine).action.corner_prob == 0.5
-    assert cache.data_config(base).action == DataConfig().action
-    assert cache.dataset_dir({**base, "action": {}}) == cache.dataset_dir(base)
+    assert data_cache.dataset_dir(base) != data_cache.dataset_dir(mine)
+    assert data_cache.data_config(mine).action.corner_prob == 0.5
+    assert data_cache.data_config(base).action == DataConfig().action
+    assert data_cache.dataset_dir({**base, "action": {}}) == data_cache.dataset_dir(base)
     with pytest.raises(ValueError, match=r"unknown data config keys \['epsiodes'\]"):
-        cache.data_config({**base, "epsiodes": 3})
+        data_cache.data_config({**base, "epsiodes": 3})
     with pytest.raises(ValueError, match=r"unknown data.action keys \['corner'\]"):
-        cache.data_config({**base, "action": {"corner": 0.5}})
-    cache.data_config({**base, "dir": "cache", "train_shards": 2, "max_episode_step": 1})
+        data_cache.data_config({**base, "action": {"corner": 0.5}})
+    data_cache.data_config({**base, "dir": "cache", "train_shards": 2, "max_episode_step": 1})
     # So does data.sim, the simulator's settings (ClothConfig overrides); none keeps the key.
     stable = {**base, "sim": {"vertical_drag": 50.0}}
-    assert cache.dataset_dir(stable) != cache.dataset_dir(base)
-    assert cache.dataset_dir({**base, "sim": {}}) == cache.dataset_dir(base)
-    assert cache.data_config(stable).cloth_config().vertical_drag == 50.0
+    assert data_cache.dataset_dir(stable) != data_cache.dataset_dir(base)
+    assert data_cache.dataset_dir({**base, "sim": {}}) == data_cache.dataset_dir(base)
+    assert data_cache.data_config(stable).cloth_config().vertical_drag == 50.0
     with pytest.raises(ValueError, match=r"unknown simulator settings \['drag'\]"):
-        cache.data_config({**base, "sim": {"drag": 50.0}})
+        data_cache.data_config({**base, "sim": {"drag": 50.0}})
 
 
 def test_another_simulator_gets_another_dataset_and_run_directory(monkeypatch):
@@ -64,16 +66,16 @@ def test_another_simulator_gets_another_dataset_and_run_directory(monkeypatch):
 
     data = {"dir": "cache", "grid": 25, "episodes": {"train": 10, "val": 2, "test": 0}}
     cfg = {"name": "x", "data": data, "flownet": {"lr": 1e-3}}
-    before = cache.dataset_dir(data), cache.run_dir(cfg)
+    before = data_cache.dataset_dir(data), data_cache.run_dir(cfg)
     monkeypatch.setattr(cloth, "SIM_REVISION", cloth.SIM_REVISION + 1)
-    after = cache.dataset_dir(data), cache.run_dir(cfg)
+    after = data_cache.dataset_dir(data), data_cache.run_dir(cfg)
     assert before[0] != after[0] and before[1] != after[1]
     monkeypatch.undo()
-    assert (cache.dataset_dir(data), cache.run_dir(cfg)) == before
+    assert (data_cache.dataset_dir(data), data_cache.run_dir(cfg)) == before
     # A run on data outside the cache keeps the config's own hash.
     local = {**cfg, "data": {**data, "dir": "datasets/folds"}}
     body = {k: v for k, v in local.items()}
-    assert cache.run_dir(local).endswith(cache.config_hash(body))
+    assert data_cache.run_dir(local).endswith(cache.config_hash(body))
 
 
 def test_a_cache_made_with_another_config_is_refused_naming_both_hashes(tmp_path):
@@ -87,13 +89,13 @@ def test_a_cache_made_with_another_config_is_refused_naming_both_hashes(tmp_path
 
     cfg = apply_overrides(load_config(os.path.join(ROOT, "experiments", "test.py")), [])
     run = str(tmp_path / "run")
-    _check_run_config(run, cfg, "flownet", resume=False)
+    check_run_config(run, cfg, "flownet", resume=False)
     changed = apply_overrides(cfg, ["flownet.lr=0.1"])
     with pytest.raises(ValueError) as e:
-        _check_run_config(run, changed, "flownet", resume=True)
+        check_run_config(run, changed, "flownet", resume=True)
     with open(os.path.join(run, "config.json")) as f:
         have = json.load(f)
-    want = _stage_config(changed, "flownet")
+    want = stage_config(changed, "flownet")
     assert cache.config_hash(have) in str(e.value) and cache.config_hash(want) in str(e.value)
     assert "differs in ['flownet']" in str(e.value)
 
@@ -113,7 +115,7 @@ def test_a_run_resumes_from_the_cache_after_the_checkout_is_gone(tiny_data, tmp_
     first = checkout("clone1")
     monkeypatch.chdir(first)
     cfg = apply_overrides(load_config("test"), sets)
-    run = cache.run_dir(cfg)
+    run = data_cache.run_dir(cfg)
     train_stage(cfg, os.path.join(run, "flownet"), "flownet", stop_after=6, progress=False)
     shutil.rmtree(first)
 
@@ -136,12 +138,12 @@ def test_a_bundle_made_under_another_home_finds_its_dataset_here(monkeypatch, tm
     name = "folds-0123456789ab"
     elsewhere = str(tmp_path / "other" / "datasets" / name)
     with pytest.raises(FileNotFoundError, match="ffan data generate"):
-        cache.locate_data_dir(elsewhere)
+        data_cache.locate_data_dir(elsewhere)
     here = tmp_path / "home" / "datasets" / name
     here.mkdir(parents=True)
-    assert cache.locate_data_dir(elsewhere) == str(here)
-    assert cache.locate_data_dir(str(tmp_path / "home")) == str(tmp_path / "home")
-    assert cache.locate_data_dir("datasets/folds") == "datasets/folds"  # not a cache path
+    assert data_cache.locate_data_dir(elsewhere) == str(here)
+    assert data_cache.locate_data_dir(str(tmp_path / "home")) == str(tmp_path / "home")
+    assert data_cache.locate_data_dir("datasets/folds") == "datasets/folds"  # not a cache path
 
 
 def test_a_procedural_only_flownet_is_reused_across_datasets_and_nothing_else_is(
@@ -151,7 +153,7 @@ def test_a_procedural_only_flownet_is_reused_across_datasets_and_nothing_else_is
     validation, so a run on another dataset (same grid) may reuse it, and reused.json names the
     dataset its rows were measured on. A stage that trained on the data, or another grid, is
     refused."""
-    from ffan_jax.train.trainer import reuse_stage
+    from ffan_jax.train.runs import reuse_stage
 
     proc = {"fraction": 1.0, "pretrain_steps": 0, "generator": {}}
     cfg = apply_overrides(load_config(os.path.join(ROOT, "experiments", "test.py")), [])

@@ -46,7 +46,7 @@ def test_run_link_replaced_atomically_and_directory_kept(tmp_path, capsys):
     is no error, and a real directory is left alone."""
     import os
 
-    from ffan_jax.cli import _link
+    from ffan_jax.train.experiment import link_run as _link
 
     a, b = str(tmp_path / "a"), str(tmp_path / "b")
     os.makedirs(a)
@@ -69,16 +69,16 @@ def test_run_link_race_with_another_arm(tmp_path, monkeypatch):
     """Another arm creates runs/NAME between this run's check and its link: no FileExistsError."""
     import os
 
-    from ffan_jax import cli
+    from ffan_jax.train import experiment
 
     a, b = str(tmp_path / "a"), str(tmp_path / "b")
     os.makedirs(a)
     os.makedirs(b)
     link = str(tmp_path / "x")
     os.symlink(a, link)  # made by the other arm after this one looked
-    monkeypatch.setattr(cli.os.path, "islink", lambda p: False)
-    monkeypatch.setattr(cli.os.path, "exists", lambda p: False)
-    cli._link(link, b)
+    monkeypatch.setattr(experiment.os.path, "islink", lambda p: False)
+    monkeypatch.setattr(experiment.os.path, "exists", lambda p: False)
+    experiment.link_run(link, b)
     monkeypatch.undo()
     assert os.readlink(link) == b
 
@@ -100,7 +100,7 @@ def test_flow_average_choices_are_the_policys():
 def test_bundle_alignment_source_choices_and_errors(capsys):
     """`ffan bundle --alignment-on` offers exactly `flow_eval.ALIGNMENT_SOURCES`; without
     `--choose-alignment`, or a sample count for the validation split, it is a one-line user
-    error before anything is read."""
+    error before anything is read (`bundle_run`'s checks, by its parameter names)."""
     from ffan_jax.cli import build_parser
     from ffan_jax.train.flow_eval import ALIGNMENT_SOURCES
 
@@ -110,21 +110,24 @@ def test_bundle_alignment_source_choices_and_errors(capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["bundle", "r", "--alignment-on", "goals"])
     for extra, msg in (
-        (["--alignment-on", "procedural"], "need --choose-alignment"),
-        (["--choose-alignment", "--alignment-samples", "9"], "with --alignment-on procedural"),
+        (["--alignment-on", "procedural"], "need choose_alignment_too"),
+        (["--choose-alignment", "--alignment-samples", "9"], "(alignment_source='procedural')"),
         (
             ["--choose-alignment", "--alignment-on", "procedural", "--alignment-samples", "0"],
-            "must be >= 1",
+            "must be an int >= 1",
         ),
     ):
         assert main(["bundle", "no/such/run", "--choose-k", "1", *extra]) == 2
         assert msg in capsys.readouterr().err
     assert main(["bundle", "no/such/run", "--identity-tolerance", "0.003"]) == 2
-    assert "--identity-tolerance needs --choose-k" in capsys.readouterr().err
+    assert "identity_tolerance is written to policy.json, which needs choose_k" in (
+        capsys.readouterr().err
+    )
 
 
 def test_legacy_gives_back_the_simulator_before_the_switch_and_set_overrides_it():
-    from ffan_jax.cli import _sim_overrides, build_parser
+    from ffan_jax.cli import build_parser
+    from ffan_jax.cli import sim_overrides as _sim_overrides
     from ffan_jax.sim import LEGACY_OVERRIDES
 
     parser = build_parser()
@@ -163,8 +166,13 @@ def test_bench_data_measures_a_lever_against_the_defaults_in_the_same_call(monke
 
 
 def test_bench_refuses_a_simulator_override_it_would_ignore_or_does_not_know(capsys):
-    assert main(["bench", "procedural", "--set", "speed=1.0"]) == 2
-    assert "--set and --legacy apply to bench sim and bench data" in capsys.readouterr().err
+    """Each benchmark takes only its own flags: `--set` on one that has no simulator is a
+    one-line usage error, as are an unknown field and a bad count."""
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "procedural", "--set", "speed=1.0"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "unrecognized arguments: --set" in err and err.count("\n") == 1
     assert main(["bench", "data", "--set", "no_such_field=1"]) == 2
     assert "numeric ClothConfig field" in capsys.readouterr().err
     assert main(["bench", "data", "--episodes", "0"]) == 2

@@ -18,7 +18,7 @@ from ffan_jax.data.loader import augment_goal, batch_graph, load_split
 from ffan_jax.data.shards import ShardError, read_shard, write_shard
 from ffan_jax.data.symmetry import canonical_relabel
 from ffan_jax.data.validate import validate_dataset
-from ffan_jax.eval.metrics import grid_symmetries
+from ffan_jax.geometry import grid_symmetries
 
 SMALL = DataConfig(
     seed=7,

@@ -7,7 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from ffan_jax.eval.closed_loop import evaluate, format_table, merge_results, write_results
+from ffan_jax.eval.closed_loop import evaluate
+from ffan_jax.eval.report import format_table, merge_results, write_results
 
 
 def test_end_to_end_one_goal(tiny_ckpt, tiny_goals, tmp_path):
@@ -382,7 +383,7 @@ def test_ffn_bundle_evaluates_the_same(tiny_ffn_ckpt, tiny_goals, tmp_path):
 
 
 def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
-    from ffan_jax.eval.closed_loop import load_policy
+    from ffan_jax.checkpoints import load_policy
 
     d = str(tmp_path / "withpolicy")
     shutil.copytree(tiny_ckpt, d)
@@ -395,7 +396,7 @@ def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
     with pytest.raises(ValueError, match="unknown policy fields"):
         load_policy(d)
     # `bundled_policy`, which load_policy and the tools read it through.
-    from ffan_jax.eval.closed_loop import bundled_policy
+    from ffan_jax.checkpoints import bundled_policy
 
     with open(os.path.join(d, "policy.json"), "w") as f:
         json.dump({"_why": "test", "flow_average": "quarter"}, f)
@@ -438,8 +439,8 @@ def test_compare_runs_tool_finds_a_changed_shard_and_parameter(tiny_ckpt, tiny_d
     import jax
     from flax import nnx
 
+    from ffan_jax.checkpoints import load_trained, save_params
     from ffan_jax.data.shards import read_shard, write_shard
-    from ffan_jax.train.trainer import load_trained, save_params
 
     spec = importlib.util.spec_from_file_location(
         "compare_runs", "experiments/tools/compare_runs.py"
@@ -523,11 +524,14 @@ def test_align_flownet_starts_from_flownet_is_bundled_and_runs_the_first_pass(
     import jax
     from flax import nnx
 
+    from ffan_jax.checkpoints import load_policy, load_trained
+    from ffan_jax.config import apply_overrides, load_config
     from ffan_jax.data.goals import load_goal_set
-    from ffan_jax.eval.closed_loop import load_policy, single_graph
+    from ffan_jax.data.loader import single_graph
+    from ffan_jax.sim.folds import flat_cloth_edges
     from ffan_jax.train.bundle import bundle_run
-    from ffan_jax.train.config import apply_overrides, load_config
-    from ffan_jax.train.trainer import flat_cloth_edges, load_trained, reuse_stage, train_stage
+    from ffan_jax.train.runs import reuse_stage
+    from ffan_jax.train.trainer import train_stage
 
     cfg = apply_overrides(load_config("test"), ["flownet.steps=6", "picknet.steps=4"])
     cfg["data"]["dir"] = tiny_data
@@ -615,7 +619,7 @@ def test_alignment_floor_separates_the_committed_aligned_and_turned_goals():
     and every hard goal by more (`experiments/tools/alignment_floor.py`)."""
     import importlib.util
 
-    from ffan_jax.eval.closed_loop import bundled_policy
+    from ffan_jax.checkpoints import bundled_policy
 
     spec = importlib.util.spec_from_file_location(
         "alignment_floor", "experiments/tools/alignment_floor.py"
@@ -641,7 +645,7 @@ def test_validation_goals_tool_makes_goal_sets_of_a_split_and_of_procedural_fold
 
     from ffan_jax.data.goals import load_goal_set
     from ffan_jax.data.loader import load_split
-    from ffan_jax.train.trainer import flat_cloth
+    from ffan_jax.sim.folds import flat_cloth
 
     spec = importlib.util.spec_from_file_location(
         "validation_goals", "experiments/tools/validation_goals.py"

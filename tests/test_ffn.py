@@ -8,16 +8,18 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from ffan_jax.baselines.ffn.models import cell_centres
+from ffan_jax.baselines.ffn.raster import (
+    ImageCamera,
+    cloth_spacing,
+    deproject,
+    grid_triangles,
+    project,
+    rasterize,
+)
+from ffan_jax.baselines.ffn.train import ffn_images, masked_epe, pick_cells
 from ffan_jax.models import create_model
 from ffan_jax.sim import ClothConfig, ClothSim
-from ffan_jax.sim.raster import ImageCamera, deproject, grid_triangles, project, rasterize
-from ffan_jax.train.ffn import (
-    cell_centres,
-    cloth_spacing,
-    ffn_images,
-    masked_epe,
-    pick_cells,
-)
 from ffan_jax.train.losses import pick_loss_permutation_min
 
 
@@ -153,12 +155,12 @@ def test_ffn_overfits_a_small_batch(tiny_data):
     """FFN's FlowNet fits a fixed batch of 4 to under half its starting error in 60 steps."""
     import optax
 
+    from ffan_jax.baselines.ffn.train import make_ffn_flownet_fns
     from ffan_jax.data.loader import load_split
-    from ffan_jax.train.ffn import make_ffn_flownet_fns
-    from ffan_jax.train.trainer import _jaxify
+    from ffan_jax.train.batches import device_arrays
 
     ds = load_split(tiny_data, "train")
-    batch = _jaxify(next(ds.batches(4, shuffle=False)))
+    batch = device_arrays(next(ds.batches(4, shuffle=False)))
     cfg = {
         "ffn_flownet": {
             "model": {"image_size": 32},
@@ -179,7 +181,8 @@ def test_ffn_overfits_a_small_batch(tiny_data):
 
 
 def test_ffn_end_to_end_evaluation(tiny_ffn_ckpt, tiny_goals):
-    from ffan_jax.eval.closed_loop import evaluate, load_policy
+    from ffan_jax.checkpoints import load_policy
+    from ffan_jax.eval.closed_loop import evaluate
 
     res = evaluate("aligned", tiny_ffn_ckpt, "ffn", goals_dir=tiny_goals, workers=1, limit=1)
     row = res.rows[0]
@@ -219,7 +222,7 @@ def test_ffn_flownet_trains_on_procedural_folds_without_a_dataset(tmp_path):
     placeholder's flat-to-flat pairs they would be zero)."""
     import json
 
-    from ffan_jax.train.config import apply_overrides, load_config
+    from ffan_jax.config import apply_overrides, load_config
     from ffan_jax.train.trainer import train_stage
 
     cfg = apply_overrides(load_config("test"), ["ffn_flownet.steps=10"])

@@ -134,11 +134,11 @@ def tiny_policy():
     from flax import nnx
 
     from ffan_jax.align import RansacConfig
-    from ffan_jax.eval.closed_loop import single_graph
-    from ffan_jax.ffn_policy import FFNPolicyConfig, make_ffn_policy
+    from ffan_jax.baselines.ffn.policy import FFNPolicyConfig, make_ffn_policy
+    from ffan_jax.baselines.ffn.raster import ImageCamera, grid_triangles
+    from ffan_jax.data.loader import single_graph
     from ffan_jax.models import create_model
     from ffan_jax.policy import PolicyConfig, make_policy
-    from ffan_jax.sim.raster import ImageCamera, grid_triangles
 
     edges = set()
     for a, b, c in grid_triangles(4).tolist():
@@ -180,11 +180,11 @@ def _check_action(act):
 
 
 def _policy_prop(tiny_policy, obs, goal):
-    from ffan_jax.policy import check_scene
+    from ffan_jax.geometry import check_clouds
 
     graph, policies = tiny_policy
     try:
-        check_scene(obs, goal)  # the policies' own eager check
+        check_clouds(3, obs=obs, goal=goal)  # the policies' own eager check
     except ERRORS:
         for _, params, raw in policies:
             with pytest.raises(ERRORS):
@@ -229,7 +229,7 @@ def test_iterative_flow_rejects_k0():
 
 # ---------------------------------------------------------------------------- rendering
 def _render(points):
-    from ffan_jax.sim.raster import ImageCamera, render_depth
+    from ffan_jax.baselines.ffn.raster import ImageCamera, render_depth
 
     try:
         img = render_depth(ImageCamera(32), jnp.asarray(points), 4, 0.1)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ffan_jax.data.goals import load_goal_set
+from ffan_jax.sim.folds import flat_cloth_edges
 from ffan_jax.train.goal_eval import goal_pair_metrics, load_goal_pairs
-from ffan_jax.train.trainer import flat_cloth_edges
 
 GOALS = os.path.join(os.path.dirname(__file__), "..", "datasets", "goals")
 

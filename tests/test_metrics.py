@@ -4,7 +4,8 @@ import jax
 import numpy as np
 import pytest
 
-from ffan_jax.eval import aligned_distance, grid_symmetries, particle_distance
+from ffan_jax.eval import aligned_distance, particle_distance
+from ffan_jax.geometry import grid_symmetries
 
 
 def _cloud(rng, n=9):

@@ -9,8 +9,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from ffan_jax.eval.paper import file_fingerprint, fingerprint, run_experiment
-from ffan_jax.train.config import load_config
+from ffan_jax.config import load_config
+from ffan_jax.paper import file_fingerprint, fingerprint, run_experiment
 
 
 @pytest.fixture()

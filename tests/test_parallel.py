@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from ffan_jax.train.config import apply_overrides, load_config
+from ffan_jax.checkpoints import load_trained
+from ffan_jax.config import apply_overrides, load_config
 from ffan_jax.train.parallel import data_mesh, scale_for_devices
-from ffan_jax.train.trainer import load_trained
 
 TRAIN = """
 import json, sys
 import jax
-from ffan_jax.train.config import apply_overrides, load_config
+from ffan_jax.config import apply_overrides, load_config
 from ffan_jax.train.trainer import train_stage
 data, run, LR = sys.argv[1], sys.argv[2], float(sys.argv[3])
 over = [f"{s}.{k}={v}" for s in ("flownet", "picknet")
@@ -122,11 +122,11 @@ def _free_port():
 
 CHECK_CONFIG = """
 import sys
-from ffan_jax.train.config import load_config
-from ffan_jax.train.trainer import _check_run_config
+from ffan_jax.config import load_config
+from ffan_jax.train.runs import check_run_config
 cfg = load_config("test")
 for _ in range(int(sys.argv[2])):
-    _check_run_config(sys.argv[1], cfg, "flownet", True)
+    check_run_config(sys.argv[1], cfg, "flownet", True)
 """
 
 
@@ -152,15 +152,15 @@ def test_only_the_first_process_checks_the_run_config(tmp_path, monkeypatch):
     """A process other than the first neither reads nor writes RUN/config.json: it waits for
     the first at a barrier (none here, in a one-process run). A file being written by the first
     process is what the others used to read."""
-    from ffan_jax.train import trainer
+    from ffan_jax.train import runs
 
     (tmp_path / "config.json").write_text('{"seed": ')  # the first process is writing it
     monkeypatch.setattr(jax, "process_index", lambda: 1)
-    trainer._check_run_config(str(tmp_path), load_config("test"), "flownet", resume=False)
+    runs.check_run_config(str(tmp_path), load_config("test"), "flownet", resume=False)
     assert (tmp_path / "config.json").read_text() == '{"seed": '
     monkeypatch.setattr(jax, "process_index", lambda: 0)
     with pytest.raises(json.JSONDecodeError):
-        trainer._check_run_config(str(tmp_path), load_config("test"), "flownet", resume=False)
+        runs.check_run_config(str(tmp_path), load_config("test"), "flownet", resume=False)
 
 
 def _log_text(path, limit: int = 8000) -> str:

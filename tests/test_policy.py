@@ -9,11 +9,11 @@ import pytest
 from flax import nnx
 
 from ffan_jax.align import RansacConfig
-from ffan_jax.eval.closed_loop import single_graph
+from ffan_jax.config import load_config
+from ffan_jax.data.loader import single_graph
 from ffan_jax.models import create_model
 from ffan_jax.policy import PolicyConfig, iterative_flow, make_policy
 from ffan_jax.sim import LEGACY_OVERRIDES, ClothConfig, ClothSim
-from ffan_jax.train.config import load_config
 
 GRID = 10
 
@@ -173,7 +173,7 @@ def test_rotation_search_recovers_the_pose_with_a_near_aligned_oracle(scene):
     the search must find the candidate near the true angle and refine it to the exact pose,
     whatever the goal's rotation and translation. Bookkeeping of the candidates' frames is what
     this checks: one sign or centre wrong and the angle is off."""
-    from ffan_jax.eval.metrics import planar_kabsch
+    from ffan_jax.geometry import planar_kabsch
     from ffan_jax.policy import rotation_search
 
     obs, goal, _ = scene
@@ -241,7 +241,7 @@ def test_shape_chamfer_ranking_is_not_fooled_by_a_flownet_that_predicts_stillnes
     and only the part the fold leaves still at the right one, so the inlier ranking picks a
     wrong angle. `search_score="shape-chamfer"` ranks by the Chamfer distance of the predicted
     shape obs + flow to its candidate, which is lowest at the right angle."""
-    from ffan_jax.eval.metrics import planar_kabsch
+    from ffan_jax.geometry import planar_kabsch
 
     obs, goal, _ = scene
     obs, goal = jnp.asarray(obs), jnp.asarray(goal)
@@ -512,7 +512,8 @@ def test_shape_guard_undoes_rounds_that_pull_a_correct_fit_off(scene):
     FlowNet's shape degrades away from alignment). From a correct first fit, the unguarded
     shape rounds follow the biased shape away; `shape_guard` sees the predicted shape's
     Chamfer distance grow and returns the first fit."""
-    from ffan_jax.align.ransac import fit_rigid, ransac_align
+    from ffan_jax.align.ransac import ransac_align
+    from ffan_jax.geometry import fit_rigid
     from ffan_jax.policy import shape_refine
 
     obs = jnp.asarray(scene[0])
@@ -557,8 +558,8 @@ def test_box_placement_finds_a_fold_that_moves_the_centroid(scene):
     the true pose (within 10 deg and 1.5 cm), a search that puts each candidate's centroid on
     the observation's never gets near, and one that also lines up the bounding boxes
     (`search_place="box"`) recovers the angle."""
-    from ffan_jax.eval.metrics import planar_kabsch
-    from ffan_jax.policy import _placements
+    from ffan_jax.geometry import planar_kabsch
+    from ffan_jax.policy.alignment import _placements
 
     obs = jnp.asarray(scene[0])
     c = obs[:, :2].mean(0)
@@ -589,10 +590,12 @@ def test_box_placement_finds_a_fold_that_moves_the_centroid(scene):
 
 
 def test_cli_search_places_match_the_policy():
-    from ffan_jax import cli, policy
+    from ffan_jax import policy
+    from ffan_jax.cli import common
 
-    assert tuple(cli.SEARCH_PLACES) == policy.SEARCH_PLACES
-    assert tuple(cli.SEARCH_SCORES) == policy.SEARCH_SCORES
+    assert tuple(common.SEARCH_PLACES) == policy.SEARCH_PLACES
+    assert tuple(common.SEARCH_SCORES) == policy.SEARCH_SCORES
+    assert tuple(common.FLOW_AVERAGES) == tuple(policy.FLOW_AVERAGES)
 
 
 def test_policy_bench_times_the_single_call_alone_when_asked():

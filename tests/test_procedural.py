@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ffan_jax.config import apply_overrides, load_config
 from ffan_jax.data.procedural import (
     ProceduralConfig,
     noise_strain_bound,
@@ -20,7 +21,6 @@ from ffan_jax.data.procedural import (
 )
 from ffan_jax.eval.metrics import aligned_distance
 from ffan_jax.sim.cloth import ClothConfig, ClothSim
-from ffan_jax.train.config import apply_overrides, load_config
 from ffan_jax.train.trainer import train_stage
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

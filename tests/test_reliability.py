@@ -14,7 +14,7 @@ import jax
 import numpy as np
 from flax import nnx
 
-from ffan_jax.train.trainer import load_trained
+from ffan_jax.checkpoints import load_trained
 
 FFAN = [sys.executable, "-m", "ffan_jax.cli"]
 

@@ -3,7 +3,7 @@ every action's outcome is recorded."""
 
 import pytest
 
-from ffan_jax.sim.stability import stability_sweep
+from ffan_jax.data.stability import stability_sweep
 
 
 def _check(res, n):
@@ -46,7 +46,7 @@ def test_a_sweep_runs_under_simulator_overrides_and_bad_ones_are_refused():
 
 
 def test_depth_counts_count_completed_actions_by_how_deep_they_went():
-    from ffan_jax.sim.stability import depth_counts
+    from ffan_jax.data.stability import depth_counts
 
     zs = [-0.001, -0.004, float("nan"), -0.012, -0.006, 0.0, -0.0031]
     got = depth_counts([{"min_z_during": z} for z in zs])
@@ -60,7 +60,7 @@ def test_depth_counts_count_completed_actions_by_how_deep_they_went():
 
 
 def test_slipped_actions_are_counted_by_kind():
-    from ffan_jax.sim.stability import slipped_by_kind
+    from ffan_jax.data.stability import slipped_by_kind
 
     rows = [
         {"kind": "data", "slipped": 0},
@@ -78,8 +78,8 @@ def test_a_sweep_action_is_rebuilt_and_replays_as_in_the_sweep():
     earlier actions rerun), so a deep action of a 2,000-action sweep replays in seconds."""
     import numpy as np
 
+    from ffan_jax.data.stability import CHUNK, sweep_action
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
-    from ffan_jax.sim.stability import CHUNK, sweep_action
 
     over = {"vertical_drag": 50.0}
     res = stability_sweep(3, grid=12, seed=3, workers=1, sim_overrides=over)
@@ -142,8 +142,8 @@ def test_a_sweep_keeps_its_tasks_in_shards_and_resumes_from_them(tmp_path, monke
     import json
     import os
 
-    from ffan_jax.sim import stability
-    from ffan_jax.sim.stability import CHUNK, stability_sweep
+    from ffan_jax.data import stability
+    from ffan_jax.data.stability import CHUNK, stability_sweep
 
     shards = str(tmp_path / "sweep")
     first = stability_sweep(2, grid=8, seed=5, workers=1, shard_dir=shards)

@@ -9,20 +9,15 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from ffan_jax.checkpoints import load_trained
+from ffan_jax.config import apply_overrides, load_config
 from ffan_jax.data.loader import load_split
 from ffan_jax.models import create_model
-from ffan_jax.train.config import apply_overrides, load_config
+from ffan_jax.sim.folds import flat_cloth
+from ffan_jax.train.batches import graph_arrays, map_scenes, procedural_pick_mix, turn_scenes
 from ffan_jax.train.losses import flow_loss, pick_loss_permutation_min
-from ffan_jax.train.trainer import (
-    _graph_arrays,
-    _procedural_pick_mix,
-    flat_cloth,
-    load_trained,
-    make_picknet_step,
-    map_scenes,
-    train_stage,
-    turn_scenes,
-)
+from ffan_jax.train.steps import make_picknet_step
+from ffan_jax.train.trainer import train_stage
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +33,10 @@ def _params(run_dir, stage):
 
 
 def test_every_experiment_config_composes():
-    from ffan_jax.train.trainer import FLOW_STAGE
+    import ffan_jax.baselines.ffn  # noqa: F401  (experiments/ffn.py's stages)
+    from ffan_jax.checkpoints import flow_stages
+
+    FLOW_STAGE = flow_stages()
 
     for name in os.listdir("experiments"):
         if name.endswith(".py") and name != "paper.py":  # paper.py lists evaluations
@@ -182,7 +180,7 @@ def test_picknet_procedural_samples_replace_the_marked_ones_and_train(cfg, tmp_p
     }
     keys = jax.random.split(jax.random.PRNGKey(3), b)
     gen = ProceduralConfig()
-    out = _procedural_pick_mix(batch, keys, flat, grid, gen)
+    out = procedural_pick_mix(batch, keys, flat, grid, gen)
     p_obs, p_goal, p_pick, p_arms = procedural_pick_samples(
         jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys), flat, grid, gen
     )
@@ -229,9 +227,9 @@ def test_train_resume_and_round_trip(cfg, tmp_path):
     model, _ = load_trained(full, "flownet")
     ds = load_split(cfg["data"]["dir"], "val")
     batch = next(ds.batches(2, shuffle=False))
-    out1 = model(_graph_arrays(batch), jnp.asarray(batch["obs"]), jnp.asarray(batch["goal"]))
+    out1 = model(graph_arrays(batch), jnp.asarray(batch["obs"]), jnp.asarray(batch["goal"]))
     again, _ = load_trained(full, "flownet")
-    out2 = again(_graph_arrays(batch), jnp.asarray(batch["obs"]), jnp.asarray(batch["goal"]))
+    out2 = again(graph_arrays(batch), jnp.asarray(batch["obs"]), jnp.asarray(batch["goal"]))
     np.testing.assert_array_equal(np.asarray(out1), np.asarray(out2))
     assert np.all(np.isfinite(np.asarray(out1)))
     # A config that does not match the run is refused with a clear error.

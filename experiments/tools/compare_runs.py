@@ -62,7 +62,7 @@ def _leaves(run: str, stage: str) -> list[np.ndarray]:
     import jax
     from flax import nnx
 
-    from ffan_jax.train.trainer import load_trained
+    from ffan_jax.checkpoints import load_trained
 
     model, _ = load_trained(os.path.join(run, stage), stage)
     return [np.asarray(x) for x in jax.tree.leaves(nnx.state(model, nnx.Param))]

@@ -24,11 +24,12 @@ import re
 import jax
 import numpy as np
 
+from ffan_jax.checkpoints import bundled_policy, load_trained
 from ffan_jax.data.goals import load_goal_set
-from ffan_jax.eval.closed_loop import bundled_policy, single_graph
+from ffan_jax.data.loader import single_graph
 from ffan_jax.policy import FLOW_AVERAGES, flow_averaged
+from ffan_jax.sim.folds import flat_cloth_edges
 from ffan_jax.train.goal_eval import pick_epe_mm
-from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
 # The eight symmetries of the square, as in-plane maps x -> M x about the start's centroid.
 SQUARE_MAPS = {

@@ -16,8 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ffan_jax.checkpoints import load_trained
 from ffan_jax.data.goals import load_goal_set
-from ffan_jax.eval.closed_loop import single_graph
+from ffan_jax.data.loader import single_graph
 from ffan_jax.policy import (
     FLOW_AVERAGES,
     SEARCH_PLACES,
@@ -25,8 +26,8 @@ from ffan_jax.policy import (
     PolicyConfig,
     estimate_alignment,
 )
+from ffan_jax.sim.folds import flat_cloth_edges
 from ffan_jax.train.goal_eval import RANSAC, angle_error_deg, load_goal_pairs
-from ffan_jax.train.trainer import flat_cloth_edges, load_trained
 
 
 def main() -> None:

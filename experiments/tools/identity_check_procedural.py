@@ -17,12 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ffan_jax.checkpoints import load_trained
+from ffan_jax.data.loader import single_graph
 from ffan_jax.data.procedural import ProceduralConfig, procedural_samples
-from ffan_jax.eval.closed_loop import single_graph
 from ffan_jax.policy import PolicyConfig, estimate_alignment, identity_check, iterative_flow
 from ffan_jax.sim import ClothConfig, ClothSim
 from ffan_jax.train.goal_eval import RANSAC, angle_error_deg
-from ffan_jax.train.trainer import load_trained
 
 POLICY_FIELDS = (
     "iterations",

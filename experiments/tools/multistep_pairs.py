@@ -15,9 +15,10 @@ import sys
 import jax.numpy as jnp
 import numpy as np
 
+from ffan_jax.checkpoints import load_trained
 from ffan_jax.data.goals import load_goal_set
-from ffan_jax.eval.closed_loop import single_graph
-from ffan_jax.train.trainer import flat_cloth_edges, load_trained
+from ffan_jax.data.loader import single_graph
+from ffan_jax.sim.folds import flat_cloth_edges
 
 MOVED = 0.02  # m: a vertex that moves more than this is on the folded part
 

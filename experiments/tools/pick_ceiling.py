@@ -20,6 +20,7 @@ import json
 import numpy as np
 
 from ffan_jax.data.loader import load_split
+from ffan_jax.geometry import corner_ids, inner_corner_ids
 
 
 def oracle_rates(data_dir: str, split: str, step: int | None = None) -> dict:
@@ -30,8 +31,7 @@ def oracle_rates(data_dir: str, split: str, step: int | None = None) -> dict:
         m = np.asarray(ds.arrays["step"]) == step
         obs, flow, pv, pick = obs[m], flow[m], pv[m], pick[m]
     g = ds.grid
-    corners = np.array([0, g - 1, (g - 1) * g, g * g - 1])
-    inner = np.array([g + 1, 2 * g - 2, (g - 2) * g + 1, (g - 1) * g - 2])  # one cell in
+    corners, inner = corner_ids(g), inner_corner_ids(g)  # inner: one cell in
     corner = maxflow = maxflow_corner = corner_in = maxflow_corner_in = 0
     for i in range(len(obs)):
         true = pick[i][pv[i] >= 0]  # (arms, 3)
@@ -63,10 +63,10 @@ def main() -> None:
     args = ap.parse_args()
     data_dir = args.data_dir
     if data_dir is None:
-        from ffan_jax import cache
-        from ffan_jax.train.config import load_config
+        from ffan_jax.config import load_config
+        from ffan_jax.data import cache as data_cache
 
-        data_dir = cache.resolve_data_dir(load_config("default"))["data"]["dir"]
+        data_dir = data_cache.resolve_data_dir(load_config("default"))["data"]["dir"]
     for split in ("train", "val"):
         print(json.dumps(oracle_rates(data_dir, split)))
         if args.by_step:

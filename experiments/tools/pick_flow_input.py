@@ -28,16 +28,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ffan_jax.checkpoints import load_trained
 from ffan_jax.data.loader import batch_graph, load_split
+from ffan_jax.geometry import corner_ids, inner_corner_ids
 from ffan_jax.models.picknet import picknet1_features
-from ffan_jax.train.trainer import flat_cloth_edges, load_trained
+from ffan_jax.sim.folds import flat_cloth_edges
 
 
 def _procedural(n: int, grid: int = 25):
     """n single procedural folds with their grasps (the default config's fold range)."""
+    from ffan_jax.config import load_config
     from ffan_jax.data.procedural import procedural_config, procedural_pick_samples
-    from ffan_jax.train.config import load_config
-    from ffan_jax.train.trainer import flat_cloth
+    from ffan_jax.sim.folds import flat_cloth
 
     gen = load_config("default")["flownet"]["procedural"]["generator"]
     flat = flat_cloth(grid)
@@ -66,10 +68,10 @@ def main() -> None:
         raise SystemExit("error: --procedural takes N >= 1 folds, in place of DATA_DIR")
     data_dir = args.data_dir
     if not args.procedural and data_dir is None:
-        from ffan_jax import cache
-        from ffan_jax.train.config import load_config
+        from ffan_jax.config import load_config
+        from ffan_jax.data import cache as data_cache
 
-        data_dir = cache.resolve_data_dir(load_config("default"))["data"]["dir"]
+        data_dir = data_cache.resolve_data_dir(load_config("default"))["data"]["dir"]
     for stage in ("flownet", "picknet"):
         if not os.path.isdir(os.path.join(args.ckpt, stage)):
             raise SystemExit(f"error: {args.ckpt} has no {stage}/ (a bundle from `ffan bundle`)")
@@ -87,8 +89,7 @@ def main() -> None:
         steps, grid, split = np.asarray(ds.arrays["step"]), ds.grid, args.split
     graph = batch_graph(obs[:1], flat_cloth_edges(grid))
 
-    corners = jnp.array([0, grid - 1, (grid - 1) * grid, grid * grid - 1])
-    inner = jnp.array([grid + 1, 2 * grid - 2, (grid - 2) * grid + 1, (grid - 1) * grid - 2])
+    corners, inner = jnp.asarray(corner_ids(grid)), jnp.asarray(inner_corner_ids(grid))
 
     @jax.jit
     def picks(o, g, f_gt):
@@ -106,7 +107,7 @@ def main() -> None:
 
     policy_pick = None
     if args.policy:
-        from ffan_jax.eval.closed_loop import load_policy
+        from ffan_jax.checkpoints import load_policy
 
         over = {
             k: v

@@ -16,9 +16,10 @@ import jax
 import numpy as np
 from goal_flow_error import family  # a sibling tool: this script's directory is on sys.path
 
+from ffan_jax.checkpoints import load_policy
 from ffan_jax.data.goals import load_goal_set
-from ffan_jax.eval.closed_loop import load_policy, single_graph
-from ffan_jax.train.trainer import flat_cloth_edges
+from ffan_jax.data.loader import single_graph
+from ffan_jax.sim.folds import flat_cloth_edges
 
 WITHIN = 0.02  # m
 CORNER_CELLS = 2

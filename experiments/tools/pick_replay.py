@@ -46,13 +46,15 @@ import os
 
 import numpy as np
 
+from ffan_jax.geometry import corner_ij, inner_corner_ids
+
 
 def corner_candidates(grid: int, patch: int = 0) -> dict[str, int]:
     """{name: vertex}: each grid corner's (patch + 1)^2 vertices that lie within `patch` grid
     cells of it per axis, inwards ("corner:K" for the corner itself, "corner:K:i,j" for the
     vertex i grid rows and j grid columns in from it)."""
     out = {}
-    for k, (r0, c0) in enumerate(((0, 0), (0, grid - 1), (grid - 1, 0), (grid - 1, grid - 1))):
+    for k, (r0, c0) in enumerate(corner_ij(grid).tolist()):
         for i in range(patch + 1):
             for j in range(patch + 1):
                 r = r0 + (i if r0 == 0 else -i)
@@ -119,7 +121,7 @@ def _hypotheses(obs, goal, pv, pick, place, cands):
 def summarize(rows, obs, pv, grid, split, patch, tol) -> None:
     """Print the rows' shares (all, then per episode step) at `tol` mm; obs and pv are the
     split's, for the corners' inner vertices."""
-    inner = [grid + 1, 2 * grid - 2, (grid - 2) * grid + 1, (grid - 1) * grid - 2]
+    inner = inner_corner_ids(grid).tolist()
     out_rows = []
     for r in rows:
         i, d = r["sample"], r["mm"]
@@ -254,15 +256,15 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from ffan_jax import cache
+    from ffan_jax.checkpoints import load_policy, load_trained
+    from ffan_jax.config import load_config
+    from ffan_jax.data import cache as data_cache
     from ffan_jax.data.generate import DataConfig
     from ffan_jax.data.loader import batch_graph, load_split
-    from ffan_jax.eval.closed_loop import load_policy
     from ffan_jax.models.picknet import picknet1_features
-    from ffan_jax.train.config import load_config
-    from ffan_jax.train.trainer import flat_cloth_edges, load_trained
+    from ffan_jax.sim.folds import flat_cloth_edges
 
-    data_dir = args.data_dir or cache.resolve_data_dir(load_config("default"))["data"]["dir"]
+    data_dir = args.data_dir or data_cache.resolve_data_dir(load_config("default"))["data"]["dir"]
     if args.from_rows is not None:
         saved = _read_rows(args.from_rows)
         # --from-rows FILE [DATA_DIR]: the one positional is the dataset (default: the run's)

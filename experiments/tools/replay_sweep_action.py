@@ -36,10 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ffan_jax.data.stability import sweep_action
 from ffan_jax.sim import LEGACY_OVERRIDES
 from ffan_jax.sim.bench import time_half_fold
 from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged, config_overrides
-from ffan_jax.sim.stability import sweep_action
 
 FIXTURE = Path(__file__).resolve().parents[2] / "tests" / "data" / "sweep_action_937.npz"
 

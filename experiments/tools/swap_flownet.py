@@ -20,7 +20,7 @@ import shutil
 
 from flax import nnx
 
-from ffan_jax.train.trainer import _manager, load_trained, save_params
+from ffan_jax.checkpoints import load_trained, manager, save_params
 
 
 def main(flownet_dir: str, bundle: str, out: str) -> None:
@@ -31,7 +31,7 @@ def main(flownet_dir: str, bundle: str, out: str) -> None:
         shutil.copytree(os.path.join(bundle, "align_flownet"), os.path.join(out, "align_flownet"))
     if os.path.exists(os.path.join(bundle, "policy.json")):
         shutil.copy2(os.path.join(bundle, "policy.json"), os.path.join(out, "policy.json"))
-    step = _manager(flownet_dir).latest_step()
+    step = manager(flownet_dir).latest_step()
     model, cfg = load_trained(flownet_dir, "flownet", step)
     dst = os.path.join(out, "flownet")
     os.makedirs(dst)

@@ -1,5 +1,5 @@
 """How deep a saved stability sweep's completed actions went below the table at any physics
-step (`ffan_jax.sim.stability.depth_counts`), with its divergences and the actions of each kind
+step (`ffan_jax.data.stability.depth_counts`), with its divergences and the actions of each kind
 whose grasp slipped, for sweeps saved before the summary had these counts, and every action
 deeper than 3 mm as [index, kind, mm, arms that slipped], so that two sweeps of one seed under
 other settings can be compared action by action.
@@ -10,7 +10,7 @@ Usage: python experiments/tools/sweep_depths.py results/stability.json [MORE.jso
 import json
 import sys
 
-from ffan_jax.sim.stability import DEPTH_LIMIT, depth_counts, slipped_by_kind
+from ffan_jax.data.stability import DEPTH_LIMIT, depth_counts, slipped_by_kind
 
 
 def main(paths) -> int:

@@ -22,7 +22,7 @@ import json
 import os
 import sys
 
-from ffan_jax.eval.closed_loop import bundled_policy
+from ffan_jax.checkpoints import bundled_policy
 from ffan_jax.policy import FLOW_AVERAGES, SEARCH_SCORES
 from ffan_jax.train.flow_eval import (
     ALIGNMENT_SOURCES,

@@ -29,9 +29,9 @@ def _procedural_rows(n: int, grid: int = 25):
     pick, place, pick_vertex) rows."""
     import jax
 
+    from ffan_jax.config import load_config
     from ffan_jax.data.procedural import procedural_config, procedural_pick_samples
-    from ffan_jax.train.config import load_config
-    from ffan_jax.train.trainer import flat_cloth
+    from ffan_jax.sim.folds import flat_cloth
 
     gen = load_config("default")["flownet"]["procedural"]["generator"]
     flat = flat_cloth(grid)
@@ -74,10 +74,10 @@ def main() -> None:
         return
     data_dir = args.data_dir
     if data_dir is None:
-        from ffan_jax import cache
-        from ffan_jax.train.config import load_config
+        from ffan_jax.config import load_config
+        from ffan_jax.data import cache as data_cache
 
-        data_dir = cache.resolve_data_dir(load_config("default"))["data"]["dir"]
+        data_dir = data_cache.resolve_data_dir(load_config("default"))["data"]["dir"]
     try:
         steps = None if args.steps == "all" else {int(s) for s in args.steps.split(",")}
     except ValueError:

@@ -4,7 +4,6 @@ shape registration without correspondences that refines it (`shape`)."""
 from ffan_jax.align.ransac import (
     RansacConfig,
     RansacResult,
-    fit_rigid,
     ransac_align,
     sample_triples,
     score_hypotheses,
@@ -16,7 +15,6 @@ __all__ = [
     "RansacConfig",
     "RansacResult",
     "chamfer_distance",
-    "fit_rigid",
     "kernel_correlation",
     "ransac_align",
     "sample_triples",

@@ -28,12 +28,13 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
+
+from ffan_jax.errors import InputError
+from ffan_jax.geometry import check_clouds, fit_rigid
 
 __all__ = [
     "RansacConfig",
     "RansacResult",
-    "fit_rigid",
     "ransac_align",
     "sample_triples",
     "score_hypotheses",
@@ -52,9 +53,9 @@ class RansacConfig:
 
     def __post_init__(self):
         if self.hypotheses < 1 or self.chunk < 1 or self.refit_iters < 0:
-            raise ValueError(f"bad RansacConfig {self}: need hypotheses, chunk >= 1, refits >= 0")
+            raise InputError(f"bad RansacConfig {self}: need hypotheses, chunk >= 1, refits >= 0")
         if not self.eps > 0 or not self.min_area >= 0:
-            raise ValueError(f"bad RansacConfig {self}: need eps > 0 and min_area >= 0")
+            raise InputError(f"bad RansacConfig {self}: need eps > 0 and min_area >= 0")
 
 
 class RansacResult(NamedTuple):
@@ -145,32 +146,6 @@ def _fit_three(src, dst, in_plane: bool, min_area: float):
     t = [md[i] - sum(rows[i][j] * ms[j] for j in range(3)) for i in range(3)]
     rot = jnp.stack([jnp.stack(r, -1) for r in rows], -2)  # (M, 3, 3)
     return rot, jnp.stack(t, -1), ok
-
-
-def fit_rigid(src, dst, weights=None, in_plane: bool = False):
-    """Weighted least-squares rigid motion src (N, 3) -> dst (N, 3): (R (3, 3), t (3,)).
-
-    Kabsch with the reflection fixed; the planar form fits a rotation about z and a 3D
-    translation. Zero total weight gives the identity.
-    """
-    w = jnp.ones(src.shape[0], src.dtype) if weights is None else weights.astype(src.dtype)
-    tot = jnp.sum(w)
-    wn = w / jnp.maximum(tot, 1e-12)
-    ms, md = jnp.sum(wn[:, None] * src, 0), jnp.sum(wn[:, None] * dst, 0)  # (3,)
-    s, d = src - ms, dst - md
-    h = jnp.sum((wn[:, None] * s)[:, :, None] * d[:, None, :], 0)  # (3, 3) cross-covariance
-    if in_plane:
-        theta = jnp.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])
-        c, sn = jnp.cos(theta), jnp.sin(theta)
-        rot = jnp.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]], src.dtype)
-    else:
-        u, _, vt = jnp.linalg.svd(h)
-        sign = jnp.sign(jnp.linalg.det(vt.T @ u.T))
-        sign = jnp.where(sign == 0, 1.0, sign)
-        rot = vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0], src.dtype).at[2].set(sign)) @ u.T
-    rot = jnp.where(tot > 0, rot, jnp.eye(3, dtype=src.dtype))
-    t = jnp.where(tot > 0, md - rot @ ms, jnp.zeros(3, src.dtype))
-    return rot, t
 
 
 # ---------------------------------------------------------------------------- scoring
@@ -291,18 +266,7 @@ def ransac_align(
     Jit-compiled; vmap it over scenes, or call it inside a larger jitted program.
     """
     p, f = jnp.asarray(points), jnp.asarray(flow)
-    if p.ndim != 2 or p.shape[-1] != 3 or f.shape != p.shape:
-        raise ValueError(f"points and flow must both be (N, 3), got {p.shape} and {f.shape}")
-    if p.shape[0] < 3:
-        raise ValueError(f"RANSAC needs at least 3 points, got N={p.shape[0]}")
+    check_clouds(3, points=p, flow=f)
     if mask is not None and jnp.shape(mask) != p.shape[:1]:
-        raise ValueError(f"mask must be ({p.shape[0]},), got {jnp.shape(mask)}")
-    if not jnp.issubdtype(p.dtype, jnp.floating) or not jnp.issubdtype(f.dtype, jnp.floating):
-        raise TypeError(f"points and flow must be floating point, got {p.dtype} and {f.dtype}")
-    concrete = not any(isinstance(x, jax.core.Tracer) for x in (p, f))
-    # A NumPy check: an eager jnp reduction here would cost two extra dispatches per call.
-    if concrete and not (np.isfinite(np.asarray(p)).all() and np.isfinite(np.asarray(f)).all()):
-        raise ValueError("points or flow contain NaN or inf (mask them out instead)")
-    if concrete and max(np.abs(np.asarray(p)).max(), np.abs(np.asarray(f)).max()) > 1e4:
-        raise ValueError("coordinates beyond +-10000: their squares overflow float32")
+        raise InputError(f"mask must be ({p.shape[0]},), got {jnp.shape(mask)}")
     return _ransac_jit(p, f, key, None if mask is None else jnp.asarray(mask), cfg)

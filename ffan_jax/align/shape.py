@@ -21,6 +21,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ffan_jax.errors import InputError
+from ffan_jax.geometry import rotation_z
+
 __all__ = ["chamfer_distance", "kernel_correlation", "shape_align_in_plane"]
 
 
@@ -47,17 +50,13 @@ def chamfer_distance(x: jax.Array, y: jax.Array) -> jax.Array:
     return 0.5 * (jnp.mean(jnp.min(d, axis=1)) + jnp.mean(jnp.min(d, axis=0)))
 
 
-def _rot_z(angle):
-    c, s = jnp.cos(angle), jnp.sin(angle)
-    z, o = jnp.zeros_like(c), jnp.ones_like(c)
-    return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
-
-
 def _best_angle(s0, d0, angles, sigma, weights=None):
     """The angle of `angles` (a uniform grid) maximising the kernel correlation, refined by a
     parabola through the best and its neighbours."""
     n = angles.shape[0]
-    scores = jax.vmap(lambda a: kernel_correlation(s0 @ _rot_z(a).T, d0, sigma, weights))(angles)
+    scores = jax.vmap(lambda a: kernel_correlation(s0 @ rotation_z(a).T, d0, sigma, weights))(
+        angles
+    )
     i = jnp.clip(jnp.argmax(scores), 1, n - 2)
     lo, mid, hi = scores[i - 1], scores[i], scores[i + 1]
     denom = lo - 2.0 * mid + hi
@@ -79,7 +78,7 @@ def shape_align_in_plane(
     (each refined by a parabola). src (N, 3) and dst (M, 3) need not correspond point by point.
     `weights` (N,) weigh src's points in the correlation only (the centroids stay unweighted)."""
     if steps < 3 or max_deg <= 0.0 or sigma <= 0.0:
-        raise ValueError(
+        raise InputError(
             f"need steps >= 3, max_deg > 0 and sigma > 0, got {steps}, {max_deg}, {sigma}"
         )
     cs, cd = src.mean(0), dst.mean(0)
@@ -88,5 +87,5 @@ def shape_align_in_plane(
     a0 = _best_angle(s0, d0, coarse, sigma, weights)
     fine = a0 + jnp.linspace(-1.0, 1.0, 9).astype(src.dtype) * (coarse[1] - coarse[0])
     angle = _best_angle(s0, d0, fine, sigma, weights)
-    rot = _rot_z(angle).astype(src.dtype)
+    rot = rotation_z(angle).astype(src.dtype)
     return rot, cd - rot @ cs

@@ -19,6 +19,7 @@ import tempfile
 import time
 
 from ffan_jax.data.generate import DataConfig, generate
+from ffan_jax.errors import InputError
 
 TARGET_SAMPLES_PER_SECOND = 10_000 / (3 * 3600)
 
@@ -44,7 +45,7 @@ def bench_data(
     worker, and against the defaults on `workers` when `sim_overrides` (ClothConfig fields) are
     given; the DataConfig refuses an unknown or bad field before anything runs."""
     if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
+        raise InputError(f"episodes must be at least 1, got {episodes}")
     workers = workers or os.cpu_count() or 1
     sim = dict(sim_overrides or {})
     cfg = DataConfig(
@@ -109,7 +110,7 @@ def bench_procedural(
     import numpy as np
 
     from ffan_jax.data.procedural import ProceduralConfig, procedural_batch
-    from ffan_jax.train.trainer import flat_cloth
+    from ffan_jax.sim.folds import flat_cloth
 
     cfg = ProceduralConfig()
     if rotate_fraction is not None:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable
@@ -33,7 +32,10 @@ from collections.abc import Callable
 import numpy as np
 
 from ffan_jax.data.shards import ShardError, clear_stale_temp_files, read_shard, write_shard
+from ffan_jax.errors import InputError
+from ffan_jax.geometry import corner_ij, rotate_vectors
 from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged
+from ffan_jax.sim.pool import SimPool, worker_sim
 
 __all__ = [
     "ActionConfig",
@@ -88,11 +90,11 @@ class DataConfig:
     def cloth_config(self) -> ClothConfig:
         """The simulator settings this dataset is made with."""
         if not isinstance(self.sim, dict):
-            raise ValueError(f"sim must be a dict of ClothConfig fields, got {self.sim!r}")
+            raise InputError(f"sim must be a dict of ClothConfig fields, got {self.sim!r}")
         names = {f.name for f in dataclasses.fields(ClothConfig)} - {"grid"}
         bad = sorted(set(self.sim) - names)
         if bad:
-            raise ValueError(
+            raise InputError(
                 f"unknown simulator settings {bad} in the data config's sim (grid is the data "
                 f"config's own); ClothConfig fields: {sorted(names)}"
             )
@@ -122,25 +124,15 @@ def shard_path(out_dir: str, split: str, index: int) -> str:
 
 
 # ---------------------------------------------------------------------------- action sampling
-def _corner_ids(grid: int) -> np.ndarray:
-    r = grid - 1
-    return np.array([[0, 0], [0, r], [r, 0], [r, r]])
-
-
 def _draw_pick(rng, grid: int, acfg: ActionConfig, exclude_corner: int | None):
     """A pick vertex index and the corner it came from (-1 for a uniform pick)."""
     if rng.random() < acfg.corner_prob:
         choices = [c for c in range(4) if c != exclude_corner]
         c = int(rng.choice(choices))
-        ij = _corner_ids(grid)[c] + rng.integers(-acfg.corner_jitter, acfg.corner_jitter + 1, 2)
+        ij = corner_ij(grid)[c] + rng.integers(-acfg.corner_jitter, acfg.corner_jitter + 1, 2)
         ij = np.clip(ij, 0, grid - 1)
         return int(ij[0] * grid + ij[1]), c
     return int(rng.integers(grid * grid)), -1
-
-
-def _rotate2(v, deg):
-    a = np.deg2rad(deg)
-    return np.array([np.cos(a) * v[0] - np.sin(a) * v[1], np.sin(a) * v[0] + np.cos(a) * v[1]])
 
 
 def sample_action(
@@ -176,10 +168,12 @@ def sample_action(
         to_c = centre - p1
         norm = np.linalg.norm(to_c)
         direction = (
-            to_c / norm if norm > 1e-6 else _rotate2(np.array([1.0, 0.0]), rng.uniform(0, 360))
+            to_c / norm
+            if norm > 1e-6
+            else rotate_vectors(np.array([1.0, 0.0]), np.deg2rad(rng.uniform(0, 360)))
         )
-    direction = _rotate2(
-        direction, rng.uniform(-acfg.direction_noise_deg, acfg.direction_noise_deg)
+    direction = rotate_vectors(
+        direction, np.deg2rad(rng.uniform(-acfg.direction_noise_deg, acfg.direction_noise_deg))
     )
     dist = rng.uniform(acfg.min_distance, acfg.max_distance)
     verts = np.array([v1, v2])
@@ -261,12 +255,12 @@ def generate_shard(
 ) -> dict:
     """Generate and write one shard. Returns its summary (samples, timings)."""
     if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; choose from {list(SPLITS)}")
+        raise InputError(f"unknown split {split!r}; choose from {list(SPLITS)}")
     n_shards = cfg.num_shards(split)
     if not 0 <= index < n_shards:
-        raise ValueError(f"shard index {index} out of range [0, {n_shards}) for {split}")
+        raise InputError(f"shard index {index} out of range [0, {n_shards}) for {split}")
     if sim is not None and sim.cfg != cfg.cloth_config():
-        raise ValueError("the simulator passed in is not the one the data config asks for (sim)")
+        raise InputError("the simulator passed in is not the one the data config asks for (sim)")
     sim = sim or ClothSim(cfg.cloth_config())
     first = index * cfg.episodes_per_shard
     last = min(first + cfg.episodes_per_shard, cfg.episodes[split])
@@ -296,12 +290,8 @@ def generate_shard(
 def _worker(args):
     cfg_json, split, index, out_dir = args
     cfg = DataConfig.from_json(cfg_json)
-    global _SIM
-    if "_SIM" not in globals() or _SIM.cfg != cfg.cloth_config():
-        if "_SIM" in globals():
-            _SIM.close()
-        _SIM = ClothSim(cfg.cloth_config())
-    return split, index, generate_shard(cfg, split, index, out_dir, sim=_SIM)
+    sim = worker_sim(cfg.cloth_config())  # this process's simulator (`ffan_jax.sim.pool`)
+    return split, index, generate_shard(cfg, split, index, out_dir, sim=sim)
 
 
 def _config_path(out_dir: str) -> str:
@@ -346,7 +336,7 @@ def check_simulator(out_dir: str, cfg: DataConfig) -> None:
         if have.get(k) != want.get(k) and not (k not in have and want.get(k) == default.get(k))
     }
     if diff:
-        raise ValueError(
+        raise InputError(
             f"{out_dir} was made by a simulator with other settings (made with, now): {diff} "
             f"({path}); delete the dataset to regenerate it, or set the data config's sim "
             "section to the settings it was made with"
@@ -361,7 +351,7 @@ def _check_config(out_dir: str, cfg: DataConfig) -> None:
         if old != cfg.to_json():
             from ffan_jax.cache import config_hash
 
-            raise ValueError(
+            raise InputError(
                 f"{out_dir} holds a dataset made with a different config (hash "
                 f"{config_hash(old)}, this config's is {config_hash(cfg.to_json())}; {path}); "
                 "use another --out or delete it"
@@ -383,7 +373,7 @@ def pending_shards(
     A finished shard is one that reads back cleanly; anything else under its name is redone.
     """
     if num_shards < 1 or not 0 <= shard_index < num_shards:
-        raise ValueError(f"need 0 <= shard-index < num-shards, got {shard_index}/{num_shards}")
+        raise InputError(f"need 0 <= shard-index < num-shards, got {shard_index}/{num_shards}")
     clear_stale_temp_files(out_dir)
     todo, done = [], 0
     for split in splits:
@@ -422,7 +412,7 @@ def generate(
     """
     unknown = set(splits) - set(SPLITS)
     if unknown:
-        raise ValueError(f"unknown splits {sorted(unknown)}; choose from {list(SPLITS)}")
+        raise InputError(f"unknown splits {sorted(unknown)}; choose from {list(SPLITS)}")
     _check_config(out_dir, cfg)
     todo, done = pending_shards(cfg, out_dir, splits, shard_index, num_shards)
     if plan:
@@ -430,21 +420,11 @@ def generate(
     totals = {"shards_written": 0, "shards_skipped": done, "samples": 0}
     workers = max(1, workers or os.cpu_count() or 1)
     jobs = [(cfg.to_json(), s, k, out_dir) for s, k in todo]
-    if workers == 1 or len(jobs) <= 1:
-        results = map(_worker, jobs)
-        pool = None
-    else:
-        pool = mp.get_context("spawn").Pool(min(workers, len(jobs)))
-        results = pool.imap_unordered(_worker, jobs)
-    try:
-        for _split, _k, res in results:
+    with SimPool(min(workers, len(jobs))) as pool:
+        for _split, _k, res in pool.imap_unordered(_worker, jobs):
             totals["shards_written"] += 1
             for key, v in res.items():
                 totals[key] = totals.get(key, 0) + v
             if progress:
                 progress(res)
-    finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
     return totals

@@ -24,6 +24,8 @@ from collections.abc import Callable
 import numpy as np
 
 from ffan_jax.data.shards import ShardError, read_shard, write_shard
+from ffan_jax.errors import InputError, MissingFileError
+from ffan_jax.geometry import rotate_xy
 from ffan_jax.sim.cloth import ClothConfig, ClothSim, simulator_record
 
 __all__ = [
@@ -86,7 +88,7 @@ def subset(gs: GoalSet, index) -> GoalSet:
     """The goals `index` (int array) of a set, in that order."""
     index = np.asarray(index, dtype=np.int64)
     if index.size and (index.min() < 0 or index.max() >= len(gs.names)):
-        raise ValueError(f"goal index outside the set's {len(gs.names)} goals")
+        raise InputError(f"goal index outside the set's {len(gs.names)} goals")
     return dataclasses.replace(
         gs,
         **{
@@ -100,7 +102,7 @@ def subset(gs: GoalSet, index) -> GoalSet:
 def load_goal_set(path: str) -> GoalSet:
     """Load a goal set, raising a clear error naming the file if it is missing or corrupt."""
     if not os.path.exists(path):
-        raise FileNotFoundError(f"goal set {path} not found; run `ffan goals build`")
+        raise MissingFileError(f"goal set {path} not found; run `ffan goals build`")
     keys = tuple(f.name for f in dataclasses.fields(GoalSet) if f.name not in _META_FIELDS)
     arrays, meta = read_shard(path, keys=keys)
     if meta.get("kind") != "goal_set":
@@ -198,7 +200,7 @@ def _execute(sim: ClothSim, script: list[Action], name: str = "script"):
             place[k] = (x, y, 0.0)
         res = sim.pick_and_place(pick, place)
         if res.slipped.any():
-            raise ValueError(
+            raise InputError(
                 f"goal {name!r}, action {len(goals)}: the grasp of arm(s) "
                 f"{np.flatnonzero(res.slipped).tolist()} let go (pulled harder than "
                 f"{sim.cfg.resolved_grasp_max_force} N), so the fold is not the script's; "
@@ -209,15 +211,6 @@ def _execute(sim: ClothSim, script: list[Action], name: str = "script"):
         places.append(place)
         verts.append(pv)
     return start, goals, picks, places, verts
-
-
-def _rotate_about_centre(x: np.ndarray, deg: float, t: np.ndarray) -> np.ndarray:
-    c = x[:, :2].mean(0)
-    a = np.deg2rad(deg)
-    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-    out = x.copy()
-    out[:, :2] = (x[:, :2] - c) @ rot.T + c + t
-    return out
 
 
 def _assemble(name, scripts, sim, progress) -> GoalSet:
@@ -260,24 +253,24 @@ def goal_set_from_scripts(
     from flat in the default simulator at this grid. Used for goal sets beyond the committed
     ones (`experiments/tools/other_fold_goals.py`)."""
     if not scripts:
-        raise ValueError("no scripts given")
+        raise InputError("no scripts given")
     for goal, script in scripts.items():
         if not script:
-            raise ValueError(f"script {goal!r} has no actions")
+            raise InputError(f"script {goal!r} has no actions")
         for k, (picks, places) in enumerate(script):
             if not 1 <= len(picks) <= 2 or len(picks) != len(places):
-                raise ValueError(
+                raise InputError(
                     f"script {goal!r}, action {k}: 1 or 2 picks with one place each, got "
                     f"{len(picks)} picks and {len(places)} places"
                 )
             ij = np.asarray(picks)
             if ij.shape[-1] != 2 or np.any(ij < 0) or np.any(ij >= grid):
-                raise ValueError(
+                raise InputError(
                     f"script {goal!r}, action {k}: pick vertices (i, j) must lie in "
                     f"[0, {grid}), got {np.asarray(picks).tolist()}"
                 )
             if not np.all(np.isfinite(np.asarray(places, dtype=float))):
-                raise ValueError(f"script {goal!r}, action {k}: places must be finite")
+                raise InputError(f"script {goal!r}, action {k}: places must be finite")
     sim = ClothSim(ClothConfig(grid=grid))
     try:
         return _assemble(name, scripts, sim, progress)
@@ -295,7 +288,8 @@ def rotated(aligned: GoalSet, name: str) -> GoalSet:
     goals = aligned.goals.copy()
     for gi in range(g):
         for si in range(goals.shape[1]):
-            goals[gi, si] = _rotate_about_centre(aligned.goals[gi, si], deg[gi], trans[gi])
+            x = aligned.goals[gi, si]
+            goals[gi, si] = rotate_xy(x, np.deg2rad(deg[gi]), x[:, :2].mean(0), trans[gi])
     return dataclasses.replace(aligned, name=name, goals=goals, rotation_deg=deg, translation=trans)
 
 
@@ -303,12 +297,21 @@ def build_goal_sets(
     out_dir: str = "datasets/goals",
     grid: int = 25,
     sets: tuple[str, ...] = GOAL_SETS,
-    progress: Callable[[], None] | None = None,
+    progress: Callable[[], None] | bool | None = None,
 ) -> dict[str, str]:
-    """Build the goal sets deterministically; returns {set name: path}."""
+    """Build the goal sets deterministically; returns {set name: path}. progress() is called
+    after each goal; True draws a progress bar."""
+    if progress is True:
+        import sys
+
+        from tqdm import tqdm
+
+        total = len(scripted_goals(grid)) + (4 if "multistep" in sets else 0)
+        with tqdm(total=total, desc="goals build", unit="goal", file=sys.stderr) as bar:
+            return build_goal_sets(out_dir, grid, sets, progress=lambda: bar.update(1))
     unknown = set(sets) - set(GOAL_SETS)
     if unknown:
-        raise ValueError(f"unknown goal sets {sorted(unknown)}; choose from {list(GOAL_SETS)}")
+        raise InputError(f"unknown goal sets {sorted(unknown)}; choose from {list(GOAL_SETS)}")
     os.makedirs(out_dir, exist_ok=True)
     cfg = ClothConfig(grid=grid)
     sim = ClothSim(cfg)

@@ -24,8 +24,10 @@ import numpy as np
 from ffan_jax.data.generate import SAMPLE_KEYS
 from ffan_jax.data.shards import read_shard
 from ffan_jax.data.symmetry import canonical_relabel
+from ffan_jax.errors import InputError, MissingFileError
+from ffan_jax.geometry import rotate_xy
 
-__all__ = ["FoldDataset", "augment_goal", "batch_graph", "load_split"]
+__all__ = ["FoldDataset", "augment_goal", "batch_graph", "load_split", "single_graph"]
 
 
 class FoldDataset:
@@ -47,7 +49,7 @@ class FoldDataset:
         flat cloth only), e.g. to train without the later, multi-layer states."""
         keep = self.arrays["step"] <= max_step
         if not keep.any():
-            raise ValueError(f"no samples at episode step <= {max_step}")
+            raise InputError(f"no samples at episode step <= {max_step}")
         return FoldDataset(
             {k: v[keep] for k, v in self.arrays.items()}, self.edges, self.grid, self.shards
         )
@@ -67,12 +69,12 @@ class FoldDataset:
     ) -> Iterator[dict]:
         """Fixed-shape batches for one epoch; `start` skips that many batches (for resuming)."""
         if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+            raise InputError(f"batch_size must be >= 1, got {batch_size}")
         n = len(self)
         order = np.random.default_rng(seed).permutation(n) if shuffle else np.arange(n)
         nb = n // batch_size if drop_last else -(-n // batch_size)
         if nb == 0:
-            raise ValueError(f"{n} samples is fewer than one batch of {batch_size}")
+            raise InputError(f"{n} samples is fewer than one batch of {batch_size}")
         for b in range(start, nb):
             idx = order[b * batch_size : (b + 1) * batch_size]
             mask = np.ones(batch_size, np.float32)
@@ -90,17 +92,17 @@ def load_split(data_dir: str, split: str, max_shards: int | None = None) -> Fold
     bad file."""
     cfg_path = os.path.join(data_dir, "config.json")
     if not os.path.exists(cfg_path):
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"no dataset at {data_dir} (missing config.json); run `ffan data generate`"
         )
     with open(cfg_path) as f:
         grid = int(json.load(f)["grid"])
     paths = sorted(glob.glob(os.path.join(data_dir, f"{split}-*.npz")))
     if not paths:
-        raise FileNotFoundError(f"no {split} shards in {data_dir}")
+        raise MissingFileError(f"no {split} shards in {data_dir}")
     if max_shards is not None:
         if max_shards < 1:
-            raise ValueError(f"max_shards must be >= 1, got {max_shards}")
+            raise InputError(f"max_shards must be >= 1, got {max_shards}")
         paths = paths[:max_shards]
     parts, edges = [], None
     for p in paths:
@@ -108,7 +110,7 @@ def load_split(data_dir: str, split: str, max_shards: int | None = None) -> Fold
         if edges is None:
             edges = arrays["edges"]
         elif not np.array_equal(edges, arrays["edges"]):
-            raise ValueError(f"shard {p} has a different mesh from {paths[0]}")
+            raise InputError(f"shard {p} has a different mesh from {paths[0]}")
         parts.append(arrays)
     merged = {k: np.concatenate([a[k] for a in parts]) for k in SAMPLE_KEYS}
     return FoldDataset(merged, edges, grid, paths)
@@ -135,12 +137,13 @@ def batch_graph(nodes: np.ndarray, edges: np.ndarray) -> jraph.GraphsTuple:
     )
 
 
-def _rotate_about_centroid(x, theta, t):
-    c = x[:, :2].mean(0)
-    cs, sn = jnp.cos(theta), jnp.sin(theta)
-    rot = jnp.array([[cs, -sn], [sn, cs]])
-    xy = (x[:, :2] - c) @ rot.T + c + t
-    return jnp.concatenate([xy, x[:, 2:]], axis=-1)
+def single_graph(edges: np.ndarray, n: int):
+    """The jraph graph of one cloud of n nodes on the mesh `edges`, with no node features (the
+    policy's graph argument)."""
+    g = batch_graph(np.zeros((1, n, 3), np.float32), edges)
+    return g._replace(
+        nodes=None, senders=jnp.asarray(g.senders), receivers=jnp.asarray(g.receivers)
+    )
 
 
 def augment_goal(
@@ -166,7 +169,7 @@ def augment_goal(
     keep = jax.random.uniform(jax.random.fold_in(key, 2)) >= aligned_fraction
     theta = jnp.where(keep, theta, 0.0)
     t = jax.random.uniform(k2, (2,), minval=-max_translation, maxval=max_translation)
-    g = _rotate_about_centroid(goal, theta, t)
+    g = rotate_xy(goal, theta, goal[:, :2].mean(0), t)
     if relabel:
         g, _, _ = canonical_relabel(obs, g, grid)
     flow = g - obs

@@ -46,6 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ffan_jax.data.symmetry import canonical_relabel
+from ffan_jax.errors import InputError, InputTypeError
+from ffan_jax.geometry import rotate_xy
 
 __all__ = [
     "FOLD_TYPES",
@@ -96,16 +98,16 @@ class ProceduralConfig:
         for name, n in (("obs_folds", 3), ("goal_folds", 3), ("fold_types", 3)):
             p = np.asarray(getattr(self, name), float)
             if p.shape != (n,) or not np.isfinite(p).all() or (p < 0).any() or p.sum() <= 0:
-                raise ValueError(
+                raise InputError(
                     f"{name} must be {n} non-negative weights with a positive sum, "
                     f"got {getattr(self, name)}"
                 )
         for name in ("fraction", "corner_fraction"):
             lo, hi = getattr(self, name)
             if not (0.0 < lo <= hi < 1.0):
-                raise ValueError(f"{name} must satisfy 0 < low <= high < 1, got {(lo, hi)}")
+                raise InputError(f"{name} must satisfy 0 < low <= high < 1, got {(lo, hi)}")
         if not (0.0 <= self.rotate_fraction <= 1.0):
-            raise ValueError(f"rotate_fraction must be in [0, 1], got {self.rotate_fraction}")
+            raise InputError(f"rotate_fraction must be in [0, 1], got {self.rotate_fraction}")
         for name in (
             "jitter_deg",
             "settled_z",
@@ -121,9 +123,9 @@ class ProceduralConfig:
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
+                raise InputError(f"{name} must be a finite number >= 0, got {v}")
         if not (self.crease_width > 0 and self.noise_wavelength > 0 and self.noise_modes >= 1):
-            raise ValueError("crease_width and noise_wavelength must be > 0, noise_modes >= 1")
+            raise InputError("crease_width and noise_wavelength must be > 0, noise_modes >= 1")
 
 
 def procedural_config(d: dict | None) -> ProceduralConfig:
@@ -133,7 +135,7 @@ def procedural_config(d: dict | None) -> ProceduralConfig:
     known = {f.name for f in dataclasses.fields(ProceduralConfig)}
     unknown = sorted(set(d) - known)
     if unknown:
-        raise ValueError(f"unknown procedural field(s) {unknown}; known: {sorted(known)}")
+        raise InputError(f"unknown procedural field(s) {unknown}; known: {sorted(known)}")
     return ProceduralConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
@@ -147,21 +149,14 @@ def check_flat(flat) -> None:
     """Raise ValueError on a flat cloth the generator cannot fold (eagerly; not under jit)."""
     shape = jnp.shape(flat)
     if len(shape) != 2 or shape[-1] != 3:
-        raise ValueError(f"flat cloth must be (N, 3), got {shape}")
+        raise InputError(f"flat cloth must be (N, 3), got {shape}")
     if shape[0] < 4:
-        raise ValueError(f"flat cloth needs at least 4 vertices, got {shape[0]}")
+        raise InputError(f"flat cloth needs at least 4 vertices, got {shape[0]}")
     if not isinstance(flat, jax.core.Tracer) and not np.isfinite(np.asarray(flat)).all():
-        raise ValueError("flat cloth contains NaN or inf")
+        raise InputError("flat cloth contains NaN or inf")
 
 
 # ------------------------------------------------------------------------------ one fold
-def _rotate_xy(x, theta, centre, t):
-    cs, sn = jnp.cos(theta), jnp.sin(theta)
-    rot = jnp.array([[cs, -sn], [sn, cs]])
-    xy = (x[:, :2] - centre) @ rot.T + centre + t
-    return jnp.concatenate([xy, x[:, 2:]], axis=-1)
-
-
 def _categorical(u, weights) -> jax.Array:
     """The index drawn by the uniform u from (static) weights."""
     cum = np.cumsum(weights) / np.sum(weights)
@@ -290,8 +285,8 @@ def _sample(key, flat, grid: int, cfg: ProceduralConfig, picks: bool = False):
     k1, k2 = jax.random.split(kp)
     pa = jnp.deg2rad(cfg.pair_angle_deg) * jax.random.uniform(k1, (), minval=-1.0, maxval=1.0)
     pt = cfg.pair_translation * jax.random.uniform(k2, (2,), minval=-1.0, maxval=1.0)
-    obs = _rotate_xy(obs, pa, centre, pt)
-    goal = _rotate_xy(goal, pa, centre, pt)
+    obs = rotate_xy(obs, pa, centre, pt)
+    goal = rotate_xy(goal, pa, centre, pt)
     if picks:
         return obs, goal, pick_vertex, pick_vertex >= 0
     return obs, goal
@@ -326,11 +321,11 @@ def _check_inputs(flat, grid: int, cfg) -> None:
     ValueError / TypeError, eagerly (shapes are static under jit too)."""
     check_flat(flat)
     if jnp.shape(flat)[0] != grid * grid:
-        raise ValueError(
+        raise InputError(
             f"flat cloth has {jnp.shape(flat)[0]} vertices, not grid^2 = {grid * grid}"
         )
     if not isinstance(cfg, ProceduralConfig):
-        raise TypeError(f"cfg must be a ProceduralConfig, got {type(cfg).__name__}")
+        raise InputTypeError(f"cfg must be a ProceduralConfig, got {type(cfg).__name__}")
 
 
 def procedural_batch(key, flat, *, batch_size: int, grid: int, cfg: ProceduralConfig):
@@ -343,7 +338,7 @@ def procedural_batch(key, flat, *, batch_size: int, grid: int, cfg: ProceduralCo
     """
     _check_inputs(flat, grid, cfg)
     if not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch_size must be an int >= 1, got {batch_size!r}")
+        raise InputError(f"batch_size must be an int >= 1, got {batch_size!r}")
     return _batch(key, jnp.asarray(flat, jnp.float32), batch_size, grid, cfg)
 
 
@@ -386,5 +381,5 @@ def _rotate_goal(key, obs, goal, grid: int, cfg: ProceduralConfig):
     k1, k2 = jax.random.split(key)
     theta = jnp.deg2rad(cfg.max_angle_deg) * jax.random.uniform(k1, (), minval=-1.0, maxval=1.0)
     t = cfg.max_translation * jax.random.uniform(k2, (2,), minval=-1.0, maxval=1.0)
-    rotated = _rotate_xy(goal, theta, goal[:, :2].mean(0), t)
+    rotated = rotate_xy(goal, theta, goal[:, :2].mean(0), t)
     return canonical_relabel(obs, rotated, grid)[0]

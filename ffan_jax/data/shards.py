@@ -18,13 +18,15 @@ import zipfile
 
 import numpy as np
 
+from ffan_jax.errors import InputError, MissingFileError
+
 FORMAT_VERSION = 1
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 __all__ = ["FORMAT_VERSION", "ShardError", "clear_stale_temp_files", "read_shard", "write_shard"]
 
 
-class ShardError(ValueError):
+class ShardError(InputError):
     """A shard file is missing entries, truncated or corrupt. The message names the file."""
 
 
@@ -75,7 +77,7 @@ def write_shard(path: str, arrays: dict[str, np.ndarray], meta: dict) -> None:
 def read_shard(path: str, keys: tuple[str, ...] | None = None) -> tuple[dict, dict]:
     """Read (arrays, meta) from a shard, raising ShardError naming the file on any defect."""
     if not os.path.exists(path):
-        raise FileNotFoundError(f"shard {path} not found")
+        raise MissingFileError(f"shard {path} not found")
     try:
         with zipfile.ZipFile(path) as zf:
             bad = zf.testzip()

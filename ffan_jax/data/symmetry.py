@@ -19,7 +19,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from ffan_jax.eval.metrics import _apply_planar, planar_kabsch
+from ffan_jax.geometry import apply_planar, planar_kabsch
 
 __all__ = ["canonical_relabel", "relabelings"]
 
@@ -41,7 +41,7 @@ def canonical_relabel(obs: jax.Array, goal: jax.Array, grid: int, tie_mm: float 
 
     def fit(gp):
         theta, t = planar_kabsch(gp, obs)
-        resid = jnp.mean(jnp.sum((obs - _apply_planar(theta, t, gp)) ** 2, axis=-1))
+        resid = jnp.mean(jnp.sum((obs - apply_planar(theta, t, gp)) ** 2, axis=-1))
         return jnp.sqrt(resid), theta
 
     rms, theta = jax.vmap(fit)(relabelled)  # (8,), (8,)

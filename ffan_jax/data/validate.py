@@ -12,6 +12,7 @@ import numpy as np
 
 from ffan_jax.data.generate import SAMPLE_KEYS, DataConfig
 from ffan_jax.data.shards import ShardError, read_shard
+from ffan_jax.errors import MissingFileError
 
 __all__ = ["validate_dataset"]
 
@@ -58,7 +59,7 @@ def validate_dataset(data_dir: str) -> dict:
     """Check every shard under data_dir. Returns {"ok", "shards", "samples", "bad": {name: why}}."""
     cfg_path = os.path.join(data_dir, "config.json")
     if not os.path.exists(cfg_path):
-        raise FileNotFoundError(f"no dataset at {data_dir} (missing config.json)")
+        raise MissingFileError(f"no dataset at {data_dir} (missing config.json)")
     with open(cfg_path) as f:
         cfg = DataConfig.from_json(json.load(f))
     n = cfg.grid * cfg.grid

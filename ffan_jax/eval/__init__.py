@@ -1,5 +1,5 @@
 """Evaluation: metrics now; closed-loop evaluation arrives with the policy."""
 
-from ffan_jax.eval.metrics import aligned_distance, grid_symmetries, particle_distance
+from ffan_jax.eval.metrics import aligned_distance, particle_distance
 
-__all__ = ["aligned_distance", "grid_symmetries", "particle_distance"]
+__all__ = ["aligned_distance", "particle_distance"]

@@ -22,12 +22,14 @@ import numpy as np
 from flax import nnx
 
 from ffan_jax.align.ransac import RansacConfig
+from ffan_jax.checkpoints import load_policy
+from ffan_jax.config import load_config
 from ffan_jax.data.goals import load_goal_set
-from ffan_jax.eval.closed_loop import load_policy, single_graph
+from ffan_jax.data.loader import single_graph
+from ffan_jax.errors import InputError
 from ffan_jax.models import create_model
 from ffan_jax.policy import PolicyConfig, make_policy
 from ffan_jax.sim.cloth import ClothConfig, ClothSim
-from ffan_jax.train.config import load_config
 
 __all__ = ["bench_policy"]
 
@@ -63,7 +65,7 @@ def bench_policy(
     (`vmap` and `lax.map`); 0 times the single call alone (a search with many candidates under
     `vmap` multiplies its memory by the batch)."""
     if batch < 0 or repeats < 1:
-        raise ValueError(f"need batch >= 0 and repeats >= 1, got {batch} and {repeats}")
+        raise InputError(f"need batch >= 0 and repeats >= 1, got {batch} and {repeats}")
     rc = RansacConfig(hypotheses=hypotheses, in_plane=True)
     over = {
         k: v

@@ -39,13 +39,14 @@ def _epoch_rows(sizes, repeats):
     import optax
     from flax import nnx
 
+    from ffan_jax.config import load_config
     from ffan_jax.data.generate import SAMPLE_KEYS
     from ffan_jax.data.loader import FoldDataset, batch_graph
     from ffan_jax.models import create_model
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
-    from ffan_jax.train.config import load_config
+    from ffan_jax.train.batches import graph_arrays, host_arrays
     from ffan_jax.train.parallel import data_mesh, replicate, shard_batch
-    from ffan_jax.train.trainer import _graph_arrays, _host, make_flownet_step
+    from ffan_jax.train.steps import make_flownet_step
 
     cfg = load_config("default")
     # The step on dataset samples: an epoch is a pass over stored samples, so the procedural
@@ -62,7 +63,7 @@ def _epoch_rows(sizes, repeats):
     tx = optax.adamw(1e-4)
     opt = tx.init(params)
     step = make_flownet_step(gd, tx, cfg, 25, mesh)
-    graph = _graph_arrays({"graph": batch_graph(np.zeros((bs // mesh.size, n, 3)), edges)})
+    graph = graph_arrays({"graph": batch_graph(np.zeros((bs // mesh.size, n, 3)), edges)})
     params, opt, graph = replicate((params, opt, graph), mesh)
     rng = np.random.default_rng(0)
     rows = []
@@ -85,7 +86,7 @@ def _epoch_rows(sizes, repeats):
         def epoch(ds, p, o):
             m = None
             for i, b in enumerate(ds.batches(bs, shuffle=True, seed=0)):
-                p, o, m = step(p, o, graph, shard_batch(_host(b), mesh), jax.random.key(i))
+                p, o, m = step(p, o, graph, shard_batch(host_arrays(b), mesh), jax.random.key(i))
             return m
 
         sec = _median_seconds(epoch, (ds, params, opt), repeats)
@@ -95,8 +96,8 @@ def _epoch_rows(sizes, repeats):
 
 def _policy_rows(grids, repeats):
     from ffan_jax.align.ransac import RansacConfig
+    from ffan_jax.data.loader import single_graph
     from ffan_jax.eval.bench import _random_policy
-    from ffan_jax.eval.closed_loop import single_graph
     from ffan_jax.policy import PolicyConfig
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
 

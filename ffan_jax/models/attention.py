@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from ffan_jax.errors import InputError
+
 
 def _attend(q, k, v, kv_mask=None):
     # q (B, Q, H, D), k/v (B, N, H, D), kv_mask (B, N) -> (B, Q, H, D)
@@ -51,7 +53,7 @@ class CrossAttention(nnx.Module):
 
     def __init__(self, width: int, heads: int, *, rngs: nnx.Rngs, query_block: int = 0):
         if width % heads:
-            raise ValueError(f"width {width} must be divisible by heads {heads}")
+            raise InputError(f"width {width} must be divisible by heads {heads}")
         self.heads, self.query_block = heads, query_block
         d = width // heads
         self.norm_q = nnx.LayerNorm(width, rngs=rngs)

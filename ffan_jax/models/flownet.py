@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import jraph
 from flax import nnx
 
+from ffan_jax.errors import InputError
 from ffan_jax.models.attention import CrossAttention, DCPTransformer
 from ffan_jax.models.gat import GATEncoder
 
@@ -44,11 +45,11 @@ class FlowNet3D(nnx.Module):
         rngs: nnx.Rngs,
     ):
         if transformer not in TRANSFORMERS:
-            raise ValueError(
+            raise InputError(
                 f"unknown transformer {transformer!r}; choose from {list(TRANSFORMERS)}"
             )
         if not isinstance(edge_features, bool):
-            raise ValueError(f"edge_features must be true or false, got {edge_features!r}")
+            raise InputError(f"edge_features must be true or false, got {edge_features!r}")
         self.in_features = in_features
         self.edge_features = edge_features
         self.encoder = GATEncoder(

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import jraph
 from flax import nnx
 
+from ffan_jax.errors import InputError
+
 
 def segment_softmax(logits: jax.Array, segments: jax.Array, num_segments: int) -> jax.Array:
     """Softmax over each segment (jraph.segment_max / segment_sum), with the shifting max held
@@ -69,7 +71,7 @@ class GATLayer(nnx.Module):
         """rel (V, D): the per-node features whose differences the edges carry, needed exactly
         when the layer has rel_features."""
         if (rel is None) != (self.rel_features == 0):
-            raise ValueError(
+            raise InputError(
                 f"this layer takes {self.rel_features} relative edge features; got "
                 f"{None if rel is None else rel.shape}"
             )
@@ -118,7 +120,7 @@ class GATEncoder(nnx.Module):
         rel_features: int = 0,
     ):
         if width % heads:
-            raise ValueError(f"width {width} must be divisible by heads {heads}")
+            raise InputError(f"width {width} must be divisible by heads {heads}")
         dims = [in_features] + [width] * layers
         self.layers = nnx.List(
             [

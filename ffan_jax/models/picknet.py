@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import jraph
 from flax import nnx
 
+from ffan_jax.errors import InputError
 from ffan_jax.models.gat import GATEncoder
 
 # Mesh edges are about a centimetre: relative positions in cm are O(1) (as FlowNet3D's).
@@ -37,7 +38,7 @@ class PickNet3D(nnx.Module):
     ):
         for name, value in (("edge_features", edge_features), ("global_context", global_context)):
             if not isinstance(value, bool):
-                raise ValueError(f"{name} must be true or false, got {value!r}")
+                raise InputError(f"{name} must be true or false, got {value!r}")
         self.in_features = in_features
         self.edge_features = edge_features
         self.global_context = global_context

@@ -1,4 +1,5 @@
-"""MuJoCo flex-cloth simulation: the cloth, the pick-and-place primitive and the camera."""
+"""MuJoCo flex-cloth simulation: the cloth, the pick-and-place primitive, the camera, the flat
+cloth and scripted folds (`folds`), and a pool of simulator worker processes (`pool`)."""
 
 from ffan_jax.sim.cloth import (
     LEGACY_OVERRIDES,
@@ -11,7 +12,14 @@ from ffan_jax.sim.cloth import (
     build_mjcf,
     simulator_record,
 )
-from ffan_jax.sim.folds import corner_indices, diagonal_fold_action, half_fold_action
+from ffan_jax.sim.folds import (
+    corner_indices,
+    diagonal_fold_action,
+    flat_cloth,
+    flat_cloth_edges,
+    flat_mesh,
+    half_fold_action,
+)
 
 __all__ = [
     "LEGACY_OVERRIDES",
@@ -24,6 +32,9 @@ __all__ = [
     "build_mjcf",
     "corner_indices",
     "diagonal_fold_action",
+    "flat_cloth",
+    "flat_cloth_edges",
+    "flat_mesh",
     "half_fold_action",
     "simulator_record",
 ]

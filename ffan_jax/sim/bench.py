@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from ffan_jax.errors import InputError
 from ffan_jax.sim.cloth import ClothConfig, ClothSim
 from ffan_jax.sim.folds import half_fold_action
 
@@ -81,7 +82,7 @@ def bench_sim(
     workers = workers or os.cpu_count() or 1
     overrides = dict(sim_overrides or {})
     if {"grid", "self_collision"} & set(overrides):
-        raise ValueError("sim_overrides: the grid and self_collision are the bench's own arguments")
+        raise InputError("sim_overrides: the grid and self_collision are the bench's own arguments")
     for grid in grids:
         for sc in self_collision:
             cfg = ClothConfig(grid=grid, self_collision=sc, **overrides)

@@ -16,6 +16,8 @@ import math
 import mujoco
 import numpy as np
 
+from ffan_jax.errors import FfanError, InputError
+
 __all__ = [
     "SIM_REVISION",
     "LEGACY_OVERRIDES",
@@ -56,7 +58,7 @@ LEGACY_OVERRIDES = {
 }
 
 
-class SimulationDiverged(RuntimeError):
+class SimulationDiverged(FfanError, RuntimeError):
     """Raised when the physics blows up (NaN, exploding velocity, cloth through the table)."""
 
 
@@ -155,30 +157,30 @@ class ClothConfig:
 
     def __post_init__(self):
         if self.grid < 3:
-            raise ValueError(f"grid must be >= 3, got {self.grid}")
+            raise InputError(f"grid must be >= 3, got {self.grid}")
         if not (self.side > 0 and self.mass > 0):
-            raise ValueError("side and mass must be positive")
+            raise InputError("side and mass must be positive")
         if self.timestep is not None and not self.timestep > 0:
-            raise ValueError(f"timestep must be positive, got {self.timestep}")
+            raise InputError(f"timestep must be positive, got {self.timestep}")
         if self.grasp_max_force is not None and not self.grasp_max_force > 0:
-            raise ValueError(f"grasp_max_force must be > 0, got {self.grasp_max_force}")
+            raise InputError(f"grasp_max_force must be > 0, got {self.grasp_max_force}")
         if not (math.isfinite(self.vertical_drag) and self.vertical_drag >= 0):
-            raise ValueError(f"vertical_drag must be finite and >= 0, got {self.vertical_drag}")
+            raise InputError(f"vertical_drag must be finite and >= 0, got {self.vertical_drag}")
         if not self.substep_travel > 0:
-            raise ValueError(f"substep_travel must be > 0 (inf = off), got {self.substep_travel}")
+            raise InputError(f"substep_travel must be > 0 (inf = off), got {self.substep_travel}")
         if not (math.isfinite(self.substep_band) and self.substep_band >= 0):
-            raise ValueError(f"substep_band must be finite and >= 0, got {self.substep_band}")
+            raise InputError(f"substep_band must be finite and >= 0, got {self.substep_band}")
         if not (isinstance(self.max_substeps, int) and self.max_substeps >= 1):
-            raise ValueError(f"max_substeps must be an integer >= 1, got {self.max_substeps}")
+            raise InputError(f"max_substeps must be an integer >= 1, got {self.max_substeps}")
         if self.substep_solref is not None:
             if len(self.substep_solref) != 2:
-                raise ValueError(
+                raise InputError(
                     "substep_solref wants (time constant, damping ratio), "
                     f"got {self.substep_solref}"
                 )
             tau, ratio = (float(v) for v in self.substep_solref)
             if not (tau > 0 and ratio > 0 and math.isfinite(tau) and math.isfinite(ratio)):
-                raise ValueError(
+                raise InputError(
                     f"substep_solref wants a positive time constant and damping ratio, "
                     f"got {self.substep_solref}"
                 )
@@ -229,20 +231,20 @@ def config_overrides(items) -> dict:
         kind = str(fields.get(key, ""))
         if not val or not ("float" in kind or "int" in kind):
             numeric = sorted(k for k, t in fields.items() if "float" in str(t) or "int" in str(t))
-            raise ValueError(
+            raise InputError(
                 f"--set wants FIELD=VALUE with a numeric ClothConfig field, got {item!r}; "
                 f"fields: {', '.join(numeric)}"
             )
         try:
             vals = [float(v) for v in val.split(",")]
         except ValueError:
-            raise ValueError(f"--set {key}: numbers only (comma-separated), got {val!r}") from None
+            raise InputError(f"--set {key}: numbers only (comma-separated), got {val!r}") from None
         want = kind.count("float") if kind.startswith("tuple") else 1
         if len(vals) != want:
-            raise ValueError(f"--set {key}: wants {want} value(s), got {len(vals)} in {val!r}")
+            raise InputError(f"--set {key}: wants {want} value(s), got {len(vals)} in {val!r}")
         if kind == "int":
             if not vals[0].is_integer():
-                raise ValueError(f"--set {key}: wants an integer, got {val!r}")
+                raise InputError(f"--set {key}: wants an integer, got {val!r}")
             vals = [int(vals[0])]
         out[key] = tuple(vals) if kind.startswith("tuple") else vals[0]
     ClothConfig(**out)  # the config's own checks (e.g. a timestep must be positive)
@@ -435,7 +437,7 @@ class ClothSim:
         size = mujoco.mj_stateSize(self.model, self._state_spec)
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (size + 2,):
-            raise ValueError(f"state must have shape ({size + 2},), got {state.shape}")
+            raise InputError(f"state must have shape ({size + 2},), got {state.shape}")
         mujoco.mj_setState(self.model, self.data, state[:size], self._state_spec)
         self.model.eq_obj2id[self._grasp_eq] = state[size:].astype(np.int32)
         self.model.eq_data[self._grasp_eq, :6] = 0.0
@@ -445,20 +447,20 @@ class ClothSim:
     def _check_points(self, x, name: str, shape: tuple[int, ...]) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
         if x.shape != shape:
-            raise ValueError(f"{name} must have shape {shape}, got {x.shape}")
+            raise InputError(f"{name} must have shape {shape}, got {x.shape}")
         if not np.all(np.isfinite(x)):
-            raise ValueError(f"{name} contains NaN or inf")
+            raise InputError(f"{name} contains NaN or inf")
         return x
 
     def _check_workspace(self, pts: np.ndarray, name: str) -> None:
         w = self.cfg.workspace
         bad = np.abs(pts[:, :2]).max(axis=1) > w
         if np.any(bad):
-            raise ValueError(
+            raise InputError(
                 f"{name} {pts[bad][0].round(3).tolist()} is outside the workspace |x|,|y| <= {w} m"
             )
         if np.any(pts[:, 2] < -0.01) or np.any(pts[:, 2] > 0.5):
-            raise ValueError(f"{name} height must lie in [-0.01, 0.5] m")
+            raise InputError(f"{name} height must lie in [-0.01, 0.5] m")
 
     def nearest_vertex(self, point: np.ndarray) -> tuple[int, float]:
         """Index of the vertex nearest a 3D point, and its distance."""
@@ -601,7 +603,7 @@ class ClothSim:
         pick_v, pick_p, place_p = self._parse_action(pick, place, pos)
         active = pick_v >= 0
         if not active.any():
-            raise ValueError("at least one arm must be active")
+            raise InputError("at least one arm must be active")
         self._min_z = float(pos[:, 2].min())
         self._slipped = np.zeros(2, dtype=bool)
         split_before = self.substeps_taken
@@ -673,45 +675,45 @@ class ClothSim:
         pick = np.asarray(pick)
         place = np.asarray(place)
         if pick.shape != place.shape:
-            raise ValueError(f"pick and place shapes differ: {pick.shape} vs {place.shape}")
+            raise InputError(f"pick and place shapes differ: {pick.shape} vs {place.shape}")
         if pick.shape == (2,):  # vertex indices
             if not np.issubdtype(pick.dtype, np.integer) or not np.issubdtype(
                 place.dtype, np.integer
             ):
-                raise ValueError("vertex-index picks and places must be integers")
+                raise InputError("vertex-index picks and places must be integers")
             active = pick >= 0
             if np.any((pick >= self._nvert) | (place >= self._nvert)) or np.any(
                 active & (place < 0)
             ):
-                raise ValueError(
+                raise InputError(
                     f"vertex indices must lie in [0, {self._nvert}) (or -1 for an inactive arm)"
                 )
             if active.all() and pick[0] == pick[1]:
-                raise ValueError("both arms would grasp the same vertex")
+                raise InputError("both arms would grasp the same vertex")
             pick_p = np.where(active[:, None], pos[np.clip(pick, 0, None)], np.nan)
             place_p = np.where(active[:, None], pos[np.clip(place, 0, None)], np.nan)
             return np.where(active, pick, -1), pick_p, place_p
         if pick.shape != (2, 3):
-            raise ValueError(f"pick and place must have shape (2, 3) or (2,), got {pick.shape}")
+            raise InputError(f"pick and place must have shape (2, 3) or (2,), got {pick.shape}")
         pick = pick.astype(np.float64)
         place = place.astype(np.float64)
         active = ~np.isnan(pick).all(axis=1)
         for name, arr in (("pick", pick), ("place", place)):
             if not np.all(np.isfinite(arr[active])):
-                raise ValueError(f"{name} of an active arm contains NaN or inf")
+                raise InputError(f"{name} of an active arm contains NaN or inf")
             self._check_workspace(arr[active], name)
         pick_v = np.full(2, -1)
         for k in np.flatnonzero(active):
             v, dist = self.nearest_vertex(pick[k])
             if dist > self.cfg.grasp_radius:
-                raise ValueError(
+                raise InputError(
                     f"pick {k} at {pick[k].round(3).tolist()} is {dist * 1000:.0f} mm "
                     f"from the cloth (grasp radius {self.cfg.grasp_radius * 1000:.0f} "
                     "mm)"
                 )
             pick_v[k] = v
         if active.all() and pick_v[0] == pick_v[1]:
-            raise ValueError("both arms would grasp the same vertex")
+            raise InputError("both arms would grasp the same vertex")
         # Grippers start at the grasped vertex, so it does not jump at the grasp.
         pick_p = np.where(active[:, None], pos[np.clip(pick_v, 0, None)], np.nan)
         return pick_v, pick_p, place

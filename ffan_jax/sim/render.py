@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 
+from ffan_jax.errors import InputError
 from ffan_jax.sim.cloth import ClothConfig, ClothSim
 from ffan_jax.sim.folds import diagonal_fold_action, half_fold_action
 
@@ -17,7 +18,7 @@ def render_fold(
 ) -> dict:
     """Run one scripted fold and save a 3-panel PNG (before, mid-air, after). Returns a summary."""
     if fold not in FOLDS:
-        raise ValueError(f"unknown fold {fold!r}; choose from {sorted(FOLDS)}")
+        raise InputError(f"unknown fold {fold!r}; choose from {sorted(FOLDS)}")
     os.environ.setdefault("MUJOCO_GL", "egl")
     import matplotlib
 

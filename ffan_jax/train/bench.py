@@ -64,7 +64,7 @@ def _jax_worker(
     from ffan_jax.data.loader import batch_graph
     from ffan_jax.models import create_model
     from ffan_jax.train.parallel import data_mesh
-    from ffan_jax.train.trainer import make_flownet_step
+    from ffan_jax.train.steps import make_flownet_step
 
     n = side * side
     cfg = {"flownet": {"pick_weight": 1.0, "augment": {"rotate": False}}}

@@ -19,7 +19,8 @@ import shutil
 
 from flax import nnx
 
-from ffan_jax.train.trainer import FLOW_STAGE, _manager, load_trained, save_params
+from ffan_jax.checkpoints import flow_stages, load_trained, manager, save_params
+from ffan_jax.errors import InputError, MissingFileError
 
 __all__ = ["bundle_run"]
 
@@ -76,21 +77,23 @@ def bundle_run(
     run_dir the same directory as out_dir (a bundle): nothing is copied and only policy.json is
     written (needs choose_k).
     """
+    if choose_alignment_too and not choose_k:
+        raise InputError("choose_alignment_too is chosen at the chosen K, which needs choose_k")
     if keep_identity and not choose_k:
-        raise ValueError("keep_identity is written to policy.json, which needs choose_k")
+        raise InputError("keep_identity is written to policy.json, which needs choose_k")
     if choose_flow_average and not choose_k:
-        raise ValueError("choose_flow_average is chosen with K, which needs choose_k")
+        raise InputError("choose_flow_average is chosen with K, which needs choose_k")
     if identity_tolerance is not None and not choose_k:
-        raise ValueError("identity_tolerance is written to policy.json, which needs choose_k")
+        raise InputError("identity_tolerance is written to policy.json, which needs choose_k")
     if identity_tolerance is not None and not identity_tolerance >= 0.0:
-        raise ValueError(f"identity_tolerance must be >= 0 (m), got {identity_tolerance}")
+        raise InputError(f"identity_tolerance must be >= 0 (m), got {identity_tolerance}")
     picks = {
         k: v
         for k, v in (("pick_average", pick_average), ("pick_combine", pick_combine))
         if v is not None
     }
     if picks and not choose_k:
-        raise ValueError(f"{', '.join(picks)} are written to policy.json, which needs choose_k")
+        raise InputError(f"{', '.join(picks)} are written to policy.json, which needs choose_k")
     if picks:
         from ffan_jax.policy import PolicyConfig
 
@@ -98,49 +101,49 @@ def bundle_run(
     from ffan_jax.train.flow_eval import ALIGNMENT_SOURCES, PROCEDURAL_ALIGNMENT_SAMPLES
 
     if alignment_source not in ALIGNMENT_SOURCES:
-        raise ValueError(
+        raise InputError(
             f"unknown alignment source {alignment_source!r}; known: {ALIGNMENT_SOURCES}"
         )
     if (alignment_source != "val" or alignment_samples is not None) and not choose_alignment_too:
-        raise ValueError("alignment_source and alignment_samples need choose_alignment_too")
+        raise InputError("alignment_source and alignment_samples need choose_alignment_too")
     if alignment_samples is not None and not (
         isinstance(alignment_samples, int) and alignment_samples >= 1
     ):
-        raise ValueError(f"alignment_samples must be an int >= 1, got {alignment_samples!r}")
+        raise InputError(f"alignment_samples must be an int >= 1, got {alignment_samples!r}")
     if alignment_samples is not None and alignment_source != "procedural":
-        raise ValueError(
+        raise InputError(
             "alignment_samples counts procedural folds (alignment_source='procedural')"
         )
     in_place = os.path.realpath(run_dir) == os.path.realpath(out_dir)
     if in_place and not choose_k:
-        raise ValueError(
+        raise InputError(
             f"bundling {run_dir} onto itself only re-chooses policy.json: needs choose_k"
         )
     steps = {}
-    pairs = [(f, p) for p, f in FLOW_STAGE.items() if os.path.isdir(os.path.join(run_dir, f))]
+    pairs = [(f, p) for p, f in flow_stages().items() if os.path.isdir(os.path.join(run_dir, f))]
     if not pairs:
-        raise FileNotFoundError(
-            f"no trained run at {run_dir} (needs {' or '.join(FLOW_STAGE.values())}/)"
+        raise MissingFileError(
+            f"no trained run at {run_dir} (needs {' or '.join(flow_stages().values())}/)"
         )
     found = {}  # every stage is checked first
     for stage in (s for pair in pairs for s in pair):
         src = os.path.join(run_dir, stage)
         if not os.path.exists(os.path.join(src, "config.json")):
-            raise FileNotFoundError(f"no trained {stage} stage at {src} (missing config.json)")
-        step = _manager(src).latest_step()
+            raise MissingFileError(f"no trained {stage} stage at {src} (missing config.json)")
+        step = manager(src).latest_step()
         if step is None:
-            raise FileNotFoundError(f"no checkpoint under {src}/checkpoints")
+            raise MissingFileError(f"no checkpoint under {src}/checkpoints")
         found[stage] = (src, step)
     align = os.path.join(run_dir, "align_flownet")  # FFAN's optional alignment FlowNet
     if "flownet" in found and os.path.isdir(align):
-        step = _manager(align).latest_step()
+        step = manager(align).latest_step()
         if step is None or not os.path.exists(os.path.join(align, "config.json")):
-            raise FileNotFoundError(f"{align} holds no trained align_flownet stage")
+            raise MissingFileError(f"{align} holds no trained align_flownet stage")
         found["align_flownet"] = (align, step)
     policy = None
     if choose_k:  # measured on the run, before anything in out_dir is replaced
         if "flownet" not in found:
-            raise ValueError("choosing K needs an FFAN run (flownet/ and picknet/)")
+            raise InputError("choosing K needs an FFAN run (flownet/ and picknet/)")
         from ffan_jax.train.flow_eval import (
             choose_alignment,
             choose_iterations,

@@ -16,11 +16,13 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from ffan_jax.cache import locate_data_dir
+from ffan_jax.checkpoints import load_trained
+from ffan_jax.data.cache import locate_data_dir
 from ffan_jax.data.loader import batch_graph, load_split
+from ffan_jax.errors import InputError
 from ffan_jax.policy import FLOW_AVERAGES, flow_averaged, iterative_flow
+from ffan_jax.train.batches import augment_goals, device_arrays, graph_arrays
 from ffan_jax.train.losses import flow_error_mm
-from ffan_jax.train.trainer import _augment, _graph_arrays, _jaxify, load_trained
 
 __all__ = [
     "ALIGNMENT_CANDIDATES",
@@ -40,7 +42,7 @@ def validation_flow_error(
     of `FLOW_AVERAGES`, each pass of Alg. 1 averaged over its maps."""
     bad = [a for a in averages if a not in FLOW_AVERAGES]
     if bad or not averages:
-        raise ValueError(f"unknown flow averages {bad}; choose from {tuple(FLOW_AVERAGES)}")
+        raise InputError(f"unknown flow averages {bad}; choose from {tuple(FLOW_AVERAGES)}")
     model, cfg = load_trained(run_dir, "flownet")
     val = load_split(locate_data_dir(cfg["data"]["dir"]), "val")
     rows = []
@@ -61,10 +63,10 @@ def validation_flow_error(
             err = zero = weight = 0.0
             for i, vb in enumerate(val.batches(batch_size, shuffle=False, drop_last=False)):
                 key = jax.random.fold_in(jax.random.PRNGKey(cfg["seed"] + 1), i)
-                jb = _jaxify(vb)
+                jb = device_arrays(vb)
                 keys = jax.random.split(key, jb["obs"].shape[0])
-                goal, flow = _augment(jb, keys, val.grid, aug)
-                pred = predict(_graph_arrays(vb), jb["obs"], goal)
+                goal, flow = augment_goals(jb, keys, val.grid, aug)
+                pred = predict(graph_arrays(vb), jb["obs"], goal)
                 w = float(vb["mask"].sum())
                 weight += w
                 err += w * float(flow_error_mm(pred, flow, jb["mask"]))
@@ -99,7 +101,7 @@ def choose_iterations(rows: list[dict], aligned_only: bool = False) -> dict:
         key=lambda c: (list(FLOW_AVERAGES).index(c[0]), c[1]),
     )
     if not combos:
-        raise ValueError("no validation rows to choose K from")
+        raise InputError("no validation rows to choose K from")
     err = {
         c: [
             r["flow_error_mm"]
@@ -112,7 +114,7 @@ def choose_iterations(rows: list[dict], aligned_only: bool = False) -> dict:
     }
     want = 1 if aligned_only else 2
     if any(len(v) != want for v in err.values()):
-        raise ValueError("need one aligned and one rotated validation row for every K")
+        raise InputError("need one aligned and one rotated validation row for every K")
     mean = {c: sum(v) / want for c, v in err.items()}
     best = min(combos, key=lambda c: (mean[c], c[1] * len(FLOW_AVERAGES[c[0]])))
 
@@ -166,7 +168,7 @@ def _procedural_split(cfg: dict, val, samples: int, batch_size: int) -> _Pairs:
     ProceduralConfig when it trained on none), from a key of the run's seed that training
     never draws (its steps fold the step number into seed-derived keys)."""
     from ffan_jax.data.procedural import procedural_config, procedural_samples
-    from ffan_jax.train.trainer import flat_cloth
+    from ffan_jax.sim.folds import flat_cloth
 
     pcfg = procedural_config((cfg["flownet"].get("procedural") or {}).get("generator"))
     flat = flat_cloth(val.grid)
@@ -225,17 +227,18 @@ def validation_alignment(
     "procedural", `samples` procedural folds (`ffan_jax.data.procedural`, the FlowNet stage's
     own generator config, drawn from a fixed key that no training step uses: held-out folds
     from flat and of folded cloths, like the goal sets' single and multi-step goals)."""
-    from ffan_jax.align.ransac import RansacConfig, fit_rigid
+    from ffan_jax.align.ransac import RansacConfig
     from ffan_jax.data.loader import augment_goal
+    from ffan_jax.geometry import fit_rigid
     from ffan_jax.policy import PolicyConfig, estimate_alignment
     from ffan_jax.train.goal_eval import angle_error_deg
 
     if source not in ALIGNMENT_SOURCES:
-        raise ValueError(f"unknown alignment source {source!r}; known: {ALIGNMENT_SOURCES}")
+        raise InputError(f"unknown alignment source {source!r}; known: {ALIGNMENT_SOURCES}")
     if source == "procedural" and max_episode_step is not None:
-        raise ValueError("max_episode_step selects validation samples: not with procedural folds")
+        raise InputError("max_episode_step selects validation samples: not with procedural folds")
     if not (isinstance(samples, int) and samples >= 1):
-        raise ValueError(f"samples must be an int >= 1, got {samples!r}")
+        raise InputError(f"samples must be an int >= 1, got {samples!r}")
     candidates = ALIGNMENT_CANDIDATES if candidates is None else candidates
     model, cfg = load_trained(run_dir, "flownet")
     first = load_trained(align_dir, "align_flownet")[0] if align_dir else None
@@ -267,7 +270,7 @@ def validation_alignment(
         errs = []
         for i, vb in enumerate(val.batches(batch_size, shuffle=False, drop_last=False)):
             key = jax.random.fold_in(jax.random.PRNGKey(cfg["seed"] + 2), i)
-            jb = _jaxify(vb)
+            jb = device_arrays(vb)
             keys = jax.random.split(key, jb["obs"].shape[0])
             turned, _, _ = jax.vmap(
                 lambda k, o, gl, pv: augment_goal(
@@ -277,7 +280,7 @@ def validation_alignment(
             # The true angle, from the goal and its turned copy (index-matched by construction).
             true = jax.vmap(lambda a, b: fit_rigid(a, b, in_plane=True)[0])(jb["goal"], turned)
             true_deg = np.degrees(np.arctan2(np.asarray(true[:, 1, 0]), np.asarray(true[:, 0, 0])))
-            g1 = _graph_arrays({"graph": batch_graph(np.asarray(vb["obs"][:1]), val.edges)})
+            g1 = graph_arrays({"graph": batch_graph(np.asarray(vb["obs"][:1]), val.edges)})
             # RANSAC's keys: independent of the augmentation's.
             rkeys = jax.random.split(jax.random.fold_in(key, 1), len(keys))
             rot = np.asarray(align(g1, jb["obs"], turned, rkeys))
@@ -317,7 +320,7 @@ def choose_alignment(rows: list[dict]) -> dict:
     """The policy's alignment settings from `validation_alignment` rows: the most goals within
     2 deg, then the lowest median (ties to the first, cheaper, candidate)."""
     if not rows:
-        raise ValueError("no validation rows to choose the alignment from")
+        raise InputError("no validation rows to choose the alignment from")
     best = min(range(len(rows)), key=lambda i: (-rows[i]["within2_pct"], rows[i]["median_deg"], i))
     r = rows[best]
     where = "procedural folds" if r.get("source") == "procedural" else "the validation split"

@@ -36,6 +36,8 @@ from ffan_jax.align.ransac import RansacConfig, ransac_align
 from ffan_jax.data.goals import load_goal_set
 from ffan_jax.data.loader import batch_graph
 from ffan_jax.data.symmetry import canonical_relabel
+from ffan_jax.errors import InputError, MissingFileError
+from ffan_jax.geometry import rotate_xy
 
 __all__ = ["GoalPairs", "angle_error_deg", "goal_pair_metrics", "load_goal_pairs", "pick_epe_mm"]
 
@@ -87,12 +89,10 @@ def load_goal_pairs(goals_dir: str = "datasets/goals") -> GoalPairs:
 
 def _unrotate(goal, deg, t):
     """Undo the goal sets' rotation about the centre (of the unrotated goal) and translation."""
-    a = np.deg2rad(deg)
-    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     c = goal[:, :2].mean(0) - t  # the rotation keeps the centroid; the translation moves it
-    out = goal.copy()
-    out[:, :2] = (goal[:, :2] - t - c) @ rot + c  # row-wise R^T
-    return out
+    moved = goal.copy()
+    moved[:, :2] = goal[:, :2] - t
+    return rotate_xy(moved, -np.deg2rad(deg), c)
 
 
 def angle_error_deg(rotations, true_deg) -> np.ndarray:
@@ -196,6 +196,19 @@ def search_alignment_metrics(
     }
 
 
+def _align_dir(run_dir: str, choice: str | None) -> str | None:
+    """'none' / None, 'auto' (RUN_DIR's sibling align_flownet/ if present) or a directory,
+    which must exist."""
+    if choice in (None, "none"):
+        return None
+    if choice == "auto":
+        sibling = os.path.join(os.path.dirname(os.path.normpath(run_dir)), "align_flownet")
+        return sibling if os.path.isdir(sibling) else None
+    if not os.path.isdir(choice):
+        raise MissingFileError(f"align_flownet {choice}: no such directory")
+    return choice
+
+
 def goal_set_flow_error(
     run_dir: str,
     ks: list[int],
@@ -211,18 +224,21 @@ def goal_set_flow_error(
     row per K of Alg. 1 (`ffan flow-eval`); `search` adds the rotation search's alignment and
     `shape_rounds` > 0 the shape-refined alignment of each first pass asked for; the search
     puts its candidates by `search_place` (`PolicyConfig.search_place`). `align_dir`: an
-    align_flownet stage for the alignment's first pass (as a bundle that has one runs it);
-    the flow errors are always `run_dir`'s. `flow_average`: each pass of Alg. 1 averaged
+    align_flownet stage for the alignment's first pass (as a bundle that has one runs it), or
+    "auto" (`run_dir`'s sibling align_flownet/ when there is one), or "none" / None; the flow
+    errors are always `run_dir`'s. `flow_average`: each pass of Alg. 1 averaged
     over `FLOW_AVERAGES[flow_average]` (`PolicyConfig.flow_average`) for the flow errors and
     the flow's RANSAC."""
+    from ffan_jax.checkpoints import load_trained
     from ffan_jax.policy import FLOW_AVERAGES, flow_averaged, iterative_flow
-    from ffan_jax.train.trainer import flat_cloth_edges, load_trained
+    from ffan_jax.sim.folds import flat_cloth_edges
 
     if flow_average not in FLOW_AVERAGES:
-        raise ValueError(
+        raise InputError(
             f"unknown flow_average {flow_average!r}; choose from {tuple(FLOW_AVERAGES)}"
         )
 
+    align_dir = _align_dir(run_dir, align_dir)
     model, cfg = load_trained(run_dir, "flownet")
     first = load_trained(align_dir, "align_flownet")[0] if align_dir else None
     pairs = load_goal_pairs(goals_dir)

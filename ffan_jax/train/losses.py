@@ -5,6 +5,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ffan_jax.errors import InputError
+
 __all__ = ["flow_error_mm", "flow_loss", "pick_labels", "pick_loss_permutation_min", "weighted_bce"]
 
 
@@ -26,7 +28,7 @@ def flow_loss(pred, flow, pick_vertex, mask, pick_weight: float = 10.0, top_flow
     pred, flow (B, N, 3); pick_vertex (B, 2); mask (B,).
     """
     if not 0.0 <= top_flow <= 1.0:
-        raise ValueError(f"top_flow must be in [0, 1], got {top_flow}")
+        raise InputError(f"top_flow must be in [0, 1], got {top_flow}")
     picks = _pick_onehot(pick_vertex, pred.shape[1])  # (B, N)
     if top_flow > 0.0:
         mag = jnp.linalg.norm(flow, axis=-1)  # (B, N)

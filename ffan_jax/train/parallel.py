@@ -34,6 +34,8 @@ import optax
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from ffan_jax.errors import InputError
+
 __all__ = [
     "DIST_TIMEOUT_S",
     "data_mesh",
@@ -54,7 +56,7 @@ def data_mesh(batch_size: int) -> Mesh:
     """
     devices = jax.devices()
     if batch_size % len(devices):
-        raise ValueError(
+        raise InputError(
             f"batch_size {batch_size} does not split over {len(devices)} devices; use a "
             "multiple of the device count, or --scale-batch (see docs/scaling.md)"
         )
@@ -149,9 +151,9 @@ def init_distributed(
     """
     given = [coordinator, num_processes, process_id]
     if any(v is not None for v in given) and not all(v is not None for v in given):
-        raise ValueError("--coordinator, --num-processes and --process-id go together")
+        raise InputError("--coordinator, --num-processes and --process-id go together")
     if isinstance(timeout_s, bool) or not (isinstance(timeout_s, int) and timeout_s > 0):
-        raise ValueError(
+        raise InputError(
             f"the distributed timeout must be a positive whole number of seconds, got {timeout_s!r}"
         )
     # CPU processes need a collectives backend for cross-process all-reduce (GPUs use NCCL,

@@ -5,15 +5,17 @@ from __future__ import annotations
 import json
 import os
 
+from ffan_jax.errors import InputError, MissingFileError
+
 
 def _curve_rows(run_dir: str) -> list[dict]:
     path = os.path.join(run_dir, "metrics.jsonl")
     if not os.path.exists(path):
-        raise FileNotFoundError(f"no metrics.jsonl in {run_dir}")
+        raise MissingFileError(f"no metrics.jsonl in {run_dir}")
     rows = [json.loads(line) for line in open(path) if line.strip()]
     rows = [r for r in rows if r.get("kind") in ("train", "val")]  # "data" rows are not curves
     if not rows:
-        raise ValueError(f"{path} is empty")
+        raise InputError(f"{path} is empty")
     return rows
 
 
@@ -23,7 +25,7 @@ def compare_runs(run_dirs: list[str], out: str, key: str = "flow_error_mm") -> s
     for d in run_dirs:
         pts = [(r["step"], r[key]) for r in _curve_rows(d) if r["kind"] == "val" and key in r]
         if not pts:
-            raise ValueError(f"{d}: no validation rows with {key!r}")
+            raise InputError(f"{d}: no validation rows with {key!r}")
         curves.append((d, pts))
     import matplotlib
 
@@ -71,3 +73,25 @@ def plot_run(run_dir: str, out: str | None = None) -> str:
     fig.savefig(out, dpi=100)
     plt.close(fig)
     return out
+
+
+def plot_train(run_dirs: list[str], compare: str | None = None, out: str | None = None) -> list:
+    """`ffan plot-train`: with `compare`, one plot of each stage directory's validation
+    `compare` key at `out`; else RUN/curves.png and RUN/STAGE/curves.png of one run."""
+    from ffan_jax.checkpoints import STAGES
+
+    if compare:
+        if not out:
+            raise InputError("--compare needs --out PNG")
+        return [compare_runs(run_dirs, out, compare)]
+    if len(run_dirs) > 1:
+        raise InputError("several run directories need --compare KEY")
+    run_dir = run_dirs[0]
+    outs = [
+        plot_run(d)
+        for d in [run_dir, *(os.path.join(run_dir, s) for s in STAGES)]
+        if os.path.exists(os.path.join(d, "metrics.jsonl"))
+    ]
+    if not outs:
+        raise MissingFileError(f"no metrics.jsonl under {run_dir}")
+    return outs

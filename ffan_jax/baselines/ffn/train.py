@@ -1,8 +1,8 @@
 """Training of the FabricFlowNet baseline on the same fold dataset as FFAN.
 
 Each batch of point-cloud samples (obs, goal, pick vertices) becomes FFN's inputs inside the
-jitted step: both clouds are rendered to top-down depth images (`ffan_jax.sim.raster`), and the
-ground-truth pixel flow is each observed vertex's projected displacement (particle identity,
+jitted step: both clouds are rendered to top-down depth images (`ffan_jax.baselines.ffn.raster`),
+and the ground-truth pixel flow is each observed vertex's projected displacement (particle identity,
 as FFN), interpolated over the visible triangle at every cloth pixel.
 
 - FlowNet loss: masked end-point error (pixels) over the observation's cloth pixels. The
@@ -20,22 +20,31 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ffan_jax.models.ffn import flow_channels
-from ffan_jax.sim.raster import ImageCamera, grid_triangles, project, rasterize
+from ffan_jax.baselines.ffn.models import CELL, cell_centres, flow_channels, gaussian_image
+from ffan_jax.baselines.ffn.raster import (
+    ImageCamera,
+    camera_for,
+    cloth_spacing,
+    grid_triangles,
+    project,
+    rasterize,
+)
+from ffan_jax.checkpoints import Stage, one_model, pick_pair, register_stage
+from ffan_jax.data.procedural import procedural_config
+from ffan_jax.errors import InputError
+from ffan_jax.geometry import map_xy, rotation_2d
+from ffan_jax.train.batches import procedural_mix
 from ffan_jax.train.losses import pick_loss_permutation_min
 from ffan_jax.train.parallel import data_parallel_grads, make_sgd_step
+from ffan_jax.train.stages import StageContext, StageSteps, register_steps
 
 __all__ = [
-    "cell_centres",
     "ffn_images",
-    "gaussian_image",
     "make_ffn_flownet_fns",
     "make_ffn_picknet_fns",
     "masked_epe",
     "pick_cells",
 ]
-
-CELL = 4  # pixels per pick cell side (S/4 cells per side)
 
 
 def ffn_images(cam: ImageCamera, grid: int, spacing: float, obs, goal):
@@ -61,13 +70,6 @@ def masked_epe(pred, flow, obs_depth, mask):
     return jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
-def cell_centres(size: int) -> jax.Array:
-    """((S/4)^2, 3) pick-cell centres in pixels (u, v, 0), row-major like the logits."""
-    c = CELL * jnp.arange(size // CELL) + CELL / 2
-    v, u = jnp.meshgrid(c, c, indexing="ij")
-    return jnp.stack([u.ravel(), v.ravel(), jnp.zeros(u.size)], -1)
-
-
 def pick_cells(cam: ImageCamera, obs, pick_vertex):
     """Ground-truth pick cells: obs (B, N, 3), pick_vertex (B, 2) -> (B, 2) cell ids (-1 off)."""
     b = jnp.arange(obs.shape[0])[:, None]
@@ -77,27 +79,13 @@ def pick_cells(cam: ImageCamera, obs, pick_vertex):
     return jnp.where(pick_vertex >= 0, ij[..., 1] * n + ij[..., 0], -1)
 
 
-def gaussian_image(size: int, uv, sigma_px: float):
-    """(B, 2) pixel coords -> (B, S, S, 1) Gaussian at each, sigma in pixels."""
-    c = jnp.arange(size) + 0.5
-    d2 = (c[None, None, :] - uv[:, 0, None, None]) ** 2 + (
-        c[None, :, None] - uv[:, 1, None, None]
-    ) ** 2
-    return jnp.exp(-d2 / (2 * sigma_px**2))[..., None]
-
-
 def _scene_augment(key, obs, goal, max_angle_deg: float, max_translation: float):
     """The same random rotation about z (through the origin) and translation for both clouds."""
     k1, k2 = jax.random.split(key)
     th = jnp.deg2rad(jax.random.uniform(k1, (), minval=-max_angle_deg, maxval=max_angle_deg))
     t = jax.random.uniform(k2, (2,), minval=-max_translation, maxval=max_translation)
-    c, s = jnp.cos(th), jnp.sin(th)
-    rot = jnp.array([[c, -s], [s, c]])
-
-    def move(x):
-        return jnp.concatenate([x[:, :2] @ rot.T + t, x[:, 2:]], -1)
-
-    return move(obs), move(goal)
+    rot, origin = rotation_2d(th), jnp.zeros(2)
+    return map_xy(obs, rot, origin, t), map_xy(goal, rot, origin, t)
 
 
 def _batch_images(cam, grid, spacing, obs, goal, keys, aug: dict | None):
@@ -107,10 +95,6 @@ def _batch_images(cam, grid, spacing, obs, goal, keys, aug: dict | None):
         )(keys, obs, goal)
     d_obs, d_goal, flow = jax.vmap(lambda o, g: ffn_images(cam, grid, spacing, o, g))(obs, goal)
     return obs, d_obs, d_goal, flow
-
-
-def camera_for(cfg: dict) -> ImageCamera:
-    return ImageCamera(size=int(cfg["ffn_flownet"]["model"]["image_size"]))
 
 
 def make_ffn_flownet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, mesh=None, mix=None):
@@ -208,7 +192,35 @@ def make_ffn_picknet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, flo
     return step, evaluate
 
 
-def cloth_spacing(grid: int) -> float:
-    from ffan_jax.sim.cloth import ClothConfig
+# ---------------------------------------------------------------------------- the stages
+def _check_picknet(scfg: dict) -> None:
+    if scfg.get("procedural"):
+        raise InputError(
+            "ffn_picknet.procedural is not supported: procedural pick samples train FFAN's "
+            "PickNet (picknet.procedural) only"
+        )
 
-    return float(ClothConfig(grid=grid).spacing)
+
+def _flownet_steps(ctx: StageContext):
+    mix = None
+    if ctx.flat is not None:  # the same procedural folds as FFAN's, rasterised in the step
+        pcfg = procedural_config(ctx.cfg[ctx.stage]["procedural"].get("generator"))
+        mix = lambda b, k: procedural_mix(b, k, ctx.flat, ctx.grid, pcfg)  # noqa: E731
+    spacing = cloth_spacing(ctx.grid)
+    return make_ffn_flownet_fns(ctx.graphdef, ctx.tx, ctx.cfg, ctx.grid, spacing, ctx.mesh, mix)
+
+
+def _picknet_steps(ctx: StageContext):
+    flow_fn = None
+    if ctx.flownet is not None:
+        fgd, fparams = nnx.split(ctx.flownet)
+        h = camera_for(ctx.cfg).height
+        flow_fn = lambda do, dg: nnx.merge(fgd, fparams)(do, dg, h)  # noqa: E731
+    spacing = cloth_spacing(ctx.grid)
+    return make_ffn_picknet_fns(ctx.graphdef, ctx.tx, ctx.cfg, ctx.grid, spacing, flow_fn, ctx.mesh)
+
+
+register_stage(Stage("ffn_flownet", one_model("ffn_flownet", "ffn_flownet")))
+register_stage(Stage("ffn_picknet", pick_pair("ffn_", "ffn_picknet"), flow_stage="ffn_flownet"))
+register_steps("ffn_flownet", StageSteps(_flownet_steps))
+register_steps("ffn_picknet", StageSteps(_picknet_steps, check=_check_picknet))

@@ -3,8 +3,8 @@
 policy(params, obs, goal, graph, key) -> `ffan_jax.policy.Action`, the same signature as the
 FFAN policy, so `ffan eval --method ffn` runs it through the same evaluation code:
 
-1. render top-down depth images of the observed and goal cloth (`ffan_jax.sim.raster`, the
-   simulator's top camera model);
+1. render top-down depth images of the observed and goal cloth (`ffan_jax.baselines.ffn.raster`,
+   the simulator's top camera model);
 2. FlowNet: per-pixel 2D flow from the observation image to the goal image;
 3. PickNet1 on the flow (cloth pixels only): pick 1 = the argmax cell's centre, snapped to the
    nearest cloth pixel; PickNet2 on the flow plus a Gaussian at pick 1 gives pick 2 the same way;
@@ -14,23 +14,37 @@ FFAN policy, so `ffan eval --method ffn` runs it through the same evaluation cod
 FFN's single-arm rules apply as in FFAN: an arm moving less than `min_action` is dropped, and
 arm 2 is dropped when the picks are closer than `min_pick_separation`. There is no alignment:
 FFN has none, so `rotation` is the identity. `graph` is unused (kept for the shared signature).
+
+`load_ffn_policy` loads it from a checkpoint directory; it is registered as the method "ffn"
+of `ffan_jax.checkpoints.load_policy`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Callable
 
 import jax.numpy as jnp
 from flax import nnx
 
-from ffan_jax.models.ffn import flow_channels
-from ffan_jax.policy import Action, check_scene, make_action
-from ffan_jax.sim.raster import ImageCamera, deproject, grid_triangles, project, rasterize
-from ffan_jax.train.ffn import cell_centres, cloth_spacing, gaussian_image
+from ffan_jax.baselines.ffn.models import cell_centres, flow_channels, gaussian_image
+from ffan_jax.baselines.ffn.raster import (
+    ImageCamera,
+    camera_for,
+    cloth_spacing,
+    deproject,
+    grid_triangles,
+    project,
+    rasterize,
+)
+from ffan_jax.checkpoints import load_trained, register_method
+from ffan_jax.errors import InputError, MissingFileError
+from ffan_jax.geometry import check_clouds
+from ffan_jax.policy import Action, make_action
 
-__all__ = ["FFNPolicyConfig", "make_ffn_policy"]
+__all__ = ["FFNPolicyConfig", "load_ffn_policy", "make_ffn_policy"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,11 +66,11 @@ def make_ffn_policy(graphdefs: dict, cfg: FFNPolicyConfig = FFNPolicyConfig()) -
 
     def policy(params, obs, goal, graph, key) -> Action:
         del graph, key
-        check_scene(obs, goal)
+        check_clouds(3, obs=obs, goal=goal)
         n = obs.shape[0]
         grid = math.isqrt(n)
         if grid * grid != n:
-            raise ValueError(f"FFN renders a square cloth mesh; N={n} is not a square")
+            raise InputError(f"FFN renders a square cloth mesh; N={n} is not a square")
         tri, spacing = grid_triangles(grid), cloth_spacing(grid)
         obs = obs.astype(jnp.float32)
         goal = goal.astype(jnp.float32)
@@ -95,3 +109,39 @@ def make_ffn_policy(graphdefs: dict, cfg: FFNPolicyConfig = FFNPolicyConfig()) -
         return make_action(pick, place, verts, arms, flow3, jnp.eye(3), jnp.zeros(3), jnp.int32(n))
 
     return policy
+
+
+def load_ffn_policy(ckpt_dir: str, method: str = "ffn", **overrides):
+    """The FFN baseline from CKPT/{ffn_flownet,ffn_picknet}, as (policy, params, info) like
+    `ffan_jax.checkpoints.load_policy`; FFAN-only overrides are ignored."""
+    if not os.path.isdir(os.path.join(ckpt_dir, "ffn_flownet")):
+        raise MissingFileError(
+            f"{ckpt_dir} holds no FFN checkpoint (missing ffn_flownet/); FFN checkpoints come "
+            "from `ffan train --config ffn` (`make train-ffn`)"
+        )
+    flownet, fcfg = load_trained(os.path.join(ckpt_dir, "ffn_flownet"), "ffn_flownet")
+    picknets, pcfg = load_trained(os.path.join(ckpt_dir, "ffn_picknet"), "ffn_picknet")
+    if pcfg.get("ffn_flownet", {}).get("model") != fcfg["ffn_flownet"]["model"]:
+        raise InputError(f"{ckpt_dir}: the FFN PickNet was trained with a different FlowNet config")
+    keep = {k: overrides[k] for k in ("min_action", "min_pick_separation") if k in overrides}
+    cfg = FFNPolicyConfig(
+        camera=camera_for(fcfg),
+        gaussian_sigma_px=pcfg["ffn_picknet"]["gaussian_sigma_px"],
+        **keep,
+    )
+    fgd, fparams = nnx.split(flownet)
+    pgd, pparams = nnx.split(picknets)
+    policy = make_ffn_policy({"flownet": fgd, "picknet": pgd}, cfg)
+    info = {
+        "ckpt": ckpt_dir,
+        "method": method,
+        "policy": dataclasses.asdict(cfg),
+        "flownet_config": fcfg["ffn_flownet"]["model"],
+        "picknet_config": pcfg["ffn_picknet"]["model"],
+        "grid": fcfg["data"]["grid"],
+    }
+    return policy, {"flownet": fparams, "picknet": pparams}, info
+
+
+# ffn: the FabricFlowNet baseline on depth images (its own checkpoint).
+register_method("ffn", load_ffn_policy)

@@ -21,13 +21,15 @@ stopped and a longer sweep of the same seed reuses a shorter one's whole tasks.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import time
 
 import numpy as np
 
-__all__ = ["stability_sweep", "sweep_action", "sweep_key"]
+from ffan_jax.errors import InputError
+from ffan_jax.sim.pool import SimPool
+
+__all__ = ["run_sweep", "stability_sweep", "sweep_action", "sweep_key", "sweep_shard_dir"]
 
 
 def _uniform_action(rng, pos, workspace):
@@ -122,7 +124,7 @@ def sweep_action(
     settings, and that action: (state, pick, place, kind, from_step). It reruns the actions
     before it in its task (at most CHUNK - 1), so it takes seconds, not the whole sweep."""
     if isinstance(index, bool) or not isinstance(index, int | np.integer) or index < 0:
-        raise ValueError(f"index must be an integer >= 0, got {index!r}")
+        raise InputError(f"index must be an integer >= 0, got {index!r}")
     task = (
         grid,
         seed * 100_000 + index // CHUNK,
@@ -180,6 +182,19 @@ def sweep_key(
     }
 
 
+def sweep_shard_dir(shards: str | None, *, grid: int, seed: int, sim_overrides=None):
+    """`ffan sim-sweep --shards`: "cache" -> FFAN_HOME/sweeps/sweep-HASH of the sweep's key,
+    "none" (or None) -> None (nothing kept), anything else -> that directory."""
+    from ffan_jax.cache import config_hash, ffan_home
+
+    if shards in (None, "none"):
+        return None
+    if shards == "cache":
+        key = sweep_key(grid=grid, seed=seed, sim_overrides=sim_overrides)
+        return os.path.join(ffan_home(), "sweeps", f"sweep-{config_hash(key)}")
+    return shards
+
+
 def _open_shards(shard_dir: str, key: dict) -> None:
     """Create shard_dir with the sweep's key, or refuse one made for another sweep."""
     from ffan_jax.cache import config_hash, differing_keys
@@ -191,12 +206,12 @@ def _open_shards(shard_dir: str, key: dict) -> None:
             with open(path) as f:
                 have = json.load(f)
         except ValueError as e:
-            raise ValueError(
+            raise InputError(
                 f"{path} is not a sweep's key ({e}); delete {shard_dir} to start the sweep over"
             ) from None
         if have != key:
             diff = differing_keys(have, key) if isinstance(have, dict) else ["(not a dict)"]
-            raise ValueError(
+            raise InputError(
                 f"{shard_dir} holds a sweep with other settings (hash {config_hash(have)}, this "
                 f"sweep's {config_hash(key)}; they differ in {diff}); give another shard "
                 "directory or delete it"
@@ -244,11 +259,11 @@ def stability_sweep(
     directory made for another sweep (`sweep_key`) is refused, naming both hashes.
     """
     if actions < 1:
-        raise ValueError(f"actions must be >= 1, got {actions}")
+        raise InputError(f"actions must be >= 1, got {actions}")
     sizes = [min(CHUNK, actions - k) for k in range(0, actions, CHUNK)]
     overrides = dict(sim_overrides or {})
     if "grid" in overrides:
-        raise ValueError("sim_overrides: the grid is the sweep's own argument")
+        raise InputError("sim_overrides: the grid is the sweep's own argument")
     tasks = [
         (grid, seed * 100_000 + i, n, actions_per_episode, overrides) for i, n in enumerate(sizes)
     ]
@@ -276,13 +291,9 @@ def stability_sweep(
             progress(len(rows))
 
     workers = max(1, min(workers, len(todo)))
-    if workers == 1:
-        for i in todo:
-            done(i, _run_chunk(tasks[i]))
-    else:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for i, rows in pool.imap_unordered(_indexed_chunk, [(i, tasks[i]) for i in todo]):
-                done(i, rows)
+    with SimPool(workers) as pool:
+        for i, rows in pool.imap_unordered(_indexed_chunk, [(i, tasks[i]) for i in todo]):
+            done(i, rows)
     rows = [r for p in parts for r in p]
     statuses = [r["status"] for r in rows]
     return {
@@ -312,3 +323,41 @@ def stability_sweep(
         "invalid_reasons": sorted({r["reason"] for r in rows if r["status"] == "invalid"}),
         "rows": rows,
     }
+
+
+def run_sweep(
+    actions: int,
+    *,
+    grid: int = 25,
+    seed: int = 0,
+    workers: int = 1,
+    sim_overrides: dict | None = None,
+    shards: str | None = "cache",
+    out: str | None = None,
+) -> dict:
+    """`ffan sim-sweep`: `stability_sweep` with a progress bar, its task shards where
+    `sweep_shard_dir` puts them (so that a rerun resumes), and the result written to `out`."""
+    import sys
+
+    from tqdm import tqdm
+
+    if actions < 1:
+        raise InputError(f"--actions must be >= 1, got {actions}")
+    shard_dir = sweep_shard_dir(shards, grid=grid, seed=seed, sim_overrides=sim_overrides)
+    if shard_dir is not None:
+        print(f"sim-sweep: task shards in {shard_dir} (rerun to resume)", file=sys.stderr)
+    with tqdm(total=actions, desc="sim-sweep", unit="action", file=sys.stderr) as bar:
+        res = stability_sweep(
+            actions,
+            grid=grid,
+            seed=seed,
+            workers=workers,
+            progress=bar.update,
+            sim_overrides=sim_overrides,
+            shard_dir=shard_dir,
+        )
+    if out:
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+        with open(out, "w") as f:
+            json.dump(res, f, indent=1)
+    return res

@@ -1,6 +1,6 @@
 """The FabricFlowNet (FFN) baseline's networks (Flax NNX, NHWC images).
 
-FFN (Weng et al., CoRL 2021; facts.md section 1) works on top-down depth images:
+FFN (Weng et al., CoRL 2021) works on top-down depth images:
 
 - `FFNFlowNet`: FlowNetS-style encoder-decoder on (observation depth, goal depth) -> per-pixel
   2D flow in pixels, (B, S, S, 2) with channel 0 along image columns (u) and 1 along rows (v).
@@ -21,7 +21,18 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-__all__ = ["FFNFlowNet", "FFNPickNet", "depth_channels", "flow_channels"]
+from ffan_jax.errors import InputError
+from ffan_jax.models import register_model
+
+__all__ = [
+    "CELL",
+    "FFNFlowNet",
+    "FFNPickNet",
+    "cell_centres",
+    "depth_channels",
+    "flow_channels",
+    "gaussian_image",
+]
 
 FILTERS = (8, 16, 32, 64, 128)
 
@@ -65,7 +76,7 @@ class FFNFlowNet(nnx.Module):
         """obs_depth, goal_depth (B, S, S) metres (background 0) -> flow (B, S, S, 2) pixels."""
         s = obs_depth.shape[1]
         if s % 32 or obs_depth.shape[1:] != (s, s) or goal_depth.shape != obs_depth.shape:
-            raise ValueError(
+            raise InputError(
                 f"FFN FlowNet needs square (B, S, S) depth pairs with S divisible by 32, got "
                 f"{obs_depth.shape} and {goal_depth.shape}"
             )
@@ -100,7 +111,7 @@ class FFNPickNet(nnx.Module):
     def logits(self, x: jax.Array) -> jax.Array:
         """x (B, S, S, C_in) -> pick logits (B, S/4 * S/4), cells in row-major order."""
         if x.shape[-1] != self.in_channels:
-            raise ValueError(f"expected {self.in_channels} input channels, got {x.shape[-1]}")
+            raise InputError(f"expected {self.in_channels} input channels, got {x.shape[-1]}")
         for c in self.convs:
             x = jax.nn.relu(c(x))
         out = self.head(x)[..., 0]  # (B, S/4, S/4)
@@ -108,3 +119,50 @@ class FFNPickNet(nnx.Module):
 
     def __call__(self, x):
         return jax.nn.sigmoid(self.logits(x))
+
+
+CELL = 4  # pixels per pick cell side (S/4 cells per side)
+
+
+def cell_centres(size: int) -> jax.Array:
+    """((S/4)^2, 3) pick-cell centres in pixels (u, v, 0), row-major like the logits."""
+    c = CELL * jnp.arange(size // CELL) + CELL / 2
+    v, u = jnp.meshgrid(c, c, indexing="ij")
+    return jnp.stack([u.ravel(), v.ravel(), jnp.zeros(u.size)], -1)
+
+
+def gaussian_image(size: int, uv, sigma_px: float):
+    """(B, 2) pixel coords -> (B, S, S, 1) Gaussian at each, sigma in pixels."""
+    c = jnp.arange(size) + 0.5
+    d2 = (c[None, None, :] - uv[:, 0, None, None]) ** 2 + (
+        c[None, :, None] - uv[:, 1, None, None]
+    ) ** 2
+    return jnp.exp(-d2 / (2 * sigma_px**2))[..., None]
+
+
+def _checked(name: str, cfg: dict) -> int:
+    unknown = set(cfg) - {"image_size", "width"}
+    if unknown:
+        raise InputError(f"unknown model config fields {sorted(unknown)} for {name!r}")
+    size = int(cfg.get("image_size", 64))
+    if size % 32:
+        raise InputError(f"{name}: image_size must be a multiple of 32, got {size}")
+    return size
+
+
+def _flownet(cfg: dict, rngs: nnx.Rngs) -> FFNFlowNet:
+    _checked("ffn_flownet", cfg)
+    return FFNFlowNet(rngs=rngs)
+
+
+def _picknet(name: str, in_channels: int):
+    def build(cfg: dict, rngs: nnx.Rngs) -> FFNPickNet:
+        _checked(name, cfg)
+        return FFNPickNet(in_channels=in_channels, width=int(cfg.get("width", 32)), rngs=rngs)
+
+    return build
+
+
+register_model("ffn_flownet", _flownet)
+register_model("ffn_picknet1", _picknet("ffn_picknet1", 2))
+register_model("ffn_picknet2", _picknet("ffn_picknet2", 3))

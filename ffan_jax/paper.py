@@ -15,7 +15,10 @@ import sys
 
 import numpy as np
 
-from ffan_jax.eval.closed_loop import draw_cloth, evaluate, write_results
+import ffan_jax.baselines.ffn  # noqa: F401  (registers the FFN baseline's method)
+from ffan_jax.errors import InputError, MissingFileError
+from ffan_jax.eval.closed_loop import evaluate
+from ffan_jax.eval.report import draw_cloth, write_results
 
 __all__ = ["EXPERIMENTS", "run_experiment"]
 
@@ -374,16 +377,16 @@ def run_experiment(
 ) -> dict:
     """Run one experiment of `cfg` (experiments/paper.py); returns {"text", "table", "figure"}."""
     if name not in EXPERIMENTS:
-        raise ValueError(f"unknown experiment {name!r}; choose from {list(EXPERIMENTS)} or all")
+        raise InputError(f"unknown experiment {name!r}; choose from {list(EXPERIMENTS)} or all")
     spec = cfg["experiments"][name]
     keys = {"ckpt", "ffn_ckpt"} | {
         CKPT_KEYS[m] for _, m, _ in spec.get("runs", ()) if m in CKPT_KEYS
     }
     for key in sorted(keys):
         if key not in cfg:
-            raise ValueError(f"the paper config has no {key!r}, which {name} needs")
+            raise InputError(f"the paper config has no {key!r}, which {name} needs")
         if not os.path.isdir(cfg[key]):
-            raise FileNotFoundError(f"checkpoint directory {cfg[key]} ({key}) not found")
+            raise MissingFileError(f"checkpoint directory {cfg[key]} ({key}) not found")
     os.makedirs(out, exist_ok=True)
     runs = _Runs(cfg, out, workers=workers, limit=limit, fresh=fresh, progress=progress)
     png = os.path.join(out, f"{name}.png")

@@ -1,7 +1,8 @@
 """`ffan bench ffn`: the FFN baseline's rendering and train-step cost.
 
-- **render**: the JAX rasteriser (`ffan_jax.sim.raster`) against its reference, MuJoCo's depth
-  camera (`ClothSim.render_depth`), on a folded 25 x 25 cloth, timed in the same run. Reports
+- **render**: the JAX rasteriser (`ffan_jax.baselines.ffn.raster`) against its reference,
+  MuJoCo's depth camera (`ClothSim.render_depth`), on a folded 25 x 25 cloth, timed in the same
+  run. Reports
   the median ms of each, their ratio, and the agreement of the two images (cloth-mask IoU and
   the median depth difference on pixels both call cloth).
 - **train_step**: one FFN FlowNet train step (forward, backward, Adam) at batch 32, by image
@@ -34,9 +35,9 @@ def bench_ffn(sizes=(64, 200), train_sizes=(64, 96, 128), repeats: int = 10) -> 
     import optax
     from flax import nnx
 
+    from ffan_jax.baselines.ffn.raster import ImageCamera, grid_triangles, rasterize
     from ffan_jax.models import create_model
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
-    from ffan_jax.sim.raster import ImageCamera, grid_triangles, rasterize
 
     sim = ClothSim(ClothConfig(grid=25))
     sim.reset()

@@ -4,9 +4,11 @@ FFN sees the cloth through a depth camera straight above it. MuJoCo's renderer
 (`ClothSim.render_depth`) is that camera, but it runs on OpenGL outside JAX. The FFN models are
 trained on images made from point clouds inside the jitted train step, after augmentation, and
 need dense ground-truth flow that agrees with the pixels. So this module rasterises the mesh
-triangles with the same pinhole model (`ffan_jax.sim.cloth.Camera.top_down`) and a z-buffer,
-and interpolates any per-vertex attribute (the flow) over the visible triangle.
-`tests/test_ffn.py` checks it against MuJoCo's depth camera.
+triangles with the simulator's pinhole model (`ffan_jax.sim.cloth.Camera.top_down`, whose
+intrinsics `ImageCamera` reads) and a z-buffer, and interpolates any per-vertex attribute (the
+flow) over the visible triangle. `project` and `deproject` are `Camera.project` and
+`Camera.deproject` for that top-down pose, in JAX (jit-safe, float32), with the same operations.
+`tests/test_ffn.py` checks the images against MuJoCo's depth camera.
 
 Conventions follow `Camera`: pixel (row, col) has its centre at (u, v) = (col + 0.5, row + 0.5);
 row 0 is the +y edge; depth is camera height minus z; background depth is 0.
@@ -25,8 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ffan_jax.errors import InputError, InputTypeError
+from ffan_jax.sim.cloth import Camera, ClothConfig
+
 __all__ = [
     "ImageCamera",
+    "camera_for",
+    "cloth_spacing",
     "deproject",
     "grid_triangles",
     "project",
@@ -35,29 +42,53 @@ __all__ = [
 ]
 
 
+_CLOTH = ClothConfig()
+
+
 @dataclasses.dataclass(frozen=True)
 class ImageCamera:
-    """The top camera's pinhole model at one image size (hashable: a static jit argument)."""
+    """The simulator's top camera (`Camera.top_down`) at one image size, as a hashable value (a
+    static jit argument). The defaults are the simulator's (`ClothConfig`); `for_cloth` takes
+    another cloth config's."""
 
     size: int = 64
-    height: float = 0.65  # m above the table
-    fovy_deg: float = 45.0
+    height: float = _CLOTH.camera_height  # m above the table
+    fovy_deg: float = _CLOTH.camera_fovy
     # MuJoCo draws the flex surface inflated by its contact radius (ClothConfig.radius), so its
     # depth camera sees the cloth this much nearer than the mid-surface; images here match it.
-    radius: float = 0.002
+    radius: float = _CLOTH.radius
 
     def __post_init__(self):
         if self.size < 8:
-            raise ValueError(f"image size must be >= 8 px, got {self.size}")
+            raise InputError(f"image size must be >= 8 px, got {self.size}")
+
+    @classmethod
+    def for_cloth(cls, cloth: ClothConfig, size: int) -> ImageCamera:
+        return cls(size, cloth.camera_height, cloth.camera_fovy, cloth.radius)
+
+    @property
+    def camera(self) -> Camera:
+        """The simulator's pinhole model of this camera."""
+        return Camera.top_down(self.height, self.fovy_deg, self.size)
 
     @property
     def focal(self) -> float:
-        return 0.5 * self.size / math.tan(math.radians(self.fovy_deg) / 2)
+        return float(self.camera.K[0, 0])
 
     @property
     def pixel_size(self) -> float:
         """Metres per pixel on the table plane."""
-        return self.height / self.focal
+        return self.camera.pixel_size_at_table
+
+
+def camera_for(cfg: dict) -> ImageCamera:
+    """The camera of an FFN run's config (its FlowNet's image size)."""
+    return ImageCamera(size=int(cfg["ffn_flownet"]["model"]["image_size"]))
+
+
+def cloth_spacing(grid: int) -> float:
+    """The simulator's mesh spacing (m) of a grid x grid cloth."""
+    return float(ClothConfig(grid=grid).spacing)
 
 
 def grid_triangles(grid: int) -> np.ndarray:
@@ -106,12 +137,12 @@ def rasterize(
     (0 off the cloth). points (N, 3); triangles (T, 3) static; spacing the mesh spacing (m).
     """
     if jnp.ndim(points) != 2 or jnp.shape(points)[-1] != 3:
-        raise ValueError(f"points must be (N, 3), got {jnp.shape(points)}")
+        raise InputError(f"points must be (N, 3), got {jnp.shape(points)}")
     if not jnp.issubdtype(jnp.result_type(points), jnp.floating):
-        raise TypeError(f"points must be floating point, got {jnp.result_type(points)}")
+        raise InputTypeError(f"points must be floating point, got {jnp.result_type(points)}")
     triangles = np.asarray(triangles)
     if triangles.size and (triangles.min() < 0 or triangles.max() >= jnp.shape(points)[0]):
-        raise ValueError(f"triangles index outside the {jnp.shape(points)[0]} points")
+        raise InputError(f"triangles index outside the {jnp.shape(points)[0]} points")
     s = cam.size
     w = _window(cam, spacing)
     uv, depth = project(cam, points)  # (N, 2), (N,)
