@@ -5,15 +5,22 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: bench-procedural bench-ffn paper train-ffn train-ffn-procedural ablation-aligned-flow sim-sweep sim-sweep-legacy setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard clean
+.PHONY: constraints bench-procedural bench-ffn paper train-ffn train-ffn-procedural ablation-aligned-flow sim-sweep sim-sweep-legacy setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard clean
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+# pyproject.toml gives lower bounds; constraints.txt pins the tested versions of everything.
+$(STAMP): pyproject.toml constraints.txt
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev]' -c constraints.txt
 	touch $(STAMP)
+
+# Re-pin constraints.txt to the environment in .venv (after a deliberate upgrade there).
+constraints: setup
+	(echo "# The tested environment: every package \`make setup\` installs, at the version the tests"; \
+	 echo "# passed with (pip install -c constraints.txt). Regenerate with \`make constraints\`."; \
+	 $(BIN)/pip list --format=freeze --exclude-editable | grep -v '^pip==\|^setuptools==\|^wheel==') > constraints.txt
 
 # The default (fast) suite and ruff. pytest exit code 5 (no tests collected) fails the target.
 # TEST_WORKERS pytest-xdist processes (a test file's tests share one), which share one XLA
@@ -21,14 +28,17 @@ $(STAMP): pyproject.toml
 TEST_WORKERS ?= 2
 test: setup
 	$(BIN)/ruff check ffan_jax tests
+	$(BIN)/lint-imports --no-cache >/dev/null || $(BIN)/lint-imports --no-cache
 	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-slow: setup
 	$(BIN)/pytest -q -m slow -n $(TEST_WORKERS) --dist loadfile
 
+# ruff, and the package's import layers (pyproject's [tool.importlinter], docs/architecture.md).
 lint: setup
 	$(BIN)/ruff check ffan_jax tests
 	$(BIN)/ruff format --check ffan_jax tests
+	$(BIN)/lint-imports --no-cache
 
 bench-sim: setup
 	$(BIN)/ffan bench sim --json

@@ -17,7 +17,6 @@ The run lives in `$FFAN_HOME/runs/default-HASH` (linked from `runs/default`), so
 checkout loses neither the data nor the run, and `make train` resumes both.
 """
 
-
 # transformer: "cross" (one cross-attention, the benchmark peer's architecture) or "dcp" (DCP's
 # Transformer: self-attention on each cloud, then cross-attention).
 # edge_features: each GAT layer also sees its mesh edges' relative positions (docs/models.md,

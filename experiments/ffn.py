@@ -1,6 +1,6 @@
 """The FabricFlowNet baseline: FFN's FlowNet then PickNet, on the same fold data as FFAN.
 
-facts.md section 1 gives FFN's recipe: FlowNetS filters [8, 16, 32, 64, 128], Adam at 1e-3,
+FFN's published recipe (docs/ffn.md): FlowNetS filters [8, 16, 32, 64, 128], Adam at 1e-3,
 batch 32, +-5 deg / +-5 px scene augmentation, PickNet on predicted flow with the
 permutation-min BCE. Differences, for CPU time: 64 x 64 images (8.4 mm/px; FFN 200 px at
 2.7 mm/px) and a few thousand steps, not 300 epochs.

@@ -8,15 +8,18 @@ exist when it starts; the data event at the top of each stage's metrics.jsonl re
 `make train-sim-only` runs it.
 """
 
+from ffan_jax.data.generate import DataConfig
+
 
 def get_config() -> dict:
+    made = DataConfig()  # `make data` makes datasets/folds with the generator's defaults
     return {
         "name": "sim_only",
         "seed": 0,
         "data": {
             "dir": "datasets/folds",
-            "grid": 25,
-            "episodes": {"train": 2500, "val": 125, "test": 125},
+            "grid": made.grid,
+            "episodes": dict(made.episodes),
         },
         "flownet": {
             "model": {"width": 64, "heads": 4, "query_block": 125, "transformer": "cross"},

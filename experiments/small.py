@@ -16,8 +16,7 @@ def _default_config() -> dict:
 def get_config() -> dict:
     cfg = _default_config()
     cfg["name"] = "small"
-    cfg["data"].update(dir="datasets/folds-small",
-                       episodes={"train": 240, "val": 24, "test": 0})
+    cfg["data"].update(dir="datasets/folds-small", episodes={"train": 240, "val": 24, "test": 0})
     cfg["flownet"].update(steps=3000, eval_every=250, ckpt_every=500)
     cfg["picknet"].update(steps=2000, eval_every=250, ckpt_every=500)
     return cfg

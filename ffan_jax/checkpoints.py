@@ -41,6 +41,7 @@ __all__ = [
     "build_stage",
     "bundled_policy",
     "flow_stages",
+    "load_flow_and_picks",
     "load_policy",
     "load_trained",
     "manager",
@@ -300,16 +301,25 @@ def load_policy(ckpt_dir: str, method: str = "ffan", **overrides):
     return METHODS[method](ckpt_dir, method, **overrides)
 
 
+def load_flow_and_picks(ckpt_dir: str, pick_stage: str):
+    """(flownet, its config, picknets, their config) of a bundle's PickNet stage and the
+    FlowNet stage it reads (`Stage.flow_stage`), refused when the PickNet was trained on another
+    FlowNet config."""
+    flow_stage = stage_info(pick_stage).flow_stage
+    flownet, fcfg = load_trained(os.path.join(ckpt_dir, flow_stage), flow_stage)
+    picknets, pcfg = load_trained(os.path.join(ckpt_dir, pick_stage), pick_stage)
+    if pcfg.get(flow_stage, {}).get("model") != fcfg[flow_stage]["model"]:
+        raise InputError(
+            f"{ckpt_dir}: the {pick_stage} was trained with a different {flow_stage} config "
+            f"({pcfg.get(flow_stage, {}).get('model')} vs {fcfg[flow_stage]['model']})"
+        )
+    return flownet, fcfg, picknets, pcfg
+
+
 def _load_ffan(ckpt_dir: str, method: str, **overrides):
     """FFAN from CKPT/{flownet,picknet} (and CKPT/align_flownet, the alignment's FlowNet, when
     the bundle has one), with the settings of CKPT/policy.json under explicit overrides."""
-    flownet, fcfg = load_trained(os.path.join(ckpt_dir, "flownet"), "flownet")
-    picknets, pcfg = load_trained(os.path.join(ckpt_dir, "picknet"), "picknet")
-    if pcfg.get("flownet", {}).get("model") != fcfg["flownet"]["model"]:
-        raise InputError(
-            f"{ckpt_dir}: the PickNet was trained with a different FlowNet config "
-            f"({pcfg.get('flownet', {}).get('model')} vs {fcfg['flownet']['model']})"
-        )
+    flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, "picknet")
     # A checkpoint may carry the policy settings validated for it (e.g. K, chosen on the
     # validation flow error as the paper does); explicit overrides win.
     overrides = {**bundled_policy(ckpt_dir), **overrides}

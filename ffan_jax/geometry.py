@@ -1,6 +1,7 @@
 """Geometry of the square cloth grid and its point clouds: the bottom layer of the package.
 
-Everything here is a pure function of arrays, with no imports from the rest of `ffan_jax`:
+Everything here is a pure function of arrays; of the rest of `ffan_jax` it imports only
+`errors`:
 
 - the vertex grid: `grid_symmetries` (the 8 relabelings of the index square), `corner_ij`,
   `corner_ids` and `inner_corner_ids`;

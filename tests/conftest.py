@@ -40,7 +40,8 @@ def sim25():
 @pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory):
     """A 10 x 10 fold dataset (6 + 2 episodes of 1-2 actions), made once per session."""
-    from ffan_jax.data.generate import ActionConfig, DataConfig, generate
+    from ffan_jax.data.actions import ActionConfig
+    from ffan_jax.data.generate import DataConfig, generate
 
     d = str(tmp_path_factory.mktemp("tds"))
     generate(

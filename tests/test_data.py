@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ffan_jax.data.generate import ActionConfig, DataConfig, generate, sample_action
+from ffan_jax.data.actions import ActionConfig, sample_action
+from ffan_jax.data.generate import DataConfig, generate
 from ffan_jax.data.loader import augment_goal, batch_graph, load_split
 from ffan_jax.data.shards import ShardError, read_shard, write_shard
 from ffan_jax.data.symmetry import canonical_relabel
@@ -71,7 +72,8 @@ def test_rerun_skips_finished_shards(small_dataset):
 def test_killed_mid_shard_resumes_clean(small_dataset, tmp_path):
     d = str(tmp_path / "killed")
     code = (
-        "from ffan_jax.data.generate import ActionConfig, DataConfig, generate; "
+        "from ffan_jax.data.actions import ActionConfig; "
+        "from ffan_jax.data.generate import DataConfig, generate; "
         f"generate(DataConfig.from_json({SMALL.to_json()!r}), {d!r}, workers=1)"
     )
     proc = subprocess.Popen([sys.executable, "-c", code])

@@ -37,7 +37,8 @@ import time
 import mujoco
 import numpy as np
 
-from ffan_jax.data.generate import DataConfig, sample_action
+from ffan_jax.data.actions import sample_action
+from ffan_jax.data.generate import DataConfig
 from ffan_jax.sim.bench import time_half_fold
 from ffan_jax.sim.cloth import (
     LEGACY_OVERRIDES,

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ffan_jax.data.generate import DataConfig, sample_action
+from ffan_jax.data.actions import sample_action
+from ffan_jax.data.generate import DataConfig
 from ffan_jax.sim.cloth import (
     LEGACY_OVERRIDES,
     STABILITY_OVERRIDES,

@@ -1,5 +1,6 @@
 """Rigid alignment: a vmappable, jit-compiled RANSAC on flow correspondences, and an in-plane
-shape registration without correspondences that refines it (`shape`)."""
+shape registration without correspondences that refines it (`shape`), and the RANSAC benchmark
+against Open3D (`bench`). The rigid fits themselves are `ffan_jax.geometry`'s."""
 
 from ffan_jax.align.ransac import (
     RansacConfig,

@@ -1,6 +1,6 @@
 """`ffan bench ransac`: RANSAC speed and accuracy against Open3D and the compute limit.
 
-The scene (facts.md section 3): a 0.3 m cloth grid with wrinkles, a random rotation about z
+The scene (docs/alignment.md, "RANSAC"): a 0.3 m cloth grid with wrinkles, a random rotation about z
 plus a translation, 2 mm flow noise and 40% outlier correspondences (half wrong matches, half
 random displacements). Each row reports the median wall time of the jitted call over repeats,
 the rotation error (deg) and the translation error (mm), and alongside, measured in the same

@@ -5,7 +5,7 @@ points, fits the rigid motion taking them to p + f in closed form, and counts th
 ||R p + t - (p + f)|| < eps. The best hypothesis is refit on its inliers (Kabsch by SVD, or its
 planar form) and its inliers recounted, `refit_iters` times.
 
-How it stays fast on a CPU (facts.md section 3):
+How it stays fast on a CPU (docs/alignment.md, "RANSAC"):
 - Hypotheses are fitted in closed form (a triangle frame, or a 2D cross-covariance angle), not
   by a batched 3x3 SVD, which XLA sends to LAPACK one matrix at a time.
 - The residual and the compare are one fused XLA loop per chunk of hypotheses (`lax.map` over

@@ -10,7 +10,9 @@ from ffan_jax.cli.common import add_sim_args, sim_overrides
 
 
 def _data(args) -> None:
-    from ffan_jax.data.make import check_dataset, experiment_dataset, generate_dataset
+    from ffan_jax.data.cache import experiment_dataset
+    from ffan_jax.data.generate import generate
+    from ffan_jax.data.validate import check_dataset
 
     if args.config:  # the experiment's dataset, in the cache when its data.dir is "cache"
         from ffan_jax.config import load_config
@@ -33,13 +35,14 @@ def _data(args) -> None:
     if args.action == "validate":
         print(json.dumps(check_dataset(out), indent=1))
         return
-    totals = generate_dataset(
+    totals = generate(
         cfg,
         out,
-        splits=args.splits.split(","),
+        splits=tuple(args.splits.split(",")),
         shard_index=args.shard_index,
         num_shards=args.num_shards,
         workers=args.workers,
+        progress=True,
     )
     print(json.dumps(totals))
 

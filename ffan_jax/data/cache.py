@@ -15,13 +15,15 @@ import dataclasses
 import os
 
 from ffan_jax.cache import CACHE, config_hash, ffan_home
-from ffan_jax.data.generate import ActionConfig, DataConfig, simulator_record
+from ffan_jax.data.actions import ActionConfig
+from ffan_jax.data.generate import DataConfig, simulator_record
 from ffan_jax.errors import InputError, MissingFileError
 
 __all__ = [
     "data_config",
     "dataset_dir",
     "dataset_key",
+    "experiment_dataset",
     "locate_data_dir",
     "resolve_data_dir",
     "run_dir",
@@ -108,3 +110,10 @@ def run_dir(cfg: dict) -> str:
     if body.get("data", {}).get("dir") == CACHE:
         body["data"] = dict(body["data"], dir=f"{CACHE}:folds-{dataset_key(body['data'])}")
     return os.path.join(ffan_home(), "runs", f"{cfg['name']}-{config_hash(body)}")
+
+
+def experiment_dataset(cfg: dict) -> tuple[DataConfig, str]:
+    """(DataConfig, directory) of an experiment config's dataset (in the cache when its
+    data.dir is "cache")."""
+    cfg = resolve_data_dir(cfg)
+    return data_config(cfg["data"]), cfg["data"]["dir"]

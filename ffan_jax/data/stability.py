@@ -48,7 +48,7 @@ def _run_chunk(args, stop_before: int | None = None):
     """Run one task's actions; returns its rows. With stop_before=i, stops before action i
     and returns (state before it, pick, place, kind, from_step) instead, to replay it."""
     grid, seed, count, per_episode, overrides = args
-    from ffan_jax.data.generate import ActionConfig, sample_action
+    from ffan_jax.data.actions import ActionConfig, sample_action
     from ffan_jax.sim.cloth import ClothConfig, ClothSim, SimulationDiverged
 
     sim = ClothSim(ClothConfig(grid=grid, **overrides))

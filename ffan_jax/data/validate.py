@@ -12,9 +12,9 @@ import numpy as np
 
 from ffan_jax.data.generate import SAMPLE_KEYS, DataConfig
 from ffan_jax.data.shards import ShardError, read_shard
-from ffan_jax.errors import MissingFileError
+from ffan_jax.errors import InputError, MissingFileError
 
-__all__ = ["validate_dataset"]
+__all__ = ["check_dataset", "validate_dataset"]
 
 
 def _check_shard(arrays: dict, n: int) -> list[str]:
@@ -95,3 +95,15 @@ def validate_dataset(data_dir: str) -> dict:
         "samples": samples,
         "bad": bad,
     }
+
+
+def check_dataset(out_dir: str) -> dict:
+    """`validate_dataset`'s report; InputError when the dataset fails validation."""
+    report = validate_dataset(out_dir)
+    if not report["ok"]:
+        names = ", ".join(report["bad"]) or "none"
+        raise InputError(
+            f"dataset {out_dir} failed validation: bad shards: {names}; "
+            f"{report['shards']}/{report['expected_shards']} shards present"
+        )
+    return report

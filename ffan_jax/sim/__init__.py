@@ -1,5 +1,6 @@
 """MuJoCo flex-cloth simulation: the cloth, the pick-and-place primitive, the camera, the flat
-cloth and scripted folds (`folds`), and a pool of simulator worker processes (`pool`)."""
+cloth and scripted folds (`folds`), a pool of simulator worker processes (`pool`), pictures of
+a fold (`render`) and the simulator benchmark (`bench`)."""
 
 from ffan_jax.sim.cloth import (
     LEGACY_OVERRIDES,

@@ -1,8 +1,8 @@
 """Simulator benchmark: half folds from flat, timed, against a reference configuration.
 
-The reference is the configuration facts.md measured (4 ms steps, pyramidal cones, MuJoCo's
-default solver tolerance and contact impedance), run in the same process so the ratio is
-measured on the same machine at the same time. Prints one JSON object per configuration.
+The reference is the straightforward configuration (docs/simulator.md: 4 ms steps, pyramidal
+cones, MuJoCo's default solver tolerance and contact impedance), run in the same process so the
+ratio is measured on the same machine at the same time. Prints one JSON object per configuration.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from ffan_jax.sim.folds import half_fold_action
 
 def reference_config(grid: int, self_collision: bool = True) -> ClothConfig:
     """The straightforward settings: 4 ms steps, pyramidal cones, a tight CG tolerance and
-    MuJoCo's default impedance everywhere (facts.md timed similar ones at 9.9 s per fold)."""
+    MuJoCo's default impedance everywhere (docs/simulator.md, the reference of `ffan bench sim`)."""
     return ClothConfig(
         grid=grid,
         self_collision=self_collision,

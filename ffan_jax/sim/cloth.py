@@ -66,7 +66,7 @@ class SimulationDiverged(FfanError, RuntimeError):
 class ClothConfig:
     """Cloth, table, contact and primitive settings.
 
-    Defaults follow FFN's SoftGym cloth (facts.md section 1) where MuJoCo allows, and the speed
+    Defaults follow FFN's SoftGym cloth (docs/simulator.md) where MuJoCo allows, and the speed
     settings measured in `ffan bench sim`.
     """
 
@@ -85,7 +85,7 @@ class ClothConfig:
     cone: str = "elliptic"
     solver_iterations: int = 100
     solver_tolerance: float = 1e-4
-    # Contact softness: table and cloth must share it or the cloth sinks (facts.md section 2).
+    # Contact softness: table and cloth must share it or the cloth sinks (docs/simulator.md).
     solref: tuple[float, float] = (0.02, 1.0)
     solimp: tuple[float, float, float] = (0.9, 0.95, 0.001)
     # The table's impedance for cloth-table contacts, given priority over the cloth's; None =

@@ -47,18 +47,32 @@ from ffan_jax.train.parallel import data_mesh, replicate, shard_batch
 from ffan_jax.train.runs import check_run_config, init_params
 from ffan_jax.train.stages import StageContext, stage_steps
 
-__all__ = ["make_optimizer", "train_stage"]
+__all__ = ["OPTIMIZER_DEFAULTS", "make_optimizer", "train_stage"]
+
+
+# The optimizer of every stage: AdamW on a warmup-cosine schedule, gradients clipped by global
+# norm. A stage config may change these with its own "optimizer" section.
+OPTIMIZER_DEFAULTS = {"clip_norm": 1.0, "weight_decay": 1e-5, "final_lr_factor": 0.05}
 
 
 def make_optimizer(scfg: dict):
+    """The optax optimizer of a stage config: lr, warmup_steps and steps from it, the rest from
+    `OPTIMIZER_DEFAULTS` updated by its optional "optimizer" section."""
+    opt = {**OPTIMIZER_DEFAULTS, **scfg.get("optimizer", {})}
+    unknown = sorted(set(opt) - set(OPTIMIZER_DEFAULTS))
+    if unknown:
+        raise InputError(f"unknown optimizer fields {unknown}; known: {sorted(OPTIMIZER_DEFAULTS)}")
     sched = optax.warmup_cosine_decay_schedule(
         0.0,
         scfg["lr"],
         scfg["warmup_steps"],
         max(scfg["steps"], scfg["warmup_steps"] + 1),
-        end_value=scfg["lr"] * 0.05,
+        end_value=scfg["lr"] * opt["final_lr_factor"],
     )
-    return optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(sched, weight_decay=1e-5))
+    return optax.chain(
+        optax.clip_by_global_norm(opt["clip_norm"]),
+        optax.adamw(sched, weight_decay=opt["weight_decay"]),
+    )
 
 
 # ---------------------------------------------------------------------------- loop

@@ -39,7 +39,7 @@ from ffan_jax.baselines.ffn.raster import (
     project,
     rasterize,
 )
-from ffan_jax.checkpoints import load_trained, register_method
+from ffan_jax.checkpoints import load_flow_and_picks, register_method
 from ffan_jax.errors import InputError, MissingFileError
 from ffan_jax.geometry import check_clouds
 from ffan_jax.policy import Action, make_action
@@ -119,10 +119,7 @@ def load_ffn_policy(ckpt_dir: str, method: str = "ffn", **overrides):
             f"{ckpt_dir} holds no FFN checkpoint (missing ffn_flownet/); FFN checkpoints come "
             "from `ffan train --config ffn` (`make train-ffn`)"
         )
-    flownet, fcfg = load_trained(os.path.join(ckpt_dir, "ffn_flownet"), "ffn_flownet")
-    picknets, pcfg = load_trained(os.path.join(ckpt_dir, "ffn_picknet"), "ffn_picknet")
-    if pcfg.get("ffn_flownet", {}).get("model") != fcfg["ffn_flownet"]["model"]:
-        raise InputError(f"{ckpt_dir}: the FFN PickNet was trained with a different FlowNet config")
+    flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, "ffn_picknet")
     keep = {k: overrides[k] for k in ("min_action", "min_pick_separation") if k in overrides}
     cfg = FFNPolicyConfig(
         camera=camera_for(fcfg),
