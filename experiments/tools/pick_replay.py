@@ -38,15 +38,14 @@ as it ends, so a stopped run, rerun with the same arguments, replays only what i
 """
 
 import argparse
-import contextlib
-import dataclasses
+import functools
 import json
-import multiprocessing as mp
 import os
 
 import numpy as np
 
 from ffan_jax.geometry import corner_ij, inner_corner_ids
+from ffan_jax.sim.pool import SimPool, worker_sim
 
 
 def corner_candidates(grid: int, patch: int = 0) -> dict[str, int]:
@@ -63,30 +62,20 @@ def corner_candidates(grid: int, patch: int = 0) -> dict[str, int]:
     return out
 
 
-_SIM = None
-
-
-def _init(cloth_json: str) -> None:
-    global _SIM
-    from ffan_jax.sim.cloth import ClothConfig, ClothSim
-
-    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(cloth_json).items()}
-    _SIM = ClothSim(ClothConfig(**fields))  # the dataset's simulator, tuples as they were
-
-
-def _replay(job):
+def _replay(cloth, job):
     """job: (sample, name, obs (N, 3), pick (2, 3), place (2, 3)) -> (sample, name, the final
     (N, 3) positions, whether a grasp slipped); a diverged or refused action gives (sample,
     name, None, the error's text)."""
     from ffan_jax.sim.cloth import SimulationDiverged
 
     i, name, obs, pick, place = job
-    _SIM.reset(obs)
+    sim = worker_sim(cloth)  # this process's simulator, the dataset's (`ffan_jax.sim.pool`)
+    sim.reset(obs)
     try:
-        res = _SIM.pick_and_place(pick, place)
+        res = sim.pick_and_place(pick, place)
     except (SimulationDiverged, ValueError) as e:
         return i, name, None, str(e)
-    return i, name, _SIM.positions(), bool(res.slipped.any())
+    return i, name, sim.positions(), bool(res.slipped.any())
 
 
 def _hypotheses(obs, goal, pv, pick, place, cands):
@@ -280,7 +269,6 @@ def main() -> None:
     corners = corner_candidates(grid, args.patch)
     with open(os.path.join(data_dir, "config.json")) as f:
         cloth = DataConfig.from_json(json.load(f)).cloth_config()
-    cloth_json = json.dumps(dataclasses.asdict(cloth))
 
     flownet, _ = load_trained(os.path.join(args.ckpt, "flownet"), "flownet")
     picknets, _ = load_trained(os.path.join(args.ckpt, "picknet"), "picknet")
@@ -326,16 +314,8 @@ def main() -> None:
         jobs = [j for j in jobs if j[1] not in dist[j[0]] and j[1] not in note[j[0]]]
     from tqdm import tqdm
 
-    with contextlib.ExitStack() as stack:
-        if args.workers > 1:  # spawned workers: JAX is loaded here and must not be forked
-            ctx = mp.get_context("spawn")
-            pool = stack.enter_context(
-                ctx.Pool(args.workers, initializer=_init, initargs=(cloth_json,))
-            )
-            it = pool.imap_unordered(_replay, jobs)
-        else:
-            _init(cloth_json)
-            it = map(_replay, jobs)
+    with SimPool(args.workers, cloth) as pool:  # spawned: JAX is loaded here
+        it = pool.imap_unordered(functools.partial(_replay, cloth), jobs)
         for i, name, pos, extra in tqdm(it, total=len(jobs), desc="replays", unit="action"):
             mm = None if pos is None else float(np.linalg.norm(pos - goal[i], axis=-1).mean() * 1e3)
             text = extra if pos is None else ("slipped" if extra else None)

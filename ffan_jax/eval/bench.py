@@ -34,7 +34,7 @@ from ffan_jax.sim.cloth import ClothConfig, ClothSim
 __all__ = ["bench_policy"]
 
 
-def _random_policy(cfg: PolicyConfig, exp: str = "default"):
+def random_policy(cfg: PolicyConfig, exp: str = "default"):
     c = load_config(exp)
     flownet = create_model("flownet", c["flownet"]["model"], seed=0)
     pm = c["picknet"]["model"]
@@ -82,7 +82,7 @@ def bench_policy(
         pcfg = info["policy"]
     else:
         cfg = PolicyConfig(ransac=rc, **over)
-        policy, params = _random_policy(cfg)
+        policy, params = random_policy(cfg)
         pcfg = dataclasses.asdict(cfg)
     gs = load_goal_set(f"{goals_dir}/hard.npz")
     n = gs.start.shape[1]

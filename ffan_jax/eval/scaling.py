@@ -97,12 +97,12 @@ def _epoch_rows(sizes, repeats):
 def _policy_rows(grids, repeats):
     from ffan_jax.align.ransac import RansacConfig
     from ffan_jax.data.loader import single_graph
-    from ffan_jax.eval.bench import _random_policy
+    from ffan_jax.eval.bench import random_policy
     from ffan_jax.policy import PolicyConfig
     from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
     rows = []
-    policy, params = _random_policy(
+    policy, params = random_policy(
         PolicyConfig(iterations=3, ransac=RansacConfig(hypotheses=4096, in_plane=True))
     )
     fn = jax.jit(policy)
