@@ -9,6 +9,9 @@ Everything here is a pure function of arrays; of the rest of `ffan_jax` it impor
   `rotate_xy` (about a centre, then a translation), and `apply_planar`;
 - rigid fits: `planar_kabsch` (a rotation about z and an xy translation) and `fit_rigid`
   (weighted 3D Kabsch, or its in-plane form);
+- the mesh's surface: `grid_triangles`, and `closest_on_triangles` with `carry_on_triangles`,
+  which find the material under a point (its triangle and barycentric weights) and where that
+  material is in another state of the mesh;
 - `check_clouds`, the one input check of the metrics, RANSAC and the policies, with one
   coordinate limit, `MAX_COORD`.
 
@@ -30,11 +33,14 @@ from ffan_jax.errors import InputError, InputTypeError
 __all__ = [
     "MAX_COORD",
     "apply_planar",
+    "carry_on_triangles",
     "check_clouds",
+    "closest_on_triangles",
     "corner_ids",
     "corner_ij",
     "fit_rigid",
     "grid_symmetries",
+    "grid_triangles",
     "inner_corner_ids",
     "map_xy",
     "planar_kabsch",
@@ -91,6 +97,14 @@ def inner_corner_ids(grid: int) -> np.ndarray:
     ij = corner_ij(grid)
     ij = ij + np.where(ij == 0, 1, -1)
     return ij[:, 0] * grid + ij[:, 1]
+
+
+def grid_triangles(grid: int) -> np.ndarray:
+    """(2 (g-1)^2, 3) int32 triangles of a g x g vertex grid (vertex k = i * g + j)."""
+    i, j = np.meshgrid(np.arange(grid - 1), np.arange(grid - 1), indexing="ij")
+    a = (i * grid + j).ravel()
+    b, c, d = a + 1, a + grid, a + grid + 1
+    return np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]).astype(np.int32)
 
 
 # ------------------------------------------------------------------------------ rotations
@@ -191,6 +205,66 @@ def fit_rigid(src, dst, weights=None, in_plane: bool = False):
     rot = jnp.where(tot > 0, rot, jnp.eye(3, dtype=src.dtype))
     t = jnp.where(tot > 0, md - rot @ ms, jnp.zeros(3, src.dtype))
     return rot, t
+
+
+# ------------------------------------------------------------------------------ the surface
+def closest_on_triangles(points: np.ndarray, verts: np.ndarray, triangles: np.ndarray):
+    """The nearest point of a triangle mesh to each of `points` (M, 3): (triangle ids (M,),
+    barycentric weights (M, 3) of that nearest point, distances (M,)). NumPy, float64; M x T
+    work, chunked over the points."""
+    p = np.asarray(points, np.float64)
+    a, b, c = (np.asarray(verts, np.float64)[triangles[:, k]] for k in range(3))  # (T, 3)
+    ab, ac = b - a, c - a
+    tri_out = np.zeros(len(p), np.int64)
+    w_out = np.zeros((len(p), 3))
+    d_out = np.zeros(len(p))
+    for lo in range(0, len(p), 256):
+        q = p[lo : lo + 256, None, :]  # (m, 1, 3)
+        w = _barycentric_closest(q - a, ab, ac)  # (m, T, 3)
+        near = w[..., :1] * a + w[..., 1:2] * b + w[..., 2:] * c
+        d = np.linalg.norm(near - q, axis=-1)  # (m, T)
+        t = np.argmin(d, axis=1)
+        rows = np.arange(len(t))
+        tri_out[lo : lo + 256], w_out[lo : lo + 256] = t, w[rows, t]
+        d_out[lo : lo + 256] = d[rows, t]
+    return tri_out, w_out, d_out
+
+
+def _barycentric_closest(ap, ab, ac):
+    """Barycentric weights (..., 3) of the point of each triangle (a, a + ab, a + ac) nearest
+    to a + ap: the projection onto its plane, or onto its nearest edge when outside."""
+    d00, d01, d11 = (ab * ab).sum(-1), (ab * ac).sum(-1), (ac * ac).sum(-1)
+    d20, d21 = (ap * ab).sum(-1), (ap * ac).sum(-1)
+    den = np.maximum(d00 * d11 - d01 * d01, 1e-18)
+    v, w = (d11 * d20 - d01 * d21) / den, (d00 * d21 - d01 * d20) / den
+    inside = (v >= 0) & (w >= 0) & (v + w <= 1)
+    out = np.stack([1 - v - w, v, w], -1)
+    # Outside: the nearest point of the three edges (clamped projections), the closest kept.
+    best = None
+    for e0, e1 in ((0, 1), (0, 2), (1, 2)):
+        p0 = (0.0, ab, ac)[e0]
+        p1 = (0.0, ab, ac)[e1]
+        edge = p1 - p0
+        t = np.clip(((ap - p0) * edge).sum(-1) / np.maximum((edge * edge).sum(-1), 1e-18), 0, 1)
+        wts = np.zeros(out.shape)
+        wts[..., e0] = 1 - t
+        wts[..., e1] += t
+        near = wts[..., 1:2] * ab + wts[..., 2:] * ac
+        dist = ((near - ap) ** 2).sum(-1)
+        if best is None:
+            best, best_w = dist, wts
+        else:
+            take = dist < best
+            best = np.where(take, dist, best)
+            best_w = np.where(take[..., None], wts, best_w)
+    return np.where(inside[..., None], out, best_w)
+
+
+def carry_on_triangles(triangles, tri, weights, verts) -> np.ndarray:
+    """Where the material at (triangle ids `tri`, barycentric `weights`) lies in the mesh state
+    `verts` (N, 3): (M, 3)."""
+    v = np.asarray(verts, np.float64)[triangles[tri]]  # (M, 3 corners, 3)
+    return np.einsum("mk,mkd->md", weights, v)
 
 
 # ------------------------------------------------------------------------------ input check

@@ -6,6 +6,11 @@ Encoder H (two GAT layers, shared by both clouds) -> c'_o, c'_g (B, N, F); trans
 With `edge_features=True` every GAT layer also takes the relative position of each mesh edge's
 ends (p_sender - p_receiver, in cm) in its attention and messages (`gat.GATLayer`).
 
+A goal with its own graph (`goal_graph`, e.g. a camera cloud's neighbour graph of N_g points,
+`ffan_jax.models.graphs`) is encoded apart from the observation's, so the two clouds may have
+different sizes and orders; the cross-attention then ranges over the goal's real points
+(`goal_mask`), so the flow does not depend on the goal's point order.
+
 T is chosen by `transformer`:
 - "cross": one cross-attention from observation to goal nodes (the architecture of the
   PyTorch peer that `ffan bench train` measures against);
@@ -61,17 +66,39 @@ class FlowNet3D(nnx.Module):
         self.head1 = nnx.Linear(width, width, rngs=rngs)
         self.head2 = nnx.Linear(width, 3, rngs=rngs)
 
+    def _encode(self, graph: jraph.GraphsTuple, x: jax.Array, mask: jax.Array | None):
+        """One cloud (B, N, F_in) on its B graphs (flattened, B * N nodes) -> (B, N, F)."""
+        b, n, f = x.shape
+        flat = POSITION_SCALE * x.reshape(b * n, f)
+        m = None if mask is None else mask.reshape(b * n)
+        rel = flat[:, :3] * (EDGE_SCALE / POSITION_SCALE) if self.edge_features else None
+        return self.encoder(graph, flat, m, rel).reshape(b, n, -1)
+
     def __call__(
         self,
         graph: jraph.GraphsTuple,
         obs: jax.Array,
         goal: jax.Array,
         node_mask: jax.Array | None = None,
+        goal_graph: jraph.GraphsTuple | None = None,
+        goal_mask: jax.Array | None = None,
     ) -> jax.Array:
         """graph: B graphs of N nodes (one mesh, shared by both clouds); obs, goal: (B, N, F_in).
 
         node_mask (B, N), optional: 0 for padded nodes. Returns flow (B, N, 3).
+
+        With `goal_graph` (B graphs of N_g nodes) the goal (B, N_g, F_in) is a cloud of its own:
+        `graph` and `node_mask` are then the observation's (N_o nodes), `goal_mask` (B, N_g) the
+        goal's real points, and the flow is (B, N_o, 3).
         """
+        if goal_graph is not None:
+            if not isinstance(self.transformer, CrossAttention):
+                raise InputError("a goal with its own graph needs transformer='cross'")
+            c_o = self._encode(graph, obs, node_mask)
+            c_g = self._encode(goal_graph, goal, goal_mask)
+            c = c_o + self.transformer(c_o, c_g, goal_mask)
+            flow = self.head2(jax.nn.relu(self.head1(c))) / POSITION_SCALE
+            return flow if node_mask is None else flow * node_mask[..., None]
         b, n, f = obs.shape
         # Both clouds go through the shared encoder in one pass: 2B graphs of N nodes.
         v = b * n

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ffan_jax.errors import InputError, InputTypeError
+from ffan_jax.geometry import grid_triangles
 from ffan_jax.sim.cloth import Camera, ClothConfig
 
 __all__ = [
@@ -89,14 +90,6 @@ def camera_for(cfg: dict) -> ImageCamera:
 def cloth_spacing(grid: int) -> float:
     """The simulator's mesh spacing (m) of a grid x grid cloth."""
     return float(ClothConfig(grid=grid).spacing)
-
-
-def grid_triangles(grid: int) -> np.ndarray:
-    """(2 (g-1)^2, 3) int32 triangles of a g x g vertex grid (vertex k = i * g + j)."""
-    i, j = np.meshgrid(np.arange(grid - 1), np.arange(grid - 1), indexing="ij")
-    a = (i * grid + j).ravel()
-    b, c, d = a + 1, a + grid, a + grid + 1
-    return np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]).astype(np.int32)
 
 
 def project(cam: ImageCamera, points: jax.Array) -> tuple[jax.Array, jax.Array]:
