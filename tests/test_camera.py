@@ -200,3 +200,66 @@ def test_camera_samples_label_each_seen_point_with_its_materials_flow(sim):
     assert np.linalg.norm(moved[:, :2] - goal_mesh[0, :2], axis=1).max() < 0.02
     far = np.linalg.norm(out["obs"][:, :2] - obs_mesh[c * GRID + c, :2], axis=1) < 0.02
     assert np.abs(out["flow"][far]).max() < 0.01  # the opposite corner stays
+
+
+def test_surface_samples_see_the_top_layer_only():
+    """A half fold by hand (the x < 0 half laid over the x > 0 half, 4 mm up): the camera-like
+    samples lie on the upper layer, and their flows carry each to its own material."""
+    from ffan_jax.data.camera import surface_samples
+    from ffan_jax.sim.folds import flat_cloth
+
+    flat = flat_cloth(GRID)
+    folded = flat.copy()
+    left = folded[:, 0] < 0
+    folded[left, 0] = -folded[left, 0]
+    folded[left, 2] += 0.004
+    pts, flow, mask = jax.jit(surface_samples, static_argnums=(3, 4))(
+        jax.random.key(0), jnp.asarray(flat), jnp.asarray(folded), GRID, 200
+    )
+    pts, flow, mask = (np.asarray(x) for x in (pts, flow, mask))
+    assert mask.all() and pts.shape == (200, 3)
+    assert np.abs(pts[:, 2] - flat[0, 2]).max() < 1e-6  # the flat cloth: one layer
+    # The folded state seen from above: only its upper (x < 0 material) layer.
+    up, _, seen = (
+        np.asarray(x)
+        for x in surface_samples(
+            jax.random.key(1), jnp.asarray(folded), jnp.asarray(folded), GRID, 200
+        )
+    )
+    assert seen.all() and (up[:, 2] > flat[0, 2] + 0.002).mean() > 0.9
+    # A flat point's flow takes it to where its material lies after the fold.
+    moved = pts + flow
+    was_left = pts[:, 0] < -0.02
+    assert np.allclose(moved[was_left, 0], -pts[was_left, 0], atol=1e-5)
+
+
+def test_flownet_learns_the_flow_of_camera_clouds():
+    """A CPU-sized run on camera-like samples of procedural folds (no mesh given to the net):
+    300 steps take the validation error well below predicting zero flow."""
+    import optax
+
+    from ffan_jax.models import create_model
+    from ffan_jax.sim.folds import flat_cloth
+    from ffan_jax.train.camera import (
+        CameraSamples,
+        camera_batch,
+        camera_flow_error,
+        make_camera_flownet_step,
+    )
+
+    cfg = CameraSamples(grid=10, n_obs=128, n_goal=128, k=6)
+    flat = flat_cloth(10)
+    gd, params = nnx.split(
+        create_model("flownet", {"width": 32, "heads": 4, "edge_features": True})
+    )
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+    step = make_camera_flownet_step(gd, tx, flat, cfg, 8)
+    val = camera_batch(jax.random.split(jax.random.key(99), 32), jnp.asarray(flat), cfg)
+    m = val["obs_mask"].astype(jnp.float32)
+    zero = float(1000 * jnp.sum(jnp.linalg.norm(val["flow"], axis=-1) * m) / jnp.sum(m))
+    for i in range(300):
+        params, opt, metrics = step(params, opt, jax.random.key(i))
+        assert np.isfinite(float(metrics["loss"]))
+    err = float(camera_flow_error(nnx.merge(gd, params), val, cfg.k))
+    assert err < 0.75 * zero, (err, zero)
