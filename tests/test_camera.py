@@ -263,3 +263,47 @@ def test_flownet_learns_the_flow_of_camera_clouds():
         assert np.isfinite(float(metrics["loss"]))
     err = float(camera_flow_error(nnx.merge(gd, params), val, cfg.k))
     assert err < 0.75 * zero, (err, zero)
+
+
+def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
+    """The paper's pipeline on clouds (untrained networks): one jitted call on a 40-point
+    observation and a 55-point goal padded to other sizes; picks are real observed points,
+    place = pick + flow, padded points get no flow; without the alignment the action does not
+    depend on the goal's point order; mesh-only settings are refused."""
+    from ffan_jax.align.ransac import RansacConfig
+    from ffan_jax.models import create_model
+    from ffan_jax.policy import PolicyConfig
+    from ffan_jax.policy.camera import make_camera_policy
+
+    rng = np.random.default_rng(3)
+    fl = create_model("flownet", {"width": 32, "heads": 4, "edge_features": True}, seed=0)
+    p1 = create_model("picknet1", {"width": 16, "heads": 2}, seed=1)
+    p2 = create_model("picknet2", {"width": 16, "heads": 2}, seed=2)
+    fgd, fp = nnx.split(fl)
+    pgd, pp = nnx.split(nnx.Dict({"picknet1": p1, "picknet2": p2}))
+    params = {"flownet": fp, "picknet": pp}
+    obs_pts = rng.uniform(-0.1, 0.1, (40, 3)).astype(np.float32) * [1, 1, 0.05]
+    goal_pts = rng.uniform(-0.1, 0.1, (55, 3)).astype(np.float32) * [1, 1, 0.05]
+    o, om = pad_cloud(obs_pts, 48)
+    g, gm = pad_cloud(goal_pts, 64)
+    for cfg in (
+        PolicyConfig(ransac=RansacConfig(hypotheses=64, in_plane=True)),
+        PolicyConfig(align=False),
+    ):
+        policy = jax.jit(make_camera_policy({"flownet": fgd, "picknet": pgd}, cfg, k=6))
+        act = policy(params, o, om, g, gm, jax.random.key(0))
+        verts = np.asarray(act.pick_vertex)
+        arms = np.asarray(act.arms)
+        assert ((verts < 40) | (verts == -1)).all()
+        flow = np.asarray(act.flow)
+        assert np.isfinite(flow).all() and (flow[40:] == 0).all()
+        for a in range(2):
+            if arms[a]:
+                np.testing.assert_allclose(act.pick[a], o[verts[a]], atol=1e-6)
+                np.testing.assert_allclose(act.place[a], o[verts[a]] + flow[verts[a]], atol=1e-6)
+    perm = rng.permutation(55)
+    g2, gm2 = pad_cloud(goal_pts[perm], 64)
+    again = policy(params, o, om, g2, gm2, jax.random.key(0))  # align=False
+    assert np.abs(np.asarray(again.flow) - flow).max() <= 1e-5
+    with pytest.raises(ValueError, match="the camera policy has no"):
+        make_camera_policy({"flownet": fgd, "picknet": pgd}, PolicyConfig(turns=2))

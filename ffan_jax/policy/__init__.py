@@ -25,6 +25,10 @@ arm 2 is dropped when the picks are closer than `min_pick_separation`.
 The alignment is in-plane by default (rotation about the vertical axis plus a translation):
 both clouds lie on the same table, and a full 3D fit on a nearly flat cloth is poorly
 conditioned in tilt (measured in `ffan bench ransac`).
+
+The package's modules: `config` (PolicyConfig), `alignment` (Alg. 1, the RANSAC fit, the
+rotation search, shape rounds, the identity check), `maps` (symmetry averaging), and `camera`
+(the pipeline on camera clouds with no mesh, in progress: docs/camera.md).
 """
 
 from __future__ import annotations
