@@ -352,9 +352,48 @@ def _load_ffan(ckpt_dir: str, method: str, **overrides):
     return policy, params, info
 
 
+def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
+    """FFAN on camera clouds (`ffan_jax.policy.camera`, issue 17 in progress): the bundle's
+    FlowNet and PickNets run on the observed and goal clouds' neighbour graphs. Of policy.json
+    only K is taken (its other settings are the mesh policy's refinements)."""
+    from ffan_jax.policy.camera import make_camera_policy
+    from ffan_jax.sim.observe import CloudConfig
+
+    flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, "picknet")
+    bundled = bundled_policy(ckpt_dir)
+    keep = {
+        k: overrides[k]
+        for k in ("iterations", "min_action", "min_pick_separation")
+        if k in overrides
+    }
+    cfg = PolicyConfig(
+        iterations=keep.pop("iterations", bundled.get("iterations", 3)),
+        gaussian_sigma=pcfg["picknet"]["gaussian_sigma"],
+        ransac=overrides.get("ransac", RansacConfig(in_plane=True)),
+        **keep,
+    )
+    fgd, fparams = nnx.split(flownet)
+    pgd, pparams = nnx.split(picknets)
+    cloud = CloudConfig()
+    policy = make_camera_policy({"flownet": fgd, "picknet": pgd}, cfg)
+    info = {
+        "ckpt": ckpt_dir,
+        "method": method,
+        "input": "camera",
+        "cloud": dataclasses.asdict(cloud),
+        "policy": dataclasses.asdict(cfg),
+        "flownet_config": fcfg["flownet"]["model"],
+        "picknet_config": pcfg["picknet"]["model"],
+        "grid": fcfg["data"]["grid"],
+    }
+    return policy, {"flownet": fparams, "picknet": pparams}, info
+
+
 # ffan: estimated correspondence; ffan-gt: RANSAC on ground-truth correspondence;
 # ffan-noalign: no alignment step (the paper's aligned-goal setting, Table I);
 # ffan-gtflow: an oracle FlowNet, the index-matched goal - obs, with the trained PickNet: the
 # bound on what a better FlowNet can give.
 for _m in ("ffan", "ffan-gt", "ffan-noalign", "ffan-gtflow"):
     register_method(_m, _load_ffan)
+# ffan-camera: FFAN on the camera's clouds, no mesh (issue 17, docs/camera.md).
+register_method("ffan-camera", _load_ffan_camera)

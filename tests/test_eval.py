@@ -27,6 +27,17 @@ def test_end_to_end_one_goal(tiny_ckpt, tiny_goals, tmp_path):
     assert "hard" in format_table([summary])
 
 
+def test_camera_input_runs_the_closed_loop_on_clouds(tiny_ckpt, tiny_goals):
+    """`--method ffan-camera` (issue 17): each step the observation and the goal are rendered
+    by the top camera and turned into clouds; the metrics stay on the simulator's mesh."""
+    res = evaluate("hard", tiny_ckpt, "ffan-camera", goals_dir=tiny_goals, workers=1, limit=2)
+    assert len(res.rows) == 2 and res.summary["input"] == "camera"
+    assert res.summary["cloud"]["max_points"] == 1000
+    for row in res.rows:
+        assert np.isfinite(row["particle_mm"]) and np.isfinite(row["aligned_mm"])
+        assert row["status"] in ("ok", "noop", "invalid", "diverged")
+
+
 def test_multistep_and_pool(tiny_ckpt, tiny_goals):
     res = evaluate("multistep", tiny_ckpt, "ffan", goals_dir=tiny_goals, workers=2)
     assert res.rows[0]["steps"] == res.goals.num_steps[0] >= 2

@@ -43,9 +43,12 @@ def _eval(args) -> None:
     from ffan_jax.eval.report import format_table
     from ffan_jax.eval.suite import evaluate_sets
 
+    methods = args.method
+    if args.input == "camera":  # each method's camera-input form (ffan -> ffan-camera)
+        methods = ",".join(f"{m}-camera" for m in args.method.split(","))
     summaries = evaluate_sets(
         args.set,
-        args.method,
+        methods,
         {"default": args.ckpt, "ffn": args.ffn_ckpt},
         args.out,
         goals_dir=args.goals_dir,
@@ -90,6 +93,13 @@ def add(sub) -> None:
         "--method",
         default="ffan",
         help="ffan, ffan-gt, ffan-noalign, ffan-gtflow (oracle flow), ffn (comma list), or all",
+    )
+    e.add_argument(
+        "--input",
+        choices=("mesh", "camera"),
+        default="mesh",
+        help="what the policy sees: the simulator's mesh, or clouds from the top camera "
+        "(each method's -camera form; docs/camera.md)",
     )
     e.add_argument("--ckpt", default="checkpoints/ffan", help="FFAN: holds flownet/, picknet/")
     e.add_argument(

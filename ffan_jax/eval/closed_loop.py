@@ -31,6 +31,7 @@ from ffan_jax.eval.metrics import aligned_distance, particle_distance
 from ffan_jax.eval.report import EvalResult, row_stats
 from ffan_jax.sim.cloth import ClothConfig, SimulationDiverged
 from ffan_jax.sim.folds import flat_cloth_edges
+from ffan_jax.sim.observe import CloudConfig, observe, pad_cloud
 from ffan_jax.sim.pool import SimPool, worker_sim
 
 __all__ = ["evaluate"]
@@ -61,6 +62,24 @@ def _sim_step(task):
         sim.set_state(before)
         status, reason = "invalid", str(e)
     return sim.get_state(), sim.positions(), status, reason
+
+
+class CameraViews:
+    """Mesh states seen by the top camera: padded clouds and masks (`ffan_jax.sim.observe`),
+    rendered on a simulator of this process."""
+
+    def __init__(self, cloth: ClothConfig, cfg: CloudConfig):
+        from ffan_jax.sim.cloth import ClothSim
+
+        self.sim, self.cfg = ClothSim(cloth), cfg
+
+    def clouds(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(G, N, 3) mesh states -> (G, max_points, 3) clouds, (G, max_points) masks."""
+        out = []
+        for x in states:
+            self.sim.reset(x)
+            out.append(pad_cloud(observe(self.sim, self.cfg), self.cfg.max_points))
+        return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
 
 
 def evaluate(
@@ -111,6 +130,15 @@ def evaluate(
             lambda a: policy(params, a[0], a[1], graph, a[2]), (obs, goal, keys)
         )
     )
+    camera = info.get("input") == "camera"
+    if camera:  # the policy sees clouds from the top camera: obs and goal rendered each step
+        views = CameraViews(cloth, CloudConfig(**info["cloud"]))
+        batched = jax.jit(
+            lambda params, obs, goal, graph, keys: jax.lax.map(
+                lambda a: policy(params, a[0][0], a[0][1], a[1][0], a[1][1], a[2]),
+                (obs, goal, keys),
+            )
+        )
 
     workers = workers or os.cpu_count() or 1
     workers = max(1, min(workers, g_count))
@@ -126,6 +154,8 @@ def evaluate(
             live = np.flatnonzero(gs.num_steps[:g_count] > s)
             obs = positions[live].astype(np.float32)
             goal = gs.goals[live, s].astype(np.float32)
+            if camera:
+                obs, goal = views.clouds(obs), views.clouds(goal)
             # A goal's key is the one it gets in an unsharded run: shards give the same result.
             full_live = np.flatnonzero(all_steps > s)
             keys = jax.random.split(jax.random.fold_in(key, s), len(full_live))
