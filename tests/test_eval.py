@@ -38,6 +38,14 @@ def test_camera_input_runs_the_closed_loop_on_clouds(tiny_ckpt, tiny_goals):
         assert row["status"] in ("ok", "noop", "invalid", "diverged")
 
 
+def test_camera_policy_bench_times_calls_on_padded_clouds(tiny_ckpt):
+    from ffan_jax.eval.bench import bench_camera_policy
+
+    row = bench_camera_policy(ckpt=tiny_ckpt, repeats=2)
+    assert row["input"] == "camera" and row["points"] == 1000 and len(row["call_ms_all"]) == 2
+    assert all(0 < n <= 1000 for n in row["observed_points"]) and row["call_ms_median"] > 0
+
+
 def test_multistep_and_pool(tiny_ckpt, tiny_goals):
     res = evaluate("multistep", tiny_ckpt, "ffan", goals_dir=tiny_goals, workers=2)
     assert res.rows[0]["steps"] == res.goals.num_steps[0] >= 2

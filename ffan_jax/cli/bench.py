@@ -86,7 +86,11 @@ def _ransac(args) -> None:
 
 
 def _policy(args) -> None:
-    from ffan_jax.eval.bench import bench_policy
+    from ffan_jax.eval.bench import bench_camera_policy, bench_policy
+
+    if args.input == "camera":
+        print_row(bench_camera_policy(ckpt=args.ckpt, repeats=args.repeats), args.json)
+        return
 
     row = bench_policy(
         ckpt=args.ckpt,
@@ -169,6 +173,12 @@ def add(sub) -> None:
     p.add_argument("--repeats", type=int, default=30, help="timed calls")
 
     p = bench("policy", _policy, "the jitted policy call, single and batched")
+    p.add_argument(
+        "--input",
+        choices=("mesh", "camera"),
+        default="mesh",
+        help="the mesh policy, or the policy on camera clouds (single calls; docs/camera.md)",
+    )
     p.add_argument("--ckpt", default=None, help="checkpoint (default: random weights)")
     p.add_argument("--repeats", type=int, default=20, help="timed calls")
     p.add_argument(

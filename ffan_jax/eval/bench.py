@@ -9,6 +9,10 @@ search's candidates; `shape_rounds` adds a flow and a shape registration per rou
 networks are the default experiment's architecture (randomly initialised unless a checkpoint is
 given: the cost does not depend on the weights).
 Scenes are the hard goal set's goals against the flat start cloth.
+
+`bench_camera_policy` (`ffan bench policy --input camera`) times the policy on camera clouds
+(`ffan_jax.policy.camera`): the same scenes rendered by the top camera into clouds of at most
+1,000 points, padded to 1,000.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from ffan_jax.models import create_model
 from ffan_jax.policy import PolicyConfig, make_policy
 from ffan_jax.sim.cloth import ClothConfig, ClothSim
 
-__all__ = ["bench_policy"]
+__all__ = ["bench_camera_policy", "bench_policy"]
 
 
 def random_policy(cfg: PolicyConfig, exp: str = "default"):
@@ -142,6 +146,64 @@ def bench_policy(
         "map_batch_ms_median": msm,
         "map_scenes_per_second": batch / (msm / 1e3) if batch else None,
         "scenes_per_second_single": 1e3 / ms1,
+        "weights": ckpt or "random (default architecture)",
+        "device": jax.devices()[0].platform,
+    }
+
+
+def bench_camera_policy(
+    ckpt: str | None = None, repeats: int = 20, goals_dir: str = "datasets/goals"
+) -> dict:
+    """Median ms of one jitted camera-input policy call (see the module docstring)."""
+    from ffan_jax.eval.closed_loop import CameraViews
+    from ffan_jax.policy.camera import make_camera_policy
+    from ffan_jax.sim.observe import CloudConfig
+
+    if repeats < 1:
+        raise InputError(f"need repeats >= 1, got {repeats}")
+    if ckpt:
+        policy, params, info = load_policy(ckpt, "ffan-camera")
+        cloud = CloudConfig(**info["cloud"])
+    else:
+        c = load_config("default")
+        nets = {
+            "flownet": create_model("flownet", c["flownet"]["model"], seed=0),
+            "picknet": nnx.Dict(
+                {
+                    "picknet1": create_model("picknet1", c["picknet"]["model"], seed=1),
+                    "picknet2": create_model("picknet2", c["picknet"]["model"], seed=2),
+                }
+            ),
+        }
+        split = {k: nnx.split(v) for k, v in nets.items()}
+        policy = make_camera_policy({k: v[0] for k, v in split.items()})
+        params = {k: v[1] for k, v in split.items()}
+        cloud = CloudConfig()
+    gs = load_goal_set(f"{goals_dir}/hard.npz")
+    views = CameraViews(ClothConfig(grid=gs.grid), cloud)
+    obs, obs_mask = views.clouds(gs.start[:4])
+    goal, goal_mask = views.clouds(gs.final_goals[:4])
+    one = jax.jit(policy)
+
+    def call(i):
+        j = i % len(obs)
+        return one(params, obs[j], obs_mask[j], goal[j], goal_mask[j], jax.random.key(i))
+
+    jax.block_until_ready(call(0))
+    ts = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(call(i + 1))
+        ts.append(time.perf_counter() - t0)
+    ms = 1e3 * statistics.median(ts)
+    return {
+        "input": "camera",
+        "points": cloud.max_points,
+        "observed_points": [int(m.sum()) for m in obs_mask],
+        "call_ms_median": ms,
+        "call_ms_all": [round(1e3 * x, 2) for x in ts],
+        "target_ms": 100.0,
+        "ratio_to_target": ms / 100.0,
         "weights": ckpt or "random (default architecture)",
         "device": jax.devices()[0].platform,
     }
