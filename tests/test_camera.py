@@ -307,3 +307,28 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
     assert np.abs(np.asarray(again.flow) - flow).max() <= 1e-5
     with pytest.raises(ValueError, match="the camera policy has no"):
         make_camera_policy({"flownet": fgd, "picknet": pgd}, PolicyConfig(turns=2))
+
+
+def test_graph_and_camera_policy_refuse_bad_clouds():
+    from ffan_jax.models import create_model
+    from ffan_jax.policy.camera import make_camera_policy
+
+    pts, mask = pad_cloud(np.random.default_rng(4).uniform(size=(10, 3)), 12)
+    with pytest.raises(ValueError, match="k must be in"):
+        neighbour_edges(jnp.asarray(pts), jnp.asarray(mask), 12)
+    with pytest.raises(ValueError, match="points must be \\(N, 3\\)"):
+        neighbour_edges(jnp.asarray(pts[:, :2]), jnp.asarray(mask), 3)
+    fgd, fp = nnx.split(create_model("flownet", {"width": 16, "heads": 2}))
+    pn = {
+        k: create_model(k, {"width": 16, "heads": 2}, seed=i)
+        for i, k in enumerate(("picknet1", "picknet2"))
+    }
+    pgd, pp = nnx.split(nnx.Dict(pn))
+    policy = make_camera_policy({"flownet": fgd, "picknet": pgd}, k=3)
+    params, key = {"flownet": fp, "picknet": pp}, jax.random.key(0)
+    bad = pts.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="obs contains NaN"):
+        policy(params, bad, mask, pts, mask, key)
+    with pytest.raises(ValueError, match="masks must be"):
+        policy(params, pts, mask[:5], pts, mask, key)

@@ -125,20 +125,22 @@ def evaluate(
     graph = single_graph(flat_cloth_edges(gs.grid), n)  # the mesh the networks run on
     # lax.map, not vmap, over the goals of a step: on a CPU one scene's attention fits in cache
     # and a vmapped batch does not (`ffan bench policy`: 16 scenes in 734 ms vmapped, 591 mapped).
-    batched = jax.jit(
-        lambda params, obs, goal, graph, keys: jax.lax.map(
-            lambda a: policy(params, a[0], a[1], graph, a[2]), (obs, goal, keys)
-        )
-    )
     camera = info.get("input") == "camera"
     if camera:  # the policy sees clouds from the top camera: obs and goal rendered each step
         views = CameraViews(cloth, CloudConfig(**info["cloud"]))
-        batched = jax.jit(
-            lambda params, obs, goal, graph, keys: jax.lax.map(
-                lambda a: policy(params, a[0][0], a[0][1], a[1][0], a[1][1], a[2]),
-                (obs, goal, keys),
-            )
+
+        def one(params, a, graph):  # a = ((obs, obs_mask), (goal, goal_mask), key)
+            return policy(params, a[0][0], a[0][1], a[1][0], a[1][1], a[2])
+    else:
+
+        def one(params, a, graph):
+            return policy(params, a[0], a[1], graph, a[2])
+
+    batched = jax.jit(
+        lambda params, obs, goal, graph, keys: jax.lax.map(
+            lambda a: one(params, a, graph), (obs, goal, keys)
         )
+    )
 
     workers = workers or os.cpu_count() or 1
     workers = max(1, min(workers, g_count))

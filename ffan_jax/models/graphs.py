@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import jraph
 
+from ffan_jax.errors import InputError
+
 __all__ = ["GRAPHS", "batch_neighbour_graph", "neighbour_edges", "neighbour_graph"]
 
 GRAPHS = ("knn", "radius")
@@ -24,9 +26,13 @@ GRAPHS = ("knn", "radius")
 def neighbour_edges(points: jax.Array, mask: jax.Array, k: int, radius: float | None = None):
     """(senders, receivers), each (N * k,) int32, of the k-nearest-neighbour (or, with
     `radius`, capped radius) graph of the real points of `points` (N, 3), `mask` (N,)."""
+    if points.ndim != 2 or points.shape[-1] != 3 or mask.shape != points.shape[:1]:
+        raise InputError(
+            f"points must be (N, 3) and mask (N,), got {points.shape} and {mask.shape}"
+        )
     n = points.shape[0]
     if k < 1 or k >= n:
-        raise ValueError(f"k must be in [1, N), got k={k} for N={n}")
+        raise InputError(f"k must be in [1, N), got k={k} for N={n}")
     mask = mask.astype(bool)
     d2 = jnp.sum((points[:, None, :] - points[None, :, :]) ** 2, axis=-1)  # (N, N)
     idx = jnp.arange(n)

@@ -24,6 +24,7 @@ from flax import nnx
 
 from ffan_jax.align.ransac import ransac_align
 from ffan_jax.errors import InputError
+from ffan_jax.geometry import check_clouds
 from ffan_jax.models.graphs import batch_neighbour_graph
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.policy import Action, make_action
@@ -51,6 +52,13 @@ def make_camera_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig(), k: i
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
 
     def policy(params, obs, obs_mask, goal, goal_mask, key) -> Action:
+        check_clouds(3, obs=obs)
+        check_clouds(3, goal=goal)
+        if jnp.shape(obs_mask) != jnp.shape(obs)[:1] or jnp.shape(goal_mask) != jnp.shape(goal)[:1]:
+            raise InputError(
+                f"masks must be (N_o,) and (N_g,), got {jnp.shape(obs_mask)} and "
+                f"{jnp.shape(goal_mask)} for clouds {jnp.shape(obs)} and {jnp.shape(goal)}"
+            )
         obs, goal = jnp.asarray(obs, jnp.float32), jnp.asarray(goal, jnp.float32)
         om, gm = jnp.asarray(obs_mask, bool), jnp.asarray(goal_mask, bool)
         flownet = nnx.merge(fgd, params["flownet"])
