@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: constraints bench-procedural bench-ffn paper train-ffn train-ffn-procedural ablation-aligned-flow sim-sweep sim-sweep-legacy setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard clean
+.PHONY: constraints bench-procedural bench-ffn paper train-ffn train-ffn-procedural ablation-aligned-flow sim-sweep sim-sweep-legacy setup test test-slow lint bench-sim bench-data bench-train bench-peer bench-ransac bench-o3d bench-policy render-fold data goals train bundle train-sim-only eval eval-hard train-camera eval-camera clean
 
 setup: $(STAMP)
 
@@ -105,6 +105,22 @@ train-sim-only: setup
 # bundled checkpoint. Writes results/eval/hard-*/ (per-goal CSV, summary JSON, picture grid).
 eval-hard: setup
 	$(BIN)/ffan eval --set hard --method ffan,ffan-gt --ckpt checkpoints/ffan --out results/eval
+
+# FFAN on camera clouds (issue 17, docs/camera.md; experiments/camera.py): the camera FlowNet,
+# fine-tuned from the bundle's FlowNet on procedural folds seen by the top camera (no dataset;
+# about 21 min on 2 cores), then its alignment copy, fine-tuned on goals turned by up to 10 deg
+# (about 7 min), added to checkpoints/ffan as camera_flownet/ and camera_align_flownet/.
+# Resumable. (The camera_picknet stage is the experiment of docs/camera.md, not bundled.)
+train-camera: setup
+	$(BIN)/ffan train --config camera --stage camera_flownet --reuse flownet=checkpoints/ffan/flownet --resume --host-devices 2
+	$(BIN)/ffan train --config camera --stage camera_align_flownet --resume --host-devices 2
+	$(BIN)/ffan plot-train runs/camera
+	$(BIN)/ffan bundle runs/camera --out checkpoints/ffan --stages camera_flownet,camera_align_flownet
+
+# The closed loop on camera clouds (the bundle's camera networks and camera_policy.json): the
+# aligned and hard sets, results/eval-camera/.
+eval-camera: setup
+	$(BIN)/ffan eval --set aligned,hard --method ffan --input camera --ckpt checkpoints/ffan --out results/eval-camera
 
 # Every goal set and every method.
 eval: setup

@@ -35,11 +35,13 @@ from ffan_jax.policy import FLOW_AVERAGES, PolicyConfig, make_policy
 
 __all__ = [
     "BUNDLED_POLICY_FIELDS",
+    "CAMERA_POLICY_FIELDS",
     "METHODS",
     "STAGES",
     "Stage",
     "build_stage",
     "bundled_policy",
+    "camera_policy_settings",
     "flow_stages",
     "load_flow_and_picks",
     "load_policy",
@@ -127,6 +129,12 @@ register_stage(Stage("flownet", one_model("flownet", "flownet")))
 # The alignment's FlowNet: FFAN's FlowNet fine-tuned on near-aligned goals (docs/alignment.md).
 register_stage(Stage("align_flownet", one_model("flownet", "align_flownet")))
 register_stage(Stage("picknet", pick_pair("", "picknet"), flow_stage="flownet"))
+# FFAN's FlowNet on camera clouds (issue 17, docs/camera.md): the `ffan-camera` method's.
+register_stage(Stage("camera_flownet", one_model("flownet", "camera_flownet")))
+register_stage(Stage("camera_align_flownet", one_model("flownet", "camera_align_flownet")))
+register_stage(
+    Stage("camera_picknet", pick_pair("", "camera_picknet"), flow_stage="camera_flownet")
+)
 
 
 # ---------------------------------------------------------------------------- orbax
@@ -322,6 +330,8 @@ def _load_ffan(ckpt_dir: str, method: str, **overrides):
     flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, "picknet")
     # A checkpoint may carry the policy settings validated for it (e.g. K, chosen on the
     # validation flow error as the paper does); explicit overrides win.
+    if "search_points" in overrides:
+        raise InputError("search_points is the camera policy's setting (--input camera)")
     overrides = {**bundled_policy(ckpt_dir), **overrides}
     ransac = overrides.pop("ransac", RansacConfig(in_plane=True))
     cfg = PolicyConfig(
@@ -352,41 +362,95 @@ def _load_ffan(ckpt_dir: str, method: str, **overrides):
     return policy, params, info
 
 
+# The camera policy's settings a bundle may carry in CKPT/camera_policy.json: the
+# `PolicyConfig` fields the camera policy has, and `search_points` (`make_camera_policy`).
+CAMERA_POLICY_FIELDS = (
+    BUNDLED_POLICY_FIELDS
+    - {
+        "shape_rounds",
+        "shape_max_deg",
+        "shape_sigma",
+        "shape_static",
+        "shape_guard",
+        "identity_tolerance",
+        "turns",
+    }
+) | {"search_points"}
+
+
+def camera_policy_settings(ckpt_dir: str) -> dict:
+    """The fields of CKPT/camera_policy.json ({} without one; "_" notes left out); a field not
+    in `CAMERA_POLICY_FIELDS` is an error."""
+    path = os.path.join(ckpt_dir, "camera_policy.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        settings = {k: v for k, v in json.load(f).items() if not k.startswith("_")}
+    unknown = set(settings) - CAMERA_POLICY_FIELDS
+    if unknown:
+        raise InputError(f"{path}: unknown camera policy fields {sorted(unknown)}")
+    return settings
+
+
 def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
-    """FFAN on camera clouds (`ffan_jax.policy.camera`, issue 17 in progress): the bundle's
-    FlowNet and PickNets run on the observed and goal clouds' neighbour graphs. Of policy.json
-    only K is taken (its other settings are the mesh policy's refinements)."""
+    """FFAN on camera clouds (`ffan_jax.policy.camera`, issue 17): the bundle's FlowNet and
+    PickNets trained on camera clouds (CKPT/camera_flownet, CKPT/camera_picknet) when it has
+    them, else its mesh-trained ones, run on the observed and goal clouds' neighbour graphs,
+    with the settings of CKPT/camera_policy.json (else K from policy.json) under explicit
+    overrides."""
     from ffan_jax.policy.camera import make_camera_policy
     from ffan_jax.sim.observe import CloudConfig
 
-    flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, "picknet")
-    bundled = bundled_policy(ckpt_dir)
-    keep = {
-        k: overrides[k]
-        for k in ("iterations", "min_action", "min_pick_separation")
-        if k in overrides
-    }
+    if os.path.isdir(os.path.join(ckpt_dir, "camera_picknet")):  # both trained on clouds
+        flow_stage, pick_stage = "camera_flownet", "camera_picknet"
+        flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, pick_stage)
+    else:
+        pick_stage = "picknet"
+        flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, pick_stage)
+        flow_stage = "flownet"
+        if os.path.isdir(os.path.join(ckpt_dir, "camera_flownet")):
+            flownet, fcfg = load_trained(os.path.join(ckpt_dir, "camera_flownet"), "camera_flownet")
+            flow_stage = "camera_flownet"
+    k = int(fcfg[flow_stage].get("camera", {}).get("k", 8))
+    settings = camera_policy_settings(ckpt_dir)
+    if not settings and "iterations" in bundled_policy(ckpt_dir):
+        settings = {"iterations": bundled_policy(ckpt_dir)["iterations"]}
+    unknown = set(overrides) - CAMERA_POLICY_FIELDS - {"ransac"}
+    if unknown:
+        raise InputError(f"the camera policy has no settings {sorted(unknown)}")
+    settings = {**settings, **overrides}
+    search_points = settings.pop("search_points", None)
     cfg = PolicyConfig(
-        iterations=keep.pop("iterations", bundled.get("iterations", 3)),
-        gaussian_sigma=pcfg["picknet"]["gaussian_sigma"],
-        ransac=overrides.get("ransac", RansacConfig(in_plane=True)),
-        **keep,
+        gaussian_sigma=pcfg[pick_stage]["gaussian_sigma"],
+        ransac=settings.pop("ransac", RansacConfig(in_plane=True)),
+        **settings,
     )
     fgd, fparams = nnx.split(flownet)
     pgd, pparams = nnx.split(picknets)
     cloud = CloudConfig()
-    policy = make_camera_policy({"flownet": fgd, "picknet": pgd}, cfg)
+    graphdefs, params = {"flownet": fgd, "picknet": pgd}, {"flownet": fparams, "picknet": pparams}
+    align_dir = os.path.join(ckpt_dir, "camera_align_flownet")
+    if os.path.isdir(align_dir):  # the first pass's FlowNet, trained on near-aligned goals
+        align_net, _ = load_trained(align_dir, "camera_align_flownet")
+        graphdefs["align_flownet"], params["align_flownet"] = nnx.split(align_net)
+    policy = make_camera_policy(graphdefs, cfg, k, search_points)
     info = {
         "ckpt": ckpt_dir,
         "method": method,
         "input": "camera",
+        # Picks are observed points, between the mesh's vertices: the simulator grasps the
+        # cloth at them (`ClothConfig.grasp_at`), as a gripper would, not at the nearest vertex.
+        "grasp_at": "point",
         "cloud": dataclasses.asdict(cloud),
-        "policy": dataclasses.asdict(cfg),
-        "flownet_config": fcfg["flownet"]["model"],
-        "picknet_config": pcfg["picknet"]["model"],
+        "policy": {**dataclasses.asdict(cfg), "search_points": search_points, "k": k},
+        "flow_stage": flow_stage,
+        "pick_stage": pick_stage,
+        "flownet_config": fcfg[flow_stage]["model"],
+        "picknet_config": pcfg[pick_stage]["model"],
         "grid": fcfg["data"]["grid"],
     }
-    return policy, {"flownet": fparams, "picknet": pparams}, info
+    info["align_flownet"] = "align_flownet" in params
+    return policy, params, info
 
 
 # ffan: estimated correspondence; ffan-gt: RANSAC on ground-truth correspondence;

@@ -269,7 +269,8 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
     """The paper's pipeline on clouds (untrained networks): one jitted call on a 40-point
     observation and a 55-point goal padded to other sizes; picks are real observed points,
     place = pick + flow, padded points get no flow; without the alignment the action does not
-    depend on the goal's point order; mesh-only settings are refused."""
+    depend on the goal's point order; the rotation search runs on a subsample of each cloud;
+    mesh-only settings are refused."""
     from ffan_jax.align.ransac import RansacConfig
     from ffan_jax.models import create_model
     from ffan_jax.policy import PolicyConfig
@@ -286,11 +287,27 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
     goal_pts = rng.uniform(-0.1, 0.1, (55, 3)).astype(np.float32) * [1, 1, 0.05]
     o, om = pad_cloud(obs_pts, 48)
     g, gm = pad_cloud(goal_pts, 64)
-    for cfg in (
-        PolicyConfig(ransac=RansacConfig(hypotheses=64, in_plane=True)),
-        PolicyConfig(align=False),
+    search = PolicyConfig(
+        ransac=RansacConfig(hypotheses=64, in_plane=True),
+        first_pass="search",
+        search_angles=4,
+        search_hypotheses=32,
+        search_score="shape-chamfer",
+        search_refine=1,
+    )
+    for cfg, points in (
+        (PolicyConfig(ransac=RansacConfig(hypotheses=64, in_plane=True)), None),
+        (search, 24),  # the search on 24 points of each cloud
+        (PolicyConfig(align=False), None),
     ):
-        policy = jax.jit(make_camera_policy({"flownet": fgd, "picknet": pgd}, cfg, k=6))
+        gds = {"flownet": fgd, "picknet": pgd}
+        policy = jax.jit(make_camera_policy(gds, cfg, k=6, search_points=points))
+        if points is not None:  # the search on an alignment FlowNet of its own
+            al = create_model("flownet", {"width": 32, "heads": 4, "edge_features": True}, seed=5)
+            agd, ap = nnx.split(al)
+            two = make_camera_policy({**gds, "align_flownet": agd}, cfg, k=6, search_points=points)
+            other = jax.jit(two)({**params, "align_flownet": ap}, o, om, g, gm, jax.random.key(0))
+            assert np.isfinite(np.asarray(other.flow)).all()
         act = policy(params, o, om, g, gm, jax.random.key(0))
         verts = np.asarray(act.pick_vertex)
         arms = np.asarray(act.arms)
@@ -307,6 +324,10 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
     assert np.abs(np.asarray(again.flow) - flow).max() <= 1e-5
     with pytest.raises(ValueError, match="the camera policy has no"):
         make_camera_policy({"flownet": fgd, "picknet": pgd}, PolicyConfig(turns=2))
+    with pytest.raises(ValueError, match="scores by 'inliers' or 'shape-chamfer'"):
+        make_camera_policy(gds, PolicyConfig(first_pass="search", search_score="chamfer"))
+    with pytest.raises(ValueError, match="search_points must exceed k"):
+        make_camera_policy(gds, search, k=6, search_points=6)
 
 
 def test_graph_and_camera_policy_refuse_bad_clouds():
@@ -332,3 +353,193 @@ def test_graph_and_camera_policy_refuse_bad_clouds():
         policy(params, bad, mask, pts, mask, key)
     with pytest.raises(ValueError, match="masks must be"):
         policy(params, pts, mask[:5], pts, mask, key)
+
+
+def test_pixel_samples_match_the_top_cameras_cloud(sim):
+    """`pixel_samples`, the camera stage's sampler: on the flat cloth as many points as the
+    rendered depth image has cloth pixels (within 5%), spaced a pixel apart, each on the mesh
+    with its exact flow; a hand half fold is seen as its upper layer, about half as many."""
+    from ffan_jax.data.camera import pixel_samples, surface_flow
+    from ffan_jax.sim.folds import flat_cloth
+
+    cloud_cfg = CloudConfig(max_points=5000)
+    cam = sim.camera(cloud_cfg.image_size)
+    pixel = cam.world_from_cam[2, 3] / cam.K[0, 0]  # the pixel's footprint on the table
+    flat = flat_cloth(GRID)
+    sim.reset(flat)
+    rendered = observe(sim, cloud_cfg)
+    fn = jax.jit(lambda k, m, g: pixel_samples(k, m, g, GRID, 2000, pixel=pixel))
+    pts, flow, mask = (np.asarray(x) for x in fn(jax.random.key(0), flat, flat))
+    seen = pts[mask]
+    assert abs(len(seen) - len(rendered)) <= 0.05 * len(rendered), (len(seen), len(rendered))
+    nn = np.sort(np.linalg.norm(seen[:, None, :2] - seen[None, :, :2], axis=-1), axis=1)[:, 1]
+    assert abs(np.median(nn) - pixel) < 0.1 * pixel
+    assert np.abs(flow[mask]).max() < 1e-6 and (pts[~mask] == 0).all()
+    folded = flat.copy()
+    left = folded[:, 0] < 0
+    folded[left, 0] = -folded[left, 0]
+    folded[left, 2] += 0.004
+    pts, flow, mask = (np.asarray(x) for x in fn(jax.random.key(1), flat, folded))
+    label, dist = surface_flow(pts[mask], flat, folded, GRID)
+    assert dist.max() < 1e-6 and np.abs(label - flow[mask]).max() < 1e-5
+    top, _, tmask = (np.asarray(x) for x in fn(jax.random.key(2), folded, folded))
+    assert 0.4 < tmask.sum() / mask.sum() < 0.65
+    assert (top[tmask, 2] > flat[0, 2] + 0.002).mean() > 0.95  # the upper layer
+
+
+def test_masked_search_ignores_the_padding():
+    """`search_candidates` on padded clouds with their masks gives the unpadded clouds' placements,
+    fits and scores (an exact flow to each candidate); without the masks the padding moves
+    the placements. The masked Chamfer distance is the real points'."""
+    from ffan_jax.align.shape import chamfer_distance
+    from ffan_jax.policy import PolicyConfig, search_candidates
+
+    rng = np.random.default_rng(5)
+    obs = rng.uniform(-0.1, 0.1, (30, 3)).astype(np.float32) * [1, 1, 0.05]
+    goal = obs @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], np.float32).T + [0.02, 0, 0]
+    cfg = PolicyConfig(
+        first_pass="search",
+        search_angles=8,
+        search_place="edges",
+        search_score="shape-chamfer",
+        search_hypotheses=32,
+        iterations=1,
+    )
+
+    def exact(o, c):  # index-matched: the candidate's own point of each observed point
+        return c - o
+
+    base = search_candidates(exact, jnp.asarray(obs), jnp.asarray(goal), jax.random.key(0), cfg)
+    po, om = pad_cloud(obs, 40)
+    pg, gm = pad_cloud(goal, 40)
+    po[30:], pg[30:] = 0.5, -0.5  # padding far off: it would move every box and centroid
+    masked = search_candidates(
+        exact, jnp.asarray(po), jnp.asarray(pg), jax.random.key(0), cfg, None, om, gm
+    )
+    np.testing.assert_allclose(masked.cands[:, :30], base.cands, atol=1e-6)
+    np.testing.assert_allclose(masked.fits.rotation, base.fits.rotation, atol=1e-5)
+    assert np.abs(np.asarray(base.score)).max() < 2e-5  # exact flows: every shape matches
+
+    def half(o, c):  # halfway to each candidate: shapes that differ, scored on real points
+        return 0.5 * (c - o)
+
+    args = (jnp.asarray(po), jnp.asarray(pg), jax.random.key(0), cfg, None, om, gm)
+    base = search_candidates(half, jnp.asarray(obs), jnp.asarray(goal), jax.random.key(0), cfg)
+    np.testing.assert_allclose(search_candidates(half, *args).score, base.score, atol=2e-6)
+    assert np.ptp(np.asarray(base.score)) > 0.005
+    plain = search_candidates(exact, jnp.asarray(po), jnp.asarray(pg), jax.random.key(0), cfg)
+    assert np.abs(np.asarray(plain.cands[:, :30]) - np.asarray(base.cands)).max() > 0.05
+    x, y = rng.normal(size=(20, 3)), rng.normal(size=(25, 3))
+    xp, xm = pad_cloud(x, 32)
+    yp, ym = pad_cloud(y, 30)
+    np.testing.assert_allclose(
+        chamfer_distance(xp, yp, xm, ym), chamfer_distance(x, y), rtol=1e-5, atol=1e-6
+    )
+
+
+def test_camera_stages_train_validate_and_resume(tiny_data, tmp_path):
+    """The camera stages on the tests' 10 x 10 cloth. `camera_flownet` starts from a trained
+    `flownet`, draws camera clouds of procedural folds in the step, validates on the dataset's
+    pairs seen as camera clouds next to zero flow, and a stopped run resumes to the same
+    parameters; `camera_align_flownet` goes on from it on turned goals; `camera_picknet` trains
+    on the dataset's samples seen as clouds. Unsupported settings are refused."""
+    from ffan_jax.checkpoints import load_trained
+    from ffan_jax.config import load_config
+    from ffan_jax.train.trainer import train_stage
+
+    cfg = load_config("test")
+    cfg["data"]["dir"] = tiny_data
+    cfg["flownet"]["steps"] = 5
+    cfg["camera_flownet"] = {
+        **{k: cfg["flownet"][k] for k in ("model", "lr", "warmup_steps", "log_every")},
+        "init": "flownet",
+        "batch_size": 4,
+        "steps": 12,
+        "camera": {"n_obs": 96, "n_goal": 96, "k": 6, "sampler": "pixels", "pixel": 0.03},
+        "procedural": {"fraction": 1.0, "pretrain_steps": 0, "generator": {}},
+        "eval_every": 6,
+        "ckpt_every": 6,
+    }
+    run = tmp_path / "run"
+    train_stage(cfg, str(run / "flownet"), "flownet", progress=False)
+    kw = {"init_dir": str(run / "flownet"), "progress": False}
+    val = train_stage(cfg, str(run / "camera_flownet"), "camera_flownet", **kw)
+    assert 0 < val["flow_error_mm"] and 0 < val["zero_flow_mm"] and np.isfinite(val["loss"])
+    part = tmp_path / "part" / "camera_flownet"
+    train_stage(cfg, str(part), "camera_flownet", stop_after=6, **kw)
+    train_stage(cfg, str(part), "camera_flownet", resume=True, **kw)
+    a, b = (load_trained(str(d), "camera_flownet")[0] for d in (run / "camera_flownet", part))
+    for x, y in zip(
+        jax.tree.leaves(nnx.state(a, nnx.Param)),
+        jax.tree.leaves(nnx.state(b, nnx.Param)),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # The alignment's camera FlowNet: from camera_flownet, on goals turned and moved.
+    cfg["camera_align_flownet"] = {
+        **cfg["camera_flownet"],
+        "init": "camera_flownet",
+        "steps": 4,
+        "augment": {"rotate": True, "max_angle_deg": 10.0, "max_translation": 0.05},
+    }
+    kw_a = {"init_dir": str(run / "camera_flownet"), "progress": False}
+    val = train_stage(cfg, str(run / "camera_align_flownet"), "camera_align_flownet", **kw_a)
+    assert np.isfinite(val["flow_error_mm"])
+    # Both PickNets on the dataset's samples seen as clouds, on camera_flownet's flow.
+    cfg["camera_picknet"] = {
+        "model": {"width": 16, "heads": 2},
+        "batch_size": 4,
+        "lr": 3e-3,
+        "warmup_steps": 2,
+        "steps": 6,
+        "flow_input": "predicted",
+        "label_sigma": 0.02,
+        "gaussian_sigma": 0.03,
+        "pick_weight": 10.0,
+        "camera": dict(cfg["camera_flownet"]["camera"]),
+        "eval_every": 6,
+        "ckpt_every": 6,
+        "log_every": 3,
+    }
+    pv = train_stage(
+        cfg,
+        str(run / "camera_picknet"),
+        "camera_picknet",
+        flownet_dir=str(run / "camera_flownet"),
+        progress=False,
+    )
+    assert np.isfinite(pv["loss"]) and 0 <= pv["pick1_accuracy"] <= 1
+    cfg["camera_picknet"]["scene_maps"] = "mesh"
+    with pytest.raises(ValueError, match="camera_picknet.scene_maps is not supported"):
+        train_stage(cfg, str(tmp_path / "badpick"), "camera_picknet", progress=False)
+    cfg["camera_flownet"]["camera"]["sampler"] = "mesh"
+    with pytest.raises(ValueError, match="camera sampler must be one of"):
+        train_stage(cfg, str(tmp_path / "bad"), "camera_flownet", **kw)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_grasp_at_the_point_carries_the_vertex_at_its_offset():
+    """`ClothConfig.grasp_at="point"`: a pick 6 mm off the corner (diagonally inward) moves the
+    corner vertex by place - pick, not to the place point, so it lands about that offset away
+    from where the default grasp ("vertex") lands it. The default stays out of the simulator's
+    record, so existing datasets and their cache keys stand."""
+    from ffan_jax.sim.cloth import simulator_record
+    from ffan_jax.sim.folds import flat_cloth
+
+    ends = {}
+    for mode in ("vertex", "point"):
+        s = ClothSim(ClothConfig(grid=25, grasp_at=mode))  # the 12 x 12 cloth slips here
+        s.reset(flat_cloth(25))
+        c = s.positions()[0].copy()
+        pick = np.array([c + [0.006, 0.006, 0.0], [np.nan] * 3])
+        place = np.array([c + [0.08, 0.08, 0.0], [np.nan] * 3])
+        s.pick_and_place(pick, place)
+        ends[mode] = s.positions()[0]
+        assert np.linalg.norm(ends[mode][:2] - c[:2]) > 0.05  # the grasp held: it was carried
+        s.close()
+    shift = ends["vertex"][:2] - ends["point"][:2]
+    np.testing.assert_allclose(shift, [0.006, 0.006], atol=0.0025)
+    assert "grasp_at" not in simulator_record(ClothConfig(grid=GRID))
+    assert simulator_record(ClothConfig(grid=GRID, grasp_at="point"))["grasp_at"] == "point"
+    with pytest.raises(ValueError, match="grasp_at must be"):
+        ClothConfig(grasp_at="nearest")

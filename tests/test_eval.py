@@ -36,6 +36,24 @@ def test_camera_input_runs_the_closed_loop_on_clouds(tiny_ckpt, tiny_goals):
     for row in res.rows:
         assert np.isfinite(row["particle_mm"]) and np.isfinite(row["aligned_mm"])
         assert row["status"] in ("ok", "noop", "invalid", "diverged")
+    assert res.summary["grasp_at"] == "point"  # picks between vertices grasp the cloth there
+    # The goal seen by another camera: higher, at another resolution.
+    cam = {"height": 0.8, "image_size": 80}
+    other = evaluate(
+        "hard", tiny_ckpt, "ffan-camera", goals_dir=tiny_goals, workers=1, limit=1, goal_camera=cam
+    )
+    assert other.summary["goal_camera"] == cam and np.isfinite(other.rows[0]["aligned_mm"])
+    with pytest.raises(ValueError, match="goal_camera is for camera input"):
+        evaluate("hard", tiny_ckpt, "ffan", goals_dir=tiny_goals, limit=1, goal_camera=cam)
+    with pytest.raises(ValueError, match="unknown goal_camera fields"):
+        evaluate(
+            "hard",
+            tiny_ckpt,
+            "ffan-camera",
+            goals_dir=tiny_goals,
+            limit=1,
+            goal_camera={"tilt": 10},
+        )
 
 
 def test_camera_policy_bench_times_calls_on_padded_clouds(tiny_ckpt):

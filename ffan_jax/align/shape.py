@@ -39,15 +39,25 @@ def kernel_correlation(
     return jnp.sum(weights * k) / jnp.maximum(jnp.sum(weights), 1e-12)
 
 
-def chamfer_distance(x: jax.Array, y: jax.Array) -> jax.Array:
+def chamfer_distance(
+    x: jax.Array, y: jax.Array, x_mask: jax.Array | None = None, y_mask: jax.Array | None = None
+) -> jax.Array:
     """The symmetric Chamfer distance of x (N, 3) and y (M, 3): the mean, over both clouds, of
     each point's distance to the other cloud's nearest point (m), half from each side. Unlike
     `kernel_correlation` it grows with how far off the unmatched parts lie, so it tells a
     predicted shape that misses part of a goal from one that covers it. In float32 it is exact
-    to about 0.01 mm (the expanded |x - y|^2)."""
+    to about 0.01 mm (the expanded |x - y|^2). `x_mask` (N,) and `y_mask` (M,), optional: the
+    real points of padded clouds (the others neither count nor are matched)."""
     d2 = jnp.sum(x * x, -1)[:, None] - 2.0 * x @ y.T + jnp.sum(y * y, -1)[None, :]
     d = jnp.sqrt(jnp.maximum(d2, 0.0))
-    return 0.5 * (jnp.mean(jnp.min(d, axis=1)) + jnp.mean(jnp.min(d, axis=0)))
+    if x_mask is None and y_mask is None:
+        return 0.5 * (jnp.mean(jnp.min(d, axis=1)) + jnp.mean(jnp.min(d, axis=0)))
+    xm = jnp.ones(x.shape[0], bool) if x_mask is None else jnp.asarray(x_mask, bool)
+    ym = jnp.ones(y.shape[0], bool) if y_mask is None else jnp.asarray(y_mask, bool)
+    d = jnp.where(xm[:, None] & ym[None, :], d, jnp.inf)
+    to_y = jnp.sum(jnp.where(xm, jnp.min(d, axis=1), 0.0)) / jnp.maximum(jnp.sum(xm), 1)
+    to_x = jnp.sum(jnp.where(ym, jnp.min(d, axis=0), 0.0)) / jnp.maximum(jnp.sum(ym), 1)
+    return 0.5 * (to_y + to_x)
 
 
 def _best_angle(s0, d0, angles, sigma, weights=None):

@@ -89,7 +89,14 @@ def _policy(args) -> None:
     from ffan_jax.eval.bench import bench_camera_policy, bench_policy
 
     if args.input == "camera":
-        print_row(bench_camera_policy(ckpt=args.ckpt, repeats=args.repeats), args.json)
+        given = {
+            "first_pass": args.first_pass,
+            "search_place": args.search_place,
+            "search_points": args.search_points,
+        }
+        overrides = {k: v for k, v in given.items() if v is not None}
+        row = bench_camera_policy(ckpt=args.ckpt, repeats=args.repeats, overrides=overrides)
+        print_row(row, args.json)
         return
 
     row = bench_policy(
@@ -188,6 +195,13 @@ def add(sub) -> None:
         help="scenes per batched call (vmap, lax.map); 0 = the single call only",
     )
     add_alignment_args(p, "")
+    p.add_argument(
+        "--search-points",
+        type=int,
+        default=None,
+        help="--input camera, --first-pass search: points per cloud of the search's candidates "
+        "(default: the checkpoint's camera_policy.json, or all)",
+    )
 
     p = bench("scaling", _scaling, "data-parallel training and evaluation by device count")
     p.add_argument("--out", default="results/scaling", help="JSON and plot go here")

@@ -6,8 +6,9 @@ import sys
 
 from ffan_jax.cli.common import FLOW_AVERAGES, SEARCH_SCORES, add_alignment_args
 
-# `ffan eval` flags that are `PolicyConfig` fields of the same name (None: the checkpoint's
-# policy.json, or the default); on/off flags become booleans.
+# `ffan eval` flags that are `PolicyConfig` fields of the same name, and the camera policy's
+# `search_points` (None: the checkpoint's policy.json or camera_policy.json, or the default);
+# on/off flags become booleans.
 POLICY_FLAGS = (
     "iterations",
     "first_pass",
@@ -23,6 +24,7 @@ POLICY_FLAGS = (
     "flow_average",
     "pick_average",
     "pick_combine",
+    "search_points",
 )
 
 
@@ -58,8 +60,23 @@ def _eval(args) -> None:
         policy_overrides=policy_overrides(args),
         shard_index=args.shard_index,
         num_shards=args.num_shards,
+        goal_camera=_goal_camera(args),
     )
     print(format_table(summaries))
+
+
+def _goal_camera(args) -> dict | None:
+    """--goal-camera-height / --goal-image-size as `evaluate`'s goal_camera (camera input)."""
+    cam = {
+        k: v
+        for k, v in (("height", args.goal_camera_height), ("image_size", args.goal_image_size))
+        if v is not None
+    }
+    if cam and args.input != "camera":
+        from ffan_jax.errors import InputError
+
+        raise InputError("--goal-camera-height and --goal-image-size need --input camera")
+    return cam or None
 
 
 def _eval_merge(args) -> None:
@@ -101,6 +118,19 @@ def add(sub) -> None:
         help="what the policy sees: the simulator's mesh, or clouds from the top camera "
         "(each method's -camera form; docs/camera.md)",
     )
+    e.add_argument(
+        "--goal-camera-height",
+        type=float,
+        default=None,
+        help="--input camera: the goal seen by a top camera this high (m; default 0.65, the "
+        "observation's)",
+    )
+    e.add_argument(
+        "--goal-image-size",
+        type=int,
+        default=None,
+        help="--input camera: the goal camera's depth image size (px; default 64)",
+    )
     e.add_argument("--ckpt", default="checkpoints/ffan", help="FFAN: holds flownet/, picknet/")
     e.add_argument(
         "--ffn-ckpt", default="checkpoints/ffn", help="FFN: holds ffn_flownet/, ffn_picknet/"
@@ -113,6 +143,13 @@ def add(sub) -> None:
     add_alignment_args(e, "FFAN: ")
     e.add_argument(
         "--search-angles", type=int, default=None, help="--first-pass search: candidates (24)"
+    )
+    e.add_argument(
+        "--search-points",
+        type=int,
+        default=None,
+        help="--input camera, --first-pass search: points per cloud of the search's candidates "
+        "(default: the checkpoint's camera_policy.json, or all)",
     )
     e.add_argument(
         "--shape-static",

@@ -54,8 +54,12 @@ def _flow_eval(args) -> None:
 
 def _bundle(args) -> None:
     import ffan_jax.baselines.ffn  # noqa: F401  (registers the FFN baseline's stages)
-    from ffan_jax.train.bundle import bundle_run
+    from ffan_jax.train.bundle import add_stages, bundle_run
 
+    if args.stages:
+        steps = add_stages(args.run_dir, args.out, args.stages.split(","))
+        print(json.dumps({"out": args.out, "added": steps}))
+        return
     ks = int_list(args.choose_k, "--choose-k") if args.choose_k else None
     steps = bundle_run(
         args.run_dir,
@@ -192,6 +196,13 @@ def add(sub) -> None:
     )
     bu.add_argument("run_dir", help="holds flownet/ and picknet/")
     bu.add_argument("--out", default="checkpoints/ffan")
+    bu.add_argument(
+        "--stages",
+        default=None,
+        metavar="STAGE,...",
+        help="copy only these stages into the existing bundle --out, the rest of it kept "
+        "(e.g. camera_flownet; docs/camera.md)",
+    )
     bu.add_argument(
         "--choose-k",
         default=None,

@@ -11,7 +11,9 @@ only the model's input, so what the goal's top layer hides does not matter.
 `surface_samples` is the same in JAX, for training inside the step on any mesh state (the
 procedural folds' included) with no renderer: points drawn on the mesh's triangles, those under
 another layer dropped (a z-buffer on cells of `cell` metres), `n` kept, each with its exact
-flow, as a camera's cloud of that state would show them.
+flow, as a camera's cloud of that state would show them. `pixel_samples` is the camera's own
+sampling: one point per pixel of the cloth (the top one of its column), so a cloud's size grows
+with the cloth's visible area as a depth image's does, then at most `n` kept.
 """
 
 from __future__ import annotations
@@ -22,10 +24,10 @@ import jraph
 import numpy as np
 
 from ffan_jax.geometry import carry_on_triangles, closest_on_triangles, grid_triangles
-from ffan_jax.sim.cloth import Camera
+from ffan_jax.sim.cloth import Camera, ClothConfig
 from ffan_jax.sim.observe import CloudConfig, depth_to_cloud
 
-__all__ = ["camera_sample", "surface_flow", "surface_samples"]
+__all__ = ["camera_sample", "pixel_samples", "surface_flow", "surface_samples"]
 
 
 def surface_flow(points: np.ndarray, obs_mesh: np.ndarray, goal_mesh: np.ndarray, grid: int):
@@ -95,3 +97,78 @@ def surface_samples(
     score = jnp.where(seen, jax.random.uniform(k_pick, (m,)), -1.0)
     _, keep = jax.lax.top_k(score, n)
     return pts[keep], flow[keep], seen[keep]
+
+
+def pixel_samples(
+    key: jax.Array,
+    mesh: jax.Array,
+    goal_mesh: jax.Array,
+    grid: int,
+    n: int,
+    *,
+    pixel: float = 0.0084,
+    side: int = 80,
+    reach: int | None = None,
+):
+    """The mesh state `mesh` (grid^2, 3) as a top depth camera's cloud, in JAX: (points (n, 3),
+    flow (n, 3) to the state `goal_mesh`, mask (n,) of real points).
+
+    The mesh is ray-cast from above at the centres of square pixels of `pixel` m (the default
+    is the 64 px top camera's footprint on the table, 8.4 mm), the grid shifted by a random
+    sub-pixel offset: each pixel's point is where its vertical ray meets the highest triangle
+    over it, as a depth image returns the top surface, so folded layers hide what is under them
+    and the cloud's size follows the visible area. A point's flow is exact (its barycentric
+    weights on that triangle, carried to the goal state). When more than `n` pixels see cloth,
+    `n` of them are kept at random (the camera path keeps 1,000 by farthest-point sampling).
+
+    Each triangle is tested against the (2 `reach` + 1)^2 pixels around its centroid's
+    (default: enough for the simulator's cloth, `ClothConfig.side`, stretched by 10%, on this
+    grid); `side` pixels per axis cover the cloth around its centroid (80 x 8.4 mm = 0.67 m).
+    """
+    if reach is None:
+        # A corner of a right triangle of legs h lies within (2/3) sqrt(2) h of its centroid.
+        h = ClothConfig().side / (grid - 1)
+        reach = int(np.ceil(1.1 * (2 / 3) * np.sqrt(2) * h / pixel + 0.5))
+    tri = jnp.asarray(grid_triangles(grid))  # (T, 3)
+    k_off, k_pick = jax.random.split(key)
+    origin = jax.random.uniform(k_off, (2,)) * pixel
+    corners = mesh[tri]  # (T, 3, 3)
+    base = jnp.floor((corners[:, :, :2].mean(1) - origin) / pixel)  # (T, 2) centroid's pixel
+    r = jnp.arange(-reach, reach + 1)
+    d = jnp.stack(jnp.meshgrid(r, r, indexing="ij"), -1).reshape(-1, 2)  # (D, 2)
+    ij = base[:, None, :] + d[None]  # (T, D, 2)
+    centre = origin + (ij + 0.5) * pixel
+    # Barycentric weights of each pixel centre in its triangle's projection on the table.
+    a, b, c = (corners[:, i, None, :2] for i in range(3))  # (T, 1, 2) each
+    e1, e2, q = b - a, c - a, centre - a
+    det = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]  # (T, 1)
+    ok_det = jnp.abs(det) > 1e-9  # a triangle seen edge-on covers no pixel
+    det = jnp.where(ok_det, det, 1.0)
+    w1 = (q[..., 0] * e2[..., 1] - q[..., 1] * e2[..., 0]) / det
+    w2 = (e1[..., 0] * q[..., 1] - e1[..., 1] * q[..., 0]) / det
+    w = jnp.stack([1.0 - w1 - w2, w1, w2], -1)  # (T, D, 3)
+    inside = ok_det & jnp.all(w >= -1e-6, -1)
+    w = w.reshape(-1, 3)
+    t = jnp.repeat(jnp.arange(tri.shape[0]), d.shape[0])
+    pts = jnp.einsum("mk,mkd->md", w, corners[t])
+    flow = jnp.einsum("mk,mkd->md", w, goal_mesh[tri][t]) - pts
+    centre_px = jnp.floor((mesh[:, :2].mean(0) - origin) / pixel) - side // 2
+    rel = ij.reshape(-1, 2) - centre_px
+    inside = inside.reshape(-1) & jnp.all((rel >= 0) & (rel < side), -1)
+    cells = side * side
+    pid = jnp.where(inside, rel[:, 0] * side + rel[:, 1], cells).astype(jnp.int32)
+    z = jnp.where(inside, pts[:, 2], -jnp.inf)
+    top = jraph.segment_max(z, pid, num_segments=cells + 1)
+    m = pts.shape[0]
+    cand = jnp.where(inside & (z >= top[pid]), jnp.arange(m), m)
+    winner = jraph.segment_min(cand, pid, num_segments=cells + 1)[:cells]
+    seen = winner < m
+    score = jnp.where(seen, jax.random.uniform(k_pick, (cells,)), -1.0)
+    _, keep = jax.lax.top_k(score, n)
+    real = seen[keep]
+    sel = jnp.where(real, winner[keep], 0)
+    return (
+        jnp.where(real[:, None], pts[sel], 0.0),
+        jnp.where(real[:, None], flow[sel], 0.0),
+        real,
+    )

@@ -152,19 +152,31 @@ def bench_policy(
 
 
 def bench_camera_policy(
-    ckpt: str | None = None, repeats: int = 20, goals_dir: str = "datasets/goals"
+    ckpt: str | None = None,
+    repeats: int = 20,
+    goals_dir: str = "datasets/goals",
+    overrides: dict | None = None,
 ) -> dict:
-    """Median ms of one jitted camera-input policy call (see the module docstring)."""
+    """Median ms of one jitted camera-input policy call (see the module docstring); overrides:
+    camera policy settings over the checkpoint's (`ffan_jax.checkpoints.CAMERA_POLICY_FIELDS`)."""
     from ffan_jax.eval.closed_loop import CameraViews
     from ffan_jax.policy.camera import make_camera_policy
     from ffan_jax.sim.observe import CloudConfig
 
     if repeats < 1:
         raise InputError(f"need repeats >= 1, got {repeats}")
+    settings = {}
     if ckpt:
-        policy, params, info = load_policy(ckpt, "ffan-camera")
+        policy, params, info = load_policy(ckpt, "ffan-camera", **(overrides or {}))
         cloud = CloudConfig(**info["cloud"])
+        p = info["policy"]
+        settings = {
+            "flow_stage": info["flow_stage"],
+            **{k: p[k] for k in ("iterations", "first_pass", "search_angles", "search_points")},
+        }
     else:
+        if overrides:
+            raise InputError("camera policy settings need a checkpoint (--ckpt)")
         c = load_config("default")
         nets = {
             "flownet": create_model("flownet", c["flownet"]["model"], seed=0),
@@ -205,5 +217,6 @@ def bench_camera_policy(
         "target_ms": 100.0,
         "ratio_to_target": ms / 100.0,
         "weights": ckpt or "random (default architecture)",
+        **settings,
         "device": jax.devices()[0].platform,
     }

@@ -16,6 +16,7 @@ up; the cloth keeps its state from before the action).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -95,8 +96,13 @@ def evaluate(
     policy_overrides: dict | None = None,
     shard_index: int = 0,
     num_shards: int = 1,
+    goal_camera: dict | None = None,
 ) -> EvalResult:
     """Run `method` from the checkpoint at `ckpt_dir` on one goal set (see module docstring).
+
+    goal_camera (camera input only): the goal seen by another top camera than the
+    observation, {"height": m above the table, "image_size": px}, either optional (the
+    observation's camera's by default): a goal captured at another time by another camera.
 
     progress(n) is called with the number of goal-steps finished after each step.
     shard_index / num_shards: evaluate only goals g with g % num_shards == shard_index (of the
@@ -121,13 +127,29 @@ def evaluate(
     if g_count < 1:
         raise InputError("no goals to evaluate (limit < 1, or more shards than goals)")
     n = gs.start.shape[1]
-    cloth = ClothConfig(grid=gs.grid)
+    # A method may grasp at its pick points rather than at the nearest vertex (`grasp_at`).
+    cloth = ClothConfig(grid=gs.grid, grasp_at=info.get("grasp_at", "vertex"))
     graph = single_graph(flat_cloth_edges(gs.grid), n)  # the mesh the networks run on
     # lax.map, not vmap, over the goals of a step: on a CPU one scene's attention fits in cache
     # and a vmapped batch does not (`ffan bench policy`: 16 scenes in 734 ms vmapped, 591 mapped).
     camera = info.get("input") == "camera"
+    if goal_camera is not None and not camera:
+        raise InputError(f"goal_camera is for camera input; {method} takes the mesh")
     if camera:  # the policy sees clouds from the top camera: obs and goal rendered each step
         views = CameraViews(cloth, CloudConfig(**info["cloud"]))
+        goal_views = views
+        if goal_camera:
+            unknown = sorted(set(goal_camera) - {"height", "image_size"})
+            if unknown:
+                raise InputError(f"unknown goal_camera fields {unknown}: height, image_size")
+            height = float(goal_camera.get("height", cloth.camera_height))
+            if not 0.2 <= height <= 3.0:
+                raise InputError(f"goal camera height must be in [0.2, 3] m, got {height}")
+            goal_cloth = dataclasses.replace(cloth, camera_height=height)
+            size = int(goal_camera.get("image_size", info["cloud"]["image_size"]))
+            goal_cloud = CloudConfig(**{**info["cloud"], "image_size": size})
+            goal_views = CameraViews(goal_cloth, goal_cloud)
+            info = {**info, "goal_camera": {"height": height, "image_size": size}}
 
         def one(params, a, graph):  # a = ((obs, obs_mask), (goal, goal_mask), key)
             return policy(params, a[0][0], a[0][1], a[1][0], a[1][1], a[2])
@@ -157,7 +179,7 @@ def evaluate(
             obs = positions[live].astype(np.float32)
             goal = gs.goals[live, s].astype(np.float32)
             if camera:
-                obs, goal = views.clouds(obs), views.clouds(goal)
+                obs, goal = views.clouds(obs), goal_views.clouds(goal)
             # A goal's key is the one it gets in an unsharded run: shards give the same result.
             full_live = np.flatnonzero(all_steps > s)
             keys = jax.random.split(jax.random.fold_in(key, s), len(full_live))

@@ -38,11 +38,13 @@ def evaluate_sets(
     policy_overrides: dict | None = None,
     shard_index: int = 0,
     num_shards: int = 1,
+    goal_camera: dict | None = None,
 ) -> list[dict]:
     """Evaluate each method of `methods` on each goal set of `sets` (comma lists, or "all"),
     with a progress bar per pair, and write each to OUT/SET-METHOD/ (OUT/SET-METHOD/shard-I-of-N
     when sharded; `ffan eval-merge` joins them). ckpts: {method: checkpoint directory}, with
-    "default" for methods not named. Returns the summaries."""
+    "default" for methods not named. goal_camera: as for `evaluate` (camera input). Returns
+    the summaries."""
     set_names = parse_names(sets, GOAL_SETS, "goal set")
     method_names = parse_names(methods, METHODS, "method")
     ckpt = {m: ckpts.get(m, ckpts.get("default")) for m in method_names}
@@ -68,6 +70,7 @@ def evaluate_sets(
                     policy_overrides=policy_overrides,
                     shard_index=shard_index,
                     num_shards=num_shards,
+                    goal_camera=goal_camera,
                 )
             path = os.path.join(out, f"{s}-{m}")
             if num_shards > 1:

@@ -52,15 +52,31 @@ def iterative_flow(
     return f_bar
 
 
-def _placements(turned: jax.Array, obs: jax.Array, mode: str) -> jax.Array:
+def _masked_stats(x: jax.Array, mask: jax.Array | None):
+    """(mean, min, max) over the rows of x (N, 2) where `mask` (N,) is True (all rows: None)."""
+    if mask is None:
+        return x.mean(0), x.min(0), x.max(0)
+    m = jnp.asarray(mask, bool)[:, None]
+    mean = jnp.sum(jnp.where(m, x, 0.0), 0) / jnp.maximum(jnp.sum(m), 1)
+    return mean, jnp.min(jnp.where(m, x, jnp.inf), 0), jnp.max(jnp.where(m, x, -jnp.inf), 0)
+
+
+def _placements(
+    turned: jax.Array,
+    obs: jax.Array,
+    mode: str,
+    turned_mask: jax.Array | None = None,
+    obs_mask: jax.Array | None = None,
+) -> jax.Array:
     """(P, 3) shifts s: the candidate goal is `turned - s`. "centroid": P = 1, the centroid on
     the observation's; "box": P = 2, that and the bounding boxes' centres together; "edges":
     P = 6, those and the box's low or high edge on the observation's, in x or in y (the other
     axis centred); "outline": P = 10, the centroid and the 9 bounding-box placements (per axis x
-    and y: the low edges together, the centres, or the high edges)."""
-    rows = [turned[:, :2].mean(0) - obs[:, :2].mean(0)]
-    lo_t, hi_t = turned[:, :2].min(0), turned[:, :2].max(0)
-    lo_o, hi_o = obs[:, :2].min(0), obs[:, :2].max(0)
+    and y: the low edges together, the centres, or the high edges). The masks, optional, name
+    the real points of padded clouds."""
+    mean_t, lo_t, hi_t = _masked_stats(turned[:, :2], turned_mask)
+    mean_o, lo_o, hi_o = _masked_stats(obs[:, :2], obs_mask)
+    rows = [mean_t - mean_o]
     per_axis = jnp.stack([lo_t - lo_o, 0.5 * (lo_t + hi_t - lo_o - hi_o), hi_t - hi_o])  # (3, 2)
     if mode == "box":
         rows.append(per_axis[1])
@@ -91,17 +107,22 @@ def search_candidates(
     key: jax.Array,
     cfg: PolicyConfig,
     check_flow_fn: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
+    obs_mask: jax.Array | None = None,
+    goal_mask: jax.Array | None = None,
 ) -> SearchCandidates:
     """`rotation_search`'s candidates before the choice: the goal turned back by each of
     cfg.search_angles angles about its centroid and put on the observation by each of
     `_placements(cfg.search_place)`, each one's flow, its RANSAC fit (goal ~ R obs + t, in the
     goal's own frame) and its `cfg.search_score`. `check_flow_fn` (default `flow_fn`) is the
-    FlowNet of `search_score="chamfer"`'s check."""
+    FlowNet of `search_score="chamfer"`'s check. `obs_mask` and `goal_mask`, optional: the
+    real points of padded clouds (camera input; the flow functions handle their own masks)."""
     n_a = cfg.search_angles
     angles = jnp.arange(n_a, dtype=jnp.float32) * (2 * jnp.pi / n_a)
-    cg = goal[:, :2].mean(0)
+    cg = _masked_stats(goal[:, :2], goal_mask)[0]
     turned = jax.vmap(lambda a: rotate_xy(goal, -a, cg))(angles)  # (A, N, 3), about the centroid
-    shifts = jax.vmap(lambda t: _placements(t, obs, cfg.search_place))(turned)  # (A, P, 3)
+    shifts = jax.vmap(lambda t: _placements(t, obs, cfg.search_place, goal_mask, obs_mask))(
+        turned
+    )  # (A, P, 3)
     n_p = shifts.shape[1]
     angles = jnp.repeat(angles, n_p)  # candidate j = (angle j // P, placement j % P)
     shifts = shifts.reshape(-1, 3)
@@ -113,7 +134,15 @@ def search_candidates(
     targets = jax.vmap(lambda f, a, s: rotate_xy(obs + f + s, a, cg))(flows, angles, shifts)
     coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
     keys = jax.random.split(jax.random.fold_in(key, 1), n_c)
-    fits = jax.vmap(lambda t, k: ransac_align(obs, t - obs, k, coarse))(targets, keys)
+    fits = jax.vmap(lambda t, k: ransac_align(obs, t - obs, k, coarse, mask=obs_mask))(
+        targets, keys
+    )
+    masked = obs_mask is not None or goal_mask is not None
+    if masked and cfg.search_score not in ("inliers", "shape-chamfer"):
+        raise InputError(
+            f"search_score {cfg.search_score!r} has no masked form; padded clouds take "
+            "'inliers' or 'shape-chamfer'"
+        )
     if cfg.search_score == "shape":
         # How well the predicted shape obs + f matches the candidate it was predicted for: a
         # FlowNet given a near-aligned goal predicts the goal's shape.
@@ -123,7 +152,9 @@ def search_candidates(
         # for, the lowest kept: with a FlowNet that ignores a residual turn, RANSAC's inliers
         # count the part it predicts still, right angle or not; the shape it predicts matches
         # the candidate best near the right one. No extra FlowNet pass.
-        score = -jax.vmap(lambda f, c: chamfer_distance(obs + f, c))(flows, cands)
+        score = -jax.vmap(lambda f, c: chamfer_distance(obs + f, c, obs_mask, goal_mask))(
+            flows, cands
+        )
     elif cfg.search_score == "chamfer":
         check = flow_fn if check_flow_fn is None else check_flow_fn
         score = -jax.vmap(lambda r: _fit_chamfer(check, obs, goal, r, cfg))(fits)
@@ -139,6 +170,8 @@ def rotation_search(
     key: jax.Array,
     cfg: PolicyConfig,
     check_flow_fn: Callable[[jax.Array, jax.Array], jax.Array] | None = None,
+    obs_mask: jax.Array | None = None,
+    goal_mask: jax.Array | None = None,
 ):
     """The goal's in-plane pose relative to the observation, by search: a FlowNet trained on
     (nearly) aligned pairs gives good correspondences only near alignment, so try the goal
@@ -146,9 +179,9 @@ def rotation_search(
     (`search_candidates`), fit RANSAC to each candidate's correspondences in the goal's own
     frame, and keep the best fit by `cfg.search_score` (default: the most inliers); then
     `search_refine` times align the goal by the fit so far, estimate the flow again and refit.
-    `check_flow_fn` (default `flow_fn`) is the FlowNet of `search_score="chamfer"`'s check.
-    Returns a RansacResult (goal ~ R obs + t)."""
-    found = search_candidates(flow_fn, obs, goal, key, cfg, check_flow_fn)
+    `check_flow_fn` (default `flow_fn`) is the FlowNet of `search_score="chamfer"`'s check;
+    the masks as for `search_candidates`. Returns a RansacResult (goal ~ R obs + t)."""
+    found = search_candidates(flow_fn, obs, goal, key, cfg, check_flow_fn, obs_mask, goal_mask)
     fits, score = found.fits, found.score
     coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
     if cfg.search_top > 1:
@@ -162,7 +195,7 @@ def rotation_search(
             aligned = (goal - r0.translation) @ r0.rotation
             f = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
             target = (obs + f) @ r0.rotation.T + r0.translation
-            return ransac_align(obs, target - obs, k, coarse)
+            return ransac_align(obs, target - obs, k, coarse, mask=obs_mask)
 
         fits = jax.vmap(again)(top, jax.random.split(jax.random.fold_in(key, 9), cfg.search_top))
         score = fits.score
@@ -172,7 +205,9 @@ def rotation_search(
         aligned = (goal - res.translation) @ res.rotation  # row-wise R^T (g - t)
         f = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
         target = (obs + f) @ res.rotation.T + res.translation
-        res = ransac_align(obs, target - obs, jax.random.fold_in(key, 2 + r), cfg.ransac)
+        res = ransac_align(
+            obs, target - obs, jax.random.fold_in(key, 2 + r), cfg.ransac, mask=obs_mask
+        )
     return res
 
 

@@ -1,55 +1,88 @@
-"""The FFAN policy on camera clouds (issue 17, in progress): the paper's pipeline with no mesh.
+"""The FFAN policy on camera clouds (issue 17): the paper's pipeline with no mesh.
 
 policy(params, obs, obs_mask, goal, goal_mask, key) -> `Action`, pure and jit-safe:
 
-1. each cloud gets its own k-nearest-neighbour graph (`ffan_jax.models.graphs`), built once;
-2. iterative flow (Alg. 1) from the observed points to the goal cloud, FlowNet taking the goal
-   on its own graph (so the goal's size and point order are free);
-3. with `cfg.align`, RANSAC on the real observed points and their flow (`ransac_align`'s mask)
-   gives T with goal ~ T obs, and the goal cloud is moved by T^-1 onto the observation;
-4. iterative flow again, to the aligned goal;
-5. PickNet1 and PickNet2 on the observed cloud's graph (padded points never win), picks are
+1. each cloud gets its own k-nearest-neighbour graph (`ffan_jax.models.graphs`), built once (a
+   rigid motion of a cloud keeps its graph, so the aligned goal reuses the goal's);
+2. with `cfg.align`, the goal's pose relative to the observation: `first_pass="flow"` (the
+   paper) is iterative flow (Alg. 1) from the observed points to the goal cloud, FlowNet taking
+   the goal on its own graph (so the goal's size and point order are free), and RANSAC on the
+   real observed points and their flow (`ransac_align`'s mask); `first_pass="search"` is the
+   mesh policy's `rotation_search` on the clouds (masked), run on `search_points` points of
+   each cloud drawn at random (all: None) to keep the call short, its `search_refine`
+   re-estimates on the full clouds. Either gives T with goal ~ T obs, and the goal cloud is
+   moved by T^-1 onto the observation;
+3. iterative flow again, to the aligned goal;
+4. PickNet1 and PickNet2 on the observed cloud's graph (padded points never win), picks are
    observed points, and place = pick + flow.
 
-The mesh policy's refinements (rotation search, shape rounds, symmetry averaging, the identity
-check) are not here yet: `cfg` must leave them at their defaults.
+With `cfg.keep_identity` the goal as given is kept when it explains the predicted shape at least
+as well as the aligned goal (the mesh policy's identity check, on the real points). The
+second pass and the picks may be averaged over the scene's maps (`flow_average`,
+`pick_average`, `pick_combine`) as in the mesh policy. Shape rounds, turns and the identity
+tolerance are mesh-only: `cfg` must leave them at their defaults.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
+import jax
 import jax.numpy as jnp
 from flax import nnx
 
 from ffan_jax.align.ransac import ransac_align
+from ffan_jax.align.shape import chamfer_distance
 from ffan_jax.errors import InputError
 from ffan_jax.geometry import check_clouds
 from ffan_jax.models.graphs import batch_neighbour_graph
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.policy import Action, make_action
-from ffan_jax.policy.alignment import iterative_flow
-from ffan_jax.policy.config import PolicyConfig
+from ffan_jax.policy.alignment import iterative_flow, rotation_search
+from ffan_jax.policy.config import FLOW_AVERAGES, PolicyConfig
+from ffan_jax.policy.maps import flow_averaged, map_averaged, map_best_picks
 
 __all__ = ["make_camera_policy"]
 
 _MESH_ONLY = (
-    "first_pass",
     "shape_rounds",
     "turns",
-    "flow_average",
-    "pick_average",
-    "keep_identity",
+    "identity_tolerance",
 )
 
 
-def make_camera_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig(), k: int = 8) -> Callable:
-    """graphdefs: {"flownet", "picknet"} NNX graph definitions; k: neighbours per point."""
+def _subsample(points, mask, count: int, key):
+    """`count` of the real points of a padded cloud, drawn at random: (points, mask), the mask
+    False where the cloud has fewer."""
+    score = jnp.where(mask, jax.random.uniform(key, mask.shape), -1.0)
+    _, idx = jax.lax.top_k(score, count)
+    return points[idx], mask[idx]
+
+
+def make_camera_policy(
+    graphdefs: dict,
+    cfg: PolicyConfig = PolicyConfig(),
+    k: int = 8,
+    search_points: int | None = None,
+) -> Callable:
+    """graphdefs: {"flownet", "picknet"} NNX graph definitions, and optionally
+    "align_flownet", the first pass's FlowNet (the search's candidates and refinements; params
+    then has it too); k: neighbours per point; search_points: the points per cloud of
+    `first_pass="search"`'s candidates (None: all)."""
     default = PolicyConfig()
     changed = [f for f in _MESH_ONLY if getattr(cfg, f) != getattr(default, f)]
     if changed:
-        raise InputError(f"the camera policy has no {changed} yet (docs/camera.md)")
+        raise InputError(f"the camera policy has no {changed} (docs/camera.md)")
+    if cfg.first_pass == "search" and cfg.search_score not in ("inliers", "shape-chamfer"):
+        raise InputError(
+            f"the camera policy's search scores by 'inliers' or 'shape-chamfer', not "
+            f"{cfg.search_score!r}"
+        )
+    if search_points is not None and search_points <= k:
+        raise InputError(f"search_points must exceed k = {k}, got {search_points}")
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
+    agd = graphdefs.get("align_flownet")
 
     def policy(params, obs, obs_mask, goal, goal_mask, key) -> Action:
         check_clouds(3, obs=obs)
@@ -62,34 +95,93 @@ def make_camera_policy(graphdefs: dict, cfg: PolicyConfig = PolicyConfig(), k: i
         obs, goal = jnp.asarray(obs, jnp.float32), jnp.asarray(goal, jnp.float32)
         om, gm = jnp.asarray(obs_mask, bool), jnp.asarray(goal_mask, bool)
         flownet = nnx.merge(fgd, params["flownet"])
+        align_net = flownet if agd is None else nnx.merge(agd, params["align_flownet"])
         picknets = nnx.merge(pgd, params["picknet"])
         go = batch_neighbour_graph(obs[None], om[None], k)
+        gg = batch_neighbour_graph(goal[None], gm[None], k)
         omf = om[None].astype(jnp.float32)
 
-        def flow_to(goal_pts):
-            gg = batch_neighbour_graph(goal_pts[None], gm[None], k)
-            gmf = gm[None].astype(jnp.float32)
+        def flow_fn(obs_graph, obs_m, goal_graph, goal_m, net=flownet):
+            o_m, g_m = obs_m[None].astype(jnp.float32), goal_m[None].astype(jnp.float32)
 
-            def fn(o, g):
-                return flownet(go, o[None], g[None], omf, gg, gmf)[0]
+            def fn(o, g):  # the goal moved rigidly keeps its graph
+                return net(obs_graph, o[None], g[None], o_m, goal_graph, g_m)[0]
 
             return fn
 
+        full = flow_fn(go, om, gg, gm)
+        first_full = flow_fn(go, om, gg, gm, align_net)  # the first pass's
         n = jnp.sum(om).astype(jnp.int32)
-        if cfg.align:
-            first = iterative_flow(flow_to(goal), obs, goal, cfg.iterations)
+        if cfg.align and cfg.first_pass == "search":
+            so, som, sg, sgm = obs, om, goal, gm
+            if search_points is not None and search_points < obs.shape[0]:
+                so, som = _subsample(obs, om, search_points, jax.random.fold_in(key, 11))
+            if search_points is not None and search_points < goal.shape[0]:
+                sg, sgm = _subsample(goal, gm, search_points, jax.random.fold_in(key, 12))
+            sub = flow_fn(
+                batch_neighbour_graph(so[None], som[None], k),
+                som,
+                batch_neighbour_graph(sg[None], sgm[None], k),
+                sgm,
+                align_net,
+            )
+            coarse = dataclasses.replace(cfg, search_refine=0)
+            res = rotation_search(sub, so, sg, key, coarse, obs_mask=som, goal_mask=sgm)
+            for r in range(cfg.search_refine):  # on the full clouds
+                aligned = (goal - res.translation) @ res.rotation
+                f = iterative_flow(first_full, obs, aligned, cfg.iterations)
+                target = (obs + f) @ res.rotation.T + res.translation
+                res = ransac_align(
+                    obs, target - obs, jax.random.fold_in(key, 2 + r), cfg.ransac, mask=om
+                )
+            rot, trans, inl = res.rotation, res.translation, res.score
+            goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
+        elif cfg.align:
+            first = iterative_flow(first_full, obs, goal, cfg.iterations)
             res = ransac_align(obs, first, key, cfg.ransac, mask=om)
             rot, trans, inl = res.rotation, res.translation, res.score
             goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         else:
             rot, trans, inl = jnp.eye(3), jnp.zeros(3), n
             goal_aligned = goal
-        flow = iterative_flow(flow_to(goal_aligned), obs, goal_aligned, cfg.iterations)
+        if cfg.align and cfg.keep_identity:
+            # The mesh policy's identity check: the goal as given is kept when the predicted
+            # shape obs + flow lies at least as close to it (Chamfer, real points) as to the
+            # goal aligned by the fit.
+            f_al = iterative_flow(full, obs, goal_aligned, cfg.iterations)
+            f_id = iterative_flow(full, obs, goal, cfg.iterations)
+            keep = chamfer_distance(obs + f_id, goal, om, gm) <= chamfer_distance(
+                obs + f_al, goal_aligned, om, gm
+            )
+            goal_aligned = jnp.where(keep, goal, goal_aligned)
+            rot = jnp.where(keep, jnp.eye(3), rot)
+            trans = jnp.where(keep, jnp.zeros(3), trans)
+        # The second pass: the flow to the aligned goal, averaged over `cfg.flow_average`'s maps
+        # of the scene about the observation's centroid (a cloud's neighbour graph is the same
+        # under an isometry, so every map reuses both graphs).
+        centre = jnp.sum(jnp.where(om[:, None], obs[:, :2], 0.0), 0) / jnp.maximum(n, 1)
+        maps = FLOW_AVERAGES[cfg.flow_average]
+
+        def second(o, g):
+            return iterative_flow(full, o, g, cfg.iterations)
+
+        flow = flow_averaged(second, obs, goal_aligned, maps, centre)
         flow = jnp.where(om[:, None], flow, 0.0)
-        l1 = picknets["picknet1"].logits(go, picknet1_features(obs[None], flow[None]), omf)[0]
-        v1 = jnp.argmax(l1)
-        f2 = picknet2_features(obs[None], flow[None], obs[v1][None], cfg.gaussian_sigma)
-        v2 = jnp.argmax(picknets["picknet2"].logits(go, f2, omf)[0])
+
+        def logits1(o, f, _):
+            return picknets["picknet1"].logits(go, picknet1_features(o[None], f[None]), omf)[0]
+
+        def logits2(o, f, p1):
+            f2 = picknet2_features(o[None], f[None], p1[None], cfg.gaussian_sigma)
+            return picknets["picknet2"].logits(go, f2, omf)[0]
+
+        pick_maps = FLOW_AVERAGES[cfg.pick_average]
+        if cfg.pick_combine == "best":
+            v1, v2 = map_best_picks(logits1, logits2, obs, flow, pick_maps, centre)
+        else:
+            mapped = [map_averaged(fn, obs, pick_maps, centre) for fn in (logits1, logits2)]
+            v1 = jnp.argmax(mapped[0](flow))
+            v2 = jnp.argmax(mapped[1](flow, obs[v1]))
         verts = jnp.stack([v1, v2]).astype(jnp.int32)
         pick = obs[verts]
         place = pick + flow[verts]

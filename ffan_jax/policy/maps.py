@@ -16,18 +16,19 @@ from ffan_jax.policy.config import FLOW_AVERAGES, PolicyConfig
 __all__ = ["flow_averaged", "map_averaged", "map_best_picks", "second_pass_maps"]
 
 
-def map_averaged(fn: Callable, obs: jax.Array, maps) -> Callable:
+def map_averaged(fn: Callable, obs: jax.Array, maps, centre=None) -> Callable:
     """fn(o, vectors, points) -> per-vertex output averaged over the scene mapped in-plane by
     each orthogonal 2 x 2 matrix M of `maps` (x -> M (x - c) + c, c obs's xy centroid).
 
     The returned g(vectors, points) calls fn(mapped obs, mapped `vectors` (N, 3) flow-like
     arrays (x -> M x), mapped `points` (..., 3) positions) for each map; fn's output is (N,)
     logits (kept) or (N, 3) flows (mapped back by M^T), and their mean is returned. vectors and
-    points may be None (not passed on). A single identity map is fn itself."""
+    points may be None (not passed on). A single identity map is fn itself. `centre` (2,): the
+    pivot, for a padded cloud its real points' centroid (default obs's)."""
     maps = [np.asarray(m, np.float32) for m in maps]
     if len(maps) == 1 and np.array_equal(maps[0], np.eye(2)):
         return lambda vectors=None, points=None: fn(obs, vectors, points)
-    centre = jnp.mean(obs[:, :2], axis=0)
+    centre = jnp.mean(obs[:, :2], axis=0) if centre is None else centre
     zero = jnp.zeros(2)
 
     def g(vectors=None, points=None):
@@ -43,7 +44,7 @@ def map_averaged(fn: Callable, obs: jax.Array, maps) -> Callable:
     return g
 
 
-def map_best_picks(logits1: Callable, logits2: Callable, obs, flow, maps):
+def map_best_picks(logits1: Callable, logits2: Callable, obs, flow, maps, centre=None):
     """`PolicyConfig.pick_combine` "best": the picks (v1, v2) of the scene mapped in-plane by
     the one orthogonal 2 x 2 matrix M of `maps` (x -> M (x - c) + c, c obs's xy centroid; flow
     -> M flow) on which PickNet is surest of its pair.
@@ -53,9 +54,10 @@ def map_best_picks(logits1: Callable, logits2: Callable, obs, flow, maps):
     map kept is the one with the largest log sigmoid(logits1[v1]) + log sigmoid(logits2[v2]),
     PickNet's (trained as per-vertex probabilities) log-likelihood of its two picks. The maps
     move positions only, so a vertex id means the same vertex under every map. A single
-    identity map gives the plain argmax picks."""
+    identity map gives the plain argmax picks. `centre` (2,): the pivot, for a padded cloud
+    its real points' centroid (default obs's)."""
     maps = [np.asarray(m, np.float32) for m in maps]
-    centre = jnp.mean(obs[:, :2], axis=0)
+    centre = jnp.mean(obs[:, :2], axis=0) if centre is None else centre
     zero = jnp.zeros(2)
     v1s, v2s, scores = [], [], []
     for m in maps:
@@ -71,15 +73,19 @@ def map_best_picks(logits1: Callable, logits2: Callable, obs, flow, maps):
     return jnp.stack(v1s)[best], jnp.stack(v2s)[best]
 
 
-def flow_averaged(flow_fn: Callable, obs: jax.Array, goal: jax.Array, maps) -> jax.Array:
+def flow_averaged(
+    flow_fn: Callable, obs: jax.Array, goal: jax.Array, maps, centre=None
+) -> jax.Array:
     """`PolicyConfig.flow_average`: the mean over the orthogonal 2 x 2 matrices M of `maps` of
     M^T flow_fn(M obs, M goal), both clouds mapped in-plane about obs's xy centroid (per cloud
     for a batch). flow_fn(obs, goal) -> flow, all (..., N, 3). A single identity map is
-    flow_fn itself, untouched by float rounding."""
+    flow_fn itself, untouched by float rounding. `centre` (2,): the pivot, for a padded cloud
+    its real points' centroid (default obs's)."""
     maps = [np.asarray(m, np.float32) for m in maps]
     if len(maps) == 1 and np.array_equal(maps[0], np.eye(2)):
         return flow_fn(obs, goal)
-    centre = jnp.mean(obs[..., :2], axis=-2, keepdims=True)
+    if centre is None:
+        centre = jnp.mean(obs[..., :2], axis=-2, keepdims=True)
     zero = jnp.zeros(2)
     out = [
         map_xy(flow_fn(map_xy(obs, m, centre), map_xy(goal, m, centre)), m.T, zero) for m in maps

@@ -141,6 +141,13 @@ class ClothConfig:
     release_height: float = 0.10  # m, grippers rise to this after release
     speed: float = 0.5  # m/s gripper speed
     grasp_radius: float = 0.016  # m, nearest vertex must be this close to a 3D pick point
+    # Where a pick point is grasped: "vertex" (the gripper starts at the nearest vertex and
+    # takes it to the place point) or "point" (the gripper starts at the pick point and carries
+    # the nearest vertex at its offset, so the cloth at the pick point, not the vertex, goes to
+    # the place point: SoftGym's picker, which moves its particle by place - pick, and a real
+    # gripper on cloth between the mesh's vertices). Vertex-index and on-vertex picks (the mesh
+    # policy's) are the same under both.
+    grasp_at: str = "vertex"
     settle_speed: float = 0.05  # m/s: settling ends when max vertex speed falls below this
     settle_min_steps: int = 10
     settle_max_steps: int = 300
@@ -158,6 +165,8 @@ class ClothConfig:
     def __post_init__(self):
         if self.grid < 3:
             raise InputError(f"grid must be >= 3, got {self.grid}")
+        if self.grasp_at not in ("vertex", "point"):
+            raise InputError(f"grasp_at must be 'vertex' or 'point', got {self.grasp_at!r}")
         if not (self.side > 0 and self.mass > 0):
             raise InputError("side and mass must be positive")
         if self.timestep is not None and not self.timestep > 0:
@@ -602,6 +611,8 @@ class ClothSim:
         pos = self.positions()
         pick_v, pick_p, place_p = self._parse_action(pick, place, pos)
         active = pick_v >= 0
+        # The grasped vertex's offset from the gripper (0 unless grasp_at="point").
+        offset = np.where(active[:, None], pos[np.clip(pick_v, 0, None)] - pick_p, 0.0)
         if not active.any():
             raise InputError("at least one arm must be active")
         self._min_z = float(pos[:, 2].min())
@@ -619,6 +630,7 @@ class ClothSim:
                 eq = self._grasp_eq[k]
                 m.eq_obj2id[eq] = self._vert_body[pick_v[k]]
                 m.eq_data[eq, :6] = 0.0
+                m.eq_data[eq, :3] = offset[k]  # the anchor on the gripper (no rotation)
                 d.eq_active[eq] = 1
             else:
                 d.eq_active[self._grasp_eq[k]] = 0
@@ -714,6 +726,8 @@ class ClothSim:
             pick_v[k] = v
         if active.all() and pick_v[0] == pick_v[1]:
             raise InputError("both arms would grasp the same vertex")
+        if self.cfg.grasp_at == "point":  # the gripper at the pick point, the vertex at its offset
+            return pick_v, np.where(active[:, None], pick, np.nan), place
         # Grippers start at the grasped vertex, so it does not jump at the grasp.
         pick_p = np.where(active[:, None], pos[np.clip(pick_v, 0, None)], np.nan)
         return pick_v, pick_p, place
@@ -818,6 +832,10 @@ class Camera:
         return float(self.world_from_cam[2, 3] / self.K[0, 0])
 
 
+# setting -> its default, the behaviour before the setting existed (see `simulator_record`).
+_RECORDED_UNLESS = {"grasp_at": "vertex"}
+
+
 def simulator_record(cfg: ClothConfig) -> dict:
     """Every setting of this simulator (the ClothConfig's fields, defaults included, tuples as
     lists, the grasp limit as resolved for the grid), the MuJoCo version and SIM_REVISION, as
@@ -826,6 +844,11 @@ def simulator_record(cfg: ClothConfig) -> dict:
     import json
 
     rec = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    # Settings added after the records began, at the default that is the behaviour from before
+    # they existed, are left out: every earlier record (and cache key) stands for them.
+    for name, before in _RECORDED_UNLESS.items():
+        if rec.get(name) == before:
+            del rec[name]
     # None = by grid: the limit in force, so that a change of that choice is a new record.
     rec["grasp_max_force"] = cfg.resolved_grasp_max_force
     rec["mujoco"] = mujoco.__version__

@@ -9,6 +9,10 @@ resume training. It loads with `load_trained` like the run, and `ffan eval --ckp
 
 `ffan bundle DIR --out DIR` (a bundle as its own run) copies nothing: it re-chooses DIR's
 policy.json on the validation split with the flags given, the parameters and bundle.json kept.
+
+`ffan bundle RUN --out DIR --stages camera_flownet` (`add_stages`) copies only the named stages
+into an existing bundle, the rest of it kept: the camera FlowNet, trained in its own run from
+the bundle's FlowNet, is added so.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from flax import nnx
 from ffan_jax.checkpoints import flow_stages, load_trained, manager, save_params
 from ffan_jax.errors import InputError, MissingFileError
 
-__all__ = ["bundle_run"]
+__all__ = ["add_stages", "bundle_run"]
 
 KEEP = ("config.json", "metrics.jsonl", "curves.png")
 KEEP_IDENTITY_WHY = (
@@ -195,16 +199,7 @@ def bundle_run(
     if "flownet" in found and "align_flownet" not in found and os.path.isdir(stale):
         shutil.rmtree(stale)  # the replaced bundle's: it belongs to another FlowNet
     for stage, (src, step) in found.items():
-        dst = os.path.join(out_dir, stage)
-        if os.path.exists(dst):
-            shutil.rmtree(dst)
-        os.makedirs(dst)
-        for name in KEEP:
-            if os.path.exists(os.path.join(src, name)):
-                shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
-        model, _ = load_trained(src, stage, step)
-        save_params(dst, step, nnx.split(model)[1])
-        steps[stage] = step
+        steps[stage] = _copy_stage(src, out_dir, stage, step)
     with open(os.path.join(out_dir, "bundle.json"), "w") as f:
         json.dump({"run": run_dir, "steps": steps}, f, indent=1, sort_keys=True)
     if policy is not None:
@@ -212,6 +207,59 @@ def bundle_run(
     elif os.path.exists(policy_path):
         os.remove(policy_path)  # it was validated for the checkpoint this bundle replaced
     return steps
+
+
+def add_stages(run_dir: str, out_dir: str, stages: list[str]) -> dict:
+    """Copy the final parameters of `stages` of the run at `run_dir` into the bundle at
+    `out_dir`, whose other stages, policy.json and camera_policy.json are kept; bundle.json
+    records each one's run and step under "added". A stage that starts from another (`init`)
+    must have started from the bundle's own (the same config.json). Returns {stage: step}."""
+    if not os.path.exists(os.path.join(out_dir, "bundle.json")):
+        raise MissingFileError(f"no bundle at {out_dir} (missing bundle.json) to add stages to")
+    found = {}
+    for stage in stages:  # every stage is checked first
+        src = os.path.join(run_dir, stage)
+        path = os.path.join(src, "config.json")
+        if not os.path.exists(path):
+            raise MissingFileError(f"no trained {stage} stage at {src} (missing config.json)")
+        step = manager(src).latest_step()
+        with open(path) as f:
+            cfg = json.load(f)
+        if step is None or step < cfg[stage]["steps"]:
+            raise InputError(f"{src} is not a finished {stage} stage (step {step})")
+        init = cfg[stage].get("init")
+        if init:
+            with open(os.path.join(out_dir, init, "config.json")) as f:
+                theirs = json.load(f)
+            if theirs.get(init) != cfg.get(init):
+                raise InputError(
+                    f"{stage} at {src} started from another {init} than the bundle's "
+                    f"{os.path.join(out_dir, init)}"
+                )
+        found[stage] = (src, step)
+    steps = {stage: _copy_stage(src, out_dir, stage, step) for stage, (src, step) in found.items()}
+    with open(os.path.join(out_dir, "bundle.json")) as f:
+        info = json.load(f)
+    added = info.setdefault("added", {})
+    for stage, step in steps.items():
+        added[stage] = {"run": run_dir, "step": step}
+    _write_json(os.path.join(out_dir, "bundle.json"), info)
+    return steps
+
+
+def _copy_stage(src: str, out_dir: str, stage: str, step: int) -> int:
+    """OUT/STAGE replaced by the stage at `src`: its config, metrics and curves, and its
+    parameters at `step` alone. Returns the step."""
+    dst = os.path.join(out_dir, stage)
+    if os.path.exists(dst):
+        shutil.rmtree(dst)
+    os.makedirs(dst)
+    for name in KEEP:
+        if os.path.exists(os.path.join(src, name)):
+            shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
+    model, _ = load_trained(src, stage, step)
+    save_params(dst, step, nnx.split(model)[1])
+    return step
 
 
 def _write_json(path: str, obj) -> None:

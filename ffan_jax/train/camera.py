@@ -1,11 +1,26 @@
-"""3DFlowNet on camera clouds (issue 17, in progress): a train step whose samples are drawn in the
-step as a camera would see them, with no mesh given to the network.
+"""3DFlowNet on camera clouds (issue 17): train steps whose samples are drawn in the step as a
+camera would see them, with no mesh given to the network, and the `camera_flownet` stage.
 
-Each sample is a procedural fold (`ffan_jax.data.procedural`), its observation and goal states
-seen from above (`ffan_jax.data.camera.surface_samples`: the top surface, `n_obs` and `n_goal`
-points, each cloud in its own random order), each cloud on its own k-nearest-neighbour graph
+Each sample is a procedural fold (`ffan_jax.data.procedural`) or a simulator sample, its
+observation and goal states seen from above (`CameraSamples.sampler`: "pixels",
+`ffan_jax.data.camera.pixel_samples`, the top camera's own sampling, one point per pixel of
+the visible cloth; or "surface", `surface_samples`, `n_obs` and `n_goal` points at random on the
+top surface), each cloud in its own random order and on its own k-nearest-neighbour graph
 (`ffan_jax.models.graphs`), and the label each observed point's exact flow. The loss is the
 mean end-point error over the observed points.
+
+The `camera_flownet` stage (registered in `ffan_jax.checkpoints.STAGES` and here in
+`ffan_jax.train.stages.STEPS`) trains FFAN's FlowNet so, usually from the mesh-trained
+`flownet` (`init`), and validates it on the simulator data's validation pairs seen as camera
+clouds, next to zero flow. Its config section adds `camera` (the `CameraSamples` fields but
+`grid`) to a FlowNet stage's fields; `experiments/camera.py` is the experiment.
+
+The `camera_picknet` stage trains both PickNets on the simulator data's samples seen as camera
+clouds, usually from the mesh-trained `picknet` (`init`), on the frozen `camera_flownet`'s flow
+between the two clouds (`flow_input: "predicted"`, or the exact flow, "gt"). A pick's label is
+Gaussian around the grasped vertex's position over the observed points (FFN's loss, taking
+the better of the two arm orders), and PickNet2 is conditioned on the observed point nearest
+the first grasp, as the policy conditions it on its first pick, an observed point.
 """
 
 from __future__ import annotations
@@ -17,11 +32,28 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from ffan_jax.data.camera import surface_samples
-from ffan_jax.data.procedural import ProceduralConfig, procedural_samples
+from ffan_jax.data.camera import pixel_samples, surface_samples
+from ffan_jax.data.procedural import ProceduralConfig, procedural_config, procedural_samples
+from ffan_jax.errors import InputError
 from ffan_jax.models.graphs import batch_neighbour_graph
+from ffan_jax.models.picknet import picknet1_features, picknet2_features
+from ffan_jax.train.batches import augment_goals, procedural_mix
+from ffan_jax.train.losses import pick_labels
+from ffan_jax.train.parallel import data_parallel_grads, make_sgd_step
+from ffan_jax.train.stages import StageContext, StageSteps, register_steps
 
-__all__ = ["CameraSamples", "camera_batch", "camera_flow_error", "make_camera_flownet_step"]
+__all__ = [
+    "SAMPLERS",
+    "CameraSamples",
+    "camera_batch",
+    "camera_clouds",
+    "camera_flow_error",
+    "camera_pick_loss",
+    "camera_samples_config",
+    "make_camera_flownet_step",
+]
+
+SAMPLERS = ("surface", "pixels")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,23 +65,49 @@ class CameraSamples:
     n_goal: int = 512
     k: int = 8
     procedural: ProceduralConfig = ProceduralConfig()
+    sampler: str = "surface"  # or "pixels" (`SAMPLERS`)
+    pixel: float = 0.0084  # m: the "pixels" sampler's pixel on the table
+
+    def __post_init__(self):
+        if self.sampler not in SAMPLERS:
+            raise InputError(f"camera sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        if min(self.n_obs, self.n_goal) < self.k + 1 or self.k < 1:
+            raise InputError(
+                f"need k >= 1 and n_obs, n_goal > k, got k={self.k}, n_obs={self.n_obs}, "
+                f"n_goal={self.n_goal}"
+            )
+        if not self.pixel > 0.0:
+            raise InputError(f"camera pixel must be > 0 m, got {self.pixel}")
+
+
+def camera_clouds(keys: jax.Array, obs_mesh, goal_mesh, cfg: CameraSamples) -> dict:
+    """Mesh states (B, N, 3) seen as camera clouds, one key per sample (B, 2): {"obs" (B,
+    n_obs, 3), "obs_mask", "flow", "goal" (B, n_goal, 3), "goal_mask"}."""
+    k_obs, k_goal = (jax.vmap(lambda k, i=i: jax.random.fold_in(k, i))(keys) for i in (1, 2))
+    if cfg.sampler == "pixels":
+
+        def sample(key, m, g, n):
+            return pixel_samples(key, m, g, cfg.grid, n, pixel=cfg.pixel)
+    else:
+
+        def sample(key, m, g, n):
+            return surface_samples(key, m, g, cfg.grid, n)
+
+    def one(ko, kg, om, gm):
+        o, f, m = sample(ko, om, gm, cfg.n_obs)
+        g, _, gmask = sample(kg, gm, gm, cfg.n_goal)
+        return o, f, m, g, gmask
+
+    o, f, m, g, gm = jax.vmap(one)(k_obs, k_goal, obs_mesh, goal_mesh)
+    return {"obs": o, "flow": f, "obs_mask": m, "goal": g, "goal_mask": gm}
 
 
 def camera_batch(keys: jax.Array, flat: jax.Array, cfg: CameraSamples) -> dict:
     """One camera sample per key (B, 2): {"obs" (B, n_obs, 3), "obs_mask", "flow", "goal"
     (B, n_goal, 3), "goal_mask"}."""
-    k_fold, k_obs, k_goal = (
-        jax.vmap(lambda k, i=i: jax.random.fold_in(k, i))(keys) for i in range(3)
-    )
+    k_fold = jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys)
     obs_mesh, goal_mesh = procedural_samples(k_fold, flat, cfg.grid, cfg.procedural)
-
-    def one(ko, kg, om, gm):
-        o, f, m = surface_samples(ko, om, gm, cfg.grid, cfg.n_obs)
-        g, _, gmask = surface_samples(kg, gm, gm, cfg.grid, cfg.n_goal)
-        return o, f, m, g, gmask
-
-    o, f, m, g, gm = jax.vmap(one)(k_obs, k_goal, obs_mesh, goal_mesh)
-    return {"obs": o, "flow": f, "obs_mask": m, "goal": g, "goal_mask": gm}
+    return camera_clouds(keys, obs_mesh, goal_mesh, cfg)
 
 
 def _predict(model, b: dict, k: int):
@@ -59,11 +117,20 @@ def _predict(model, b: dict, k: int):
     return model(go, b["obs"], b["goal"], om, gg, gm)
 
 
-def camera_flow_error(model, b: dict, k: int) -> jax.Array:
-    """Mean end-point error (mm) over the observed points of a camera batch."""
-    err = jnp.linalg.norm(_predict(model, b, k) - b["flow"], axis=-1)
+def camera_flow_error(model, b: dict, k: int, sample_mask=None) -> jax.Array:
+    """Mean end-point error (mm) over the observed points of a camera batch (of the samples
+    where `sample_mask` (B,) is 1, when given)."""
+    d = _predict(model, b, k) - b["flow"]
+    # sqrt(|d|^2 + eps): a padded point's d is 0, where the norm's gradient is NaN.
+    return _point_mean(jnp.sqrt(jnp.sum(d * d, -1) + 1e-12), b, sample_mask)
+
+
+def _point_mean(x, b: dict, sample_mask=None) -> jax.Array:
+    """1000 x the mean of x (B, N) over the real observed points (of the real samples)."""
     m = b["obs_mask"].astype(jnp.float32)
-    return 1000.0 * jnp.sum(err * m) / jnp.maximum(jnp.sum(m), 1.0)
+    if sample_mask is not None:
+        m = m * sample_mask[:, None]
+    return 1000.0 * jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
 
 
 def make_camera_flownet_step(graphdef, tx, flat, cfg: CameraSamples, batch_size: int):
@@ -84,3 +151,169 @@ def make_camera_flownet_step(graphdef, tx, flat, cfg: CameraSamples, batch_size:
         return optax.apply_updates(params, updates), opt_state, {"loss": loss, "flow_error_mm": err}
 
     return step
+
+
+# ---------------------------------------------------------------------------- the stage
+_CAMERA_FIELDS = ("n_obs", "n_goal", "k", "sampler", "pixel")
+
+
+def camera_samples_config(scfg: dict, grid: int) -> CameraSamples:
+    """The `CameraSamples` of a camera stage's config section (its `camera` fields and
+    `procedural.generator`); unknown fields are an error."""
+    cam = dict(scfg.get("camera", {}))
+    unknown = sorted(set(cam) - set(_CAMERA_FIELDS))
+    if unknown:
+        raise InputError(f"unknown camera field(s) {unknown}; known: {list(_CAMERA_FIELDS)}")
+    gen = procedural_config((scfg.get("procedural") or {}).get("generator"))
+    return CameraSamples(grid=grid, procedural=gen, **cam)
+
+
+def _check_camera_stage(scfg: dict) -> None:
+    if not scfg.get("procedural"):
+        raise InputError(
+            "camera_flownet draws its folds in the step: it needs a procedural section"
+        )
+    camera_samples_config(scfg, 25)
+
+
+def _camera_flownet_steps(ctx: StageContext):
+    scfg = ctx.cfg[ctx.stage]
+    cam = camera_samples_config(scfg, ctx.grid)
+    flat, gd = ctx.flat, ctx.graphdef
+
+    aug = scfg.get("augment", {"rotate": False})
+
+    def loss_fn(params, graph, batch, keys):
+        del graph  # each cloud gets its own neighbour graph
+        batch = procedural_mix(batch, keys, flat, ctx.grid, cam.procedural)
+        # `augment` (as a mesh FlowNet stage's): the goal state turned and moved rigidly first,
+        # so both its cloud and the observed points' flows follow it.
+        goal, _ = augment_goals(batch, keys, ctx.grid, aug)
+        b = camera_clouds(keys, batch["obs"], goal, cam)
+        err = camera_flow_error(nnx.merge(gd, params), b, cam.k)
+        return err / 1000.0, {"loss": err / 1000.0, "flow_error_mm": err}
+
+    step = make_sgd_step(data_parallel_grads(loss_fn, ctx.mesh), ctx.tx)
+
+    @jax.jit
+    def evaluate(params, graph, batch, key):
+        # The validation split's simulator pairs, seen as camera clouds (a fixed key per batch).
+        del graph
+        keys = jax.random.split(key, batch["obs"].shape[0])
+        b = camera_clouds(keys, batch["obs"], batch["goal"], cam)
+        sm = batch["mask"].astype(jnp.float32)
+        err = camera_flow_error(nnx.merge(gd, params), b, cam.k, sm)
+        zero = _point_mean(jnp.linalg.norm(b["flow"], axis=-1), b, sm)
+        return {"loss": err / 1000.0, "flow_error_mm": err, "zero_flow_mm": zero}
+
+    return step, evaluate
+
+
+register_steps("camera_flownet", StageSteps(_camera_flownet_steps, check=_check_camera_stage))
+# The camera policy's alignment FlowNet: camera_flownet fine-tuned on near-aligned goals.
+register_steps("camera_align_flownet", StageSteps(_camera_flownet_steps, check=_check_camera_stage))
+
+
+def _masked_bce(logits, labels, mask, pick_weight: float):
+    """`weighted_bce` over the real points (mask (B, N) float) of each sample: (B,)."""
+    w = 1.0 + (pick_weight - 1.0) * labels
+    bce = jnp.maximum(logits, 0) - logits * labels + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+    return jnp.sum(w * bce * mask, -1) / jnp.maximum(jnp.sum(mask, -1), 1.0)
+
+
+def camera_pick_loss(l1, l2a, l2b, cloud, mask, picks, arms, sample_mask, sigma, pick_weight):
+    """FFN's permutation-invariant pick loss on clouds: logits (B, N) of PickNet1 and of
+    PickNet2 conditioned on arm 0's / arm 1's grasp, cloud (B, N, 3) with mask (B, N) float,
+    picks (B, 2, 3) the grasped positions, arms (B, 2), sample_mask (B,)."""
+    y0 = pick_labels(cloud, picks[:, 0], sigma) * mask
+    y1 = pick_labels(cloud, picks[:, 1], sigma) * mask
+    a = _masked_bce(l1, y0, mask, pick_weight) + _masked_bce(l2a, y1, mask, pick_weight)
+    b = _masked_bce(l1, y1, mask, pick_weight) + _masked_bce(l2b, y0, mask, pick_weight)
+    per = jnp.where(arms[:, 1], jnp.minimum(a, b), _masked_bce(l1, y0, mask, pick_weight))
+    return jnp.sum(per * sample_mask) / jnp.maximum(jnp.sum(sample_mask), 1.0)
+
+
+def _nearest_seen(cloud, mask, points):
+    """The observed point (B, 3) of each cloud nearest each of points (B, 3)."""
+    d = jnp.sum((cloud - points[:, None]) ** 2, -1)
+    i = jnp.argmin(jnp.where(mask, d, jnp.inf), -1)
+    return cloud[jnp.arange(cloud.shape[0]), i]
+
+
+def _check_camera_picknet(scfg: dict) -> None:
+    if scfg.get("flow_input", "predicted") not in ("predicted", "gt"):
+        raise InputError(f"flow_input must be 'predicted' or 'gt', got {scfg['flow_input']!r}")
+    for key in ("procedural", "scene_turn_deg", "scene_maps"):
+        if key in scfg:
+            raise InputError(f"camera_picknet.{key} is not supported (the mesh picknet's)")
+    camera_samples_config(scfg, 25)
+
+
+def _camera_picknet_steps(ctx: StageContext):
+    scfg = ctx.cfg[ctx.stage]
+    cam = camera_samples_config(scfg, ctx.grid)
+    gd, sg, sigma, pw = ctx.graphdef, scfg["gaussian_sigma"], scfg["label_sigma"], None
+    pw = scfg["pick_weight"]
+    flow_fn = None
+    if ctx.flownet is not None:
+        fgd, fparams = nnx.split(ctx.flownet)
+
+        def flow_fn(b):
+            return jax.lax.stop_gradient(_predict(nnx.merge(fgd, fparams), b, cam.k))
+
+    def forward(params, b, picks):
+        nets = nnx.merge(gd, params)
+        flow = b["flow"] if flow_fn is None else flow_fn(b)
+        cloud, m = b["obs"], b["obs_mask"]
+        mf = m.astype(jnp.float32)
+        go = batch_neighbour_graph(cloud, m, cam.k)
+        flow = jnp.where(m[..., None], flow, 0.0)
+        l1 = nets["picknet1"].logits(go, picknet1_features(cloud, flow), mf)
+        q0, q1 = (_nearest_seen(cloud, m, picks[:, i]) for i in (0, 1))
+        l2a = nets["picknet2"].logits(go, picknet2_features(cloud, flow, q0, sg), mf)
+        l2b = nets["picknet2"].logits(go, picknet2_features(cloud, flow, q1, sg), mf)
+        return nets, go, flow, l1, l2a, l2b
+
+    def grasped(batch):
+        b = jnp.arange(batch["obs"].shape[0])
+        return batch["obs"][b[:, None], jnp.clip(batch["pick_vertex"], 0)]  # (B, 2, 3)
+
+    def loss_fn(params, graph, batch, keys):
+        del graph
+        b = camera_clouds(keys, batch["obs"], batch["goal"], cam)
+        picks = grasped(batch)
+        _, _, _, l1, l2a, l2b = forward(params, b, picks)
+        mf = b["obs_mask"].astype(jnp.float32)
+        sm = batch["mask"].astype(jnp.float32)
+        loss = camera_pick_loss(l1, l2a, l2b, b["obs"], mf, picks, batch["arms"], sm, sigma, pw)
+        return loss, {"loss": loss}
+
+    step = make_sgd_step(data_parallel_grads(loss_fn, ctx.mesh), ctx.tx)
+
+    @jax.jit
+    def evaluate(params, graph, batch, key):
+        keys = jax.random.split(key, batch["obs"].shape[0])
+        loss, _ = loss_fn(params, graph, batch, keys)
+        b = camera_clouds(keys, batch["obs"], batch["goal"], cam)
+        picks = grasped(batch)
+        nets, go, flow, l1, _, _ = forward(params, b, picks)
+        cloud, m = b["obs"], b["obs_mask"]
+        r = jnp.arange(cloud.shape[0])
+        pick1 = cloud[r, jnp.argmax(l1, -1)]
+        d = jnp.linalg.norm(picks - pick1[:, None], axis=-1)
+        d = jnp.where(batch["arms"], d, jnp.inf)
+        hit1 = jnp.min(d, -1) < 0.02
+        f2 = picknet2_features(cloud, flow, pick1, sg)
+        pick2 = cloud[r, jnp.argmax(nets["picknet2"].logits(go, f2, m.astype(jnp.float32)), -1)]
+        other = jnp.where(d[:, 0] <= d[:, 1], 1, 0)
+        d2 = jnp.linalg.norm(picks[r, other] - pick2, axis=-1)
+        both = batch["arms"][:, 1] & hit1
+        sm = batch["mask"]
+        acc1 = jnp.sum(hit1 * sm) / jnp.maximum(jnp.sum(sm), 1)
+        acc2 = jnp.sum((d2 < 0.02) * both * sm) / jnp.maximum(jnp.sum(both * sm), 1)
+        return {"loss": loss, "pick1_accuracy": acc1, "pick2_accuracy": acc2}
+
+    return step, evaluate
+
+
+register_steps("camera_picknet", StageSteps(_camera_picknet_steps, check=_check_camera_picknet))

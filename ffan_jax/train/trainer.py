@@ -20,6 +20,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+import ffan_jax.train.camera  # noqa: F401  (registers the camera_flownet stage's steps)
 import ffan_jax.train.steps  # noqa: F401  (registers FFAN's stages' steps)
 from ffan_jax.checkpoints import (
     build_stage,
