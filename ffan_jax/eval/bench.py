@@ -172,7 +172,16 @@ def bench_camera_policy(
         p = info["policy"]
         settings = {
             "flow_stage": info["flow_stage"],
-            **{k: p[k] for k in ("iterations", "first_pass", "search_angles", "search_points")},
+            **{
+                k: p[k]
+                for k in (
+                    "iterations",
+                    "first_pass",
+                    "search_angles",
+                    "search_place",
+                    "search_points",
+                )
+            },
         }
     else:
         if overrides:
