@@ -24,6 +24,8 @@ __all__ = [
     "estimate_alignment",
     "identity_check",
     "iterative_flow",
+    "masked_stats",
+    "refine_alignment",
     "rotation_search",
     "search_candidates",
     "shape_refine",
@@ -52,7 +54,7 @@ def iterative_flow(
     return f_bar
 
 
-def _masked_stats(x: jax.Array, mask: jax.Array | None):
+def masked_stats(x: jax.Array, mask: jax.Array | None):
     """(mean, min, max) over the rows of x (N, 2) where `mask` (N,) is True (all rows: None)."""
     if mask is None:
         return x.mean(0), x.min(0), x.max(0)
@@ -74,8 +76,8 @@ def _placements(
     axis centred); "outline": P = 10, the centroid and the 9 bounding-box placements (per axis x
     and y: the low edges together, the centres, or the high edges). The masks, optional, name
     the real points of padded clouds."""
-    mean_t, lo_t, hi_t = _masked_stats(turned[:, :2], turned_mask)
-    mean_o, lo_o, hi_o = _masked_stats(obs[:, :2], obs_mask)
+    mean_t, lo_t, hi_t = masked_stats(turned[:, :2], turned_mask)
+    mean_o, lo_o, hi_o = masked_stats(obs[:, :2], obs_mask)
     rows = [mean_t - mean_o]
     per_axis = jnp.stack([lo_t - lo_o, 0.5 * (lo_t + hi_t - lo_o - hi_o), hi_t - hi_o])  # (3, 2)
     if mode == "box":
@@ -118,7 +120,7 @@ def search_candidates(
     real points of padded clouds (camera input; the flow functions handle their own masks)."""
     n_a = cfg.search_angles
     angles = jnp.arange(n_a, dtype=jnp.float32) * (2 * jnp.pi / n_a)
-    cg = _masked_stats(goal[:, :2], goal_mask)[0]
+    cg = masked_stats(goal[:, :2], goal_mask)[0]
     turned = jax.vmap(lambda a: rotate_xy(goal, -a, cg))(angles)  # (A, N, 3), about the centroid
     shifts = jax.vmap(lambda t: _placements(t, obs, cfg.search_place, goal_mask, obs_mask))(
         turned
@@ -201,6 +203,13 @@ def rotation_search(
         score = fits.score
     best = jnp.argmax(score)
     res = jax.tree.map(lambda x: x[best], fits)
+    return refine_alignment(flow_fn, obs, goal, res, key, cfg, obs_mask)
+
+
+def refine_alignment(flow_fn, obs, goal, res, key, cfg: PolicyConfig, obs_mask=None):
+    """`res` (goal ~ R obs + t) re-estimated `cfg.search_refine` times: the goal aligned by the
+    fit so far, its flow, and RANSAC (`cfg.ransac`, on the real points of `obs_mask`) on the
+    correspondences carried back to the goal's frame. Returns a RansacResult."""
     for r in range(cfg.search_refine):
         aligned = (goal - res.translation) @ res.rotation  # row-wise R^T (g - t)
         f = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
@@ -293,11 +302,16 @@ def alignment_shift(goal, goal_aligned):
     return jnp.sqrt(jnp.mean(jnp.sum((goal_aligned - goal) ** 2, axis=-1)))
 
 
-def identity_check(flow_fn, obs, goal, goal_aligned, flow, iterations: int):
+def identity_check(
+    flow_fn, obs, goal, goal_aligned, flow, iterations: int, obs_mask=None, goal_mask=None
+):
     """`PolicyConfig.keep_identity`'s test: is the goal as given explained at least as well as
     the goal aligned by the fit? `flow` is the flow to `goal_aligned`. Returns (keep, the flow
     to the goal as given): keep () bool when the Chamfer distance of the predicted shape
-    obs + flow to its goal is no larger for the goal as given."""
+    obs + flow to its goal is no larger for the goal as given. The masks, optional, name the
+    real points of padded clouds."""
     flow_id = iterative_flow(flow_fn, obs, goal, iterations)
-    keep = chamfer_distance(obs + flow_id, goal) <= chamfer_distance(obs + flow, goal_aligned)
+    keep = chamfer_distance(obs + flow_id, goal, obs_mask, goal_mask) <= chamfer_distance(
+        obs + flow, goal_aligned, obs_mask, goal_mask
+    )
     return keep, flow_id

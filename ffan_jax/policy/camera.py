@@ -33,13 +33,18 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ffan_jax.align.ransac import ransac_align
-from ffan_jax.align.shape import chamfer_distance
 from ffan_jax.errors import InputError
 from ffan_jax.geometry import check_clouds
 from ffan_jax.models.graphs import batch_neighbour_graph
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.policy import Action, make_action
-from ffan_jax.policy.alignment import iterative_flow, rotation_search
+from ffan_jax.policy.alignment import (
+    identity_check,
+    iterative_flow,
+    masked_stats,
+    refine_alignment,
+    rotation_search,
+)
 from ffan_jax.policy.config import FLOW_AVERAGES, PolicyConfig
 from ffan_jax.policy.maps import flow_averaged, map_averaged, map_best_picks
 
@@ -113,27 +118,23 @@ def make_camera_policy(
         first_full = flow_fn(go, om, gg, gm, align_net)  # the first pass's
         n = jnp.sum(om).astype(jnp.int32)
         if cfg.align and cfg.first_pass == "search":
+            # The candidates on `search_points` points of each cloud (all: the full graphs).
+            sub = first_full
             so, som, sg, sgm = obs, om, goal, gm
-            if search_points is not None and search_points < obs.shape[0]:
-                so, som = _subsample(obs, om, search_points, jax.random.fold_in(key, 11))
-            if search_points is not None and search_points < goal.shape[0]:
-                sg, sgm = _subsample(goal, gm, search_points, jax.random.fold_in(key, 12))
-            sub = flow_fn(
-                batch_neighbour_graph(so[None], som[None], k),
-                som,
-                batch_neighbour_graph(sg[None], sgm[None], k),
-                sgm,
-                align_net,
-            )
+            if search_points is not None and search_points < max(obs.shape[0], goal.shape[0]):
+                n_o, n_g = (min(search_points, x.shape[0]) for x in (obs, goal))
+                so, som = _subsample(obs, om, n_o, jax.random.fold_in(key, 11))
+                sg, sgm = _subsample(goal, gm, n_g, jax.random.fold_in(key, 12))
+                sub = flow_fn(
+                    batch_neighbour_graph(so[None], som[None], k),
+                    som,
+                    batch_neighbour_graph(sg[None], sgm[None], k),
+                    sgm,
+                    align_net,
+                )
             coarse = dataclasses.replace(cfg, search_refine=0)
             res = rotation_search(sub, so, sg, key, coarse, obs_mask=som, goal_mask=sgm)
-            for r in range(cfg.search_refine):  # on the full clouds
-                aligned = (goal - res.translation) @ res.rotation
-                f = iterative_flow(first_full, obs, aligned, cfg.iterations)
-                target = (obs + f) @ res.rotation.T + res.translation
-                res = ransac_align(
-                    obs, target - obs, jax.random.fold_in(key, 2 + r), cfg.ransac, mask=om
-                )
+            res = refine_alignment(first_full, obs, goal, res, key, cfg, om)  # full clouds
             rot, trans, inl = res.rotation, res.translation, res.score
             goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         elif cfg.align:
@@ -145,21 +146,17 @@ def make_camera_policy(
             rot, trans, inl = jnp.eye(3), jnp.zeros(3), n
             goal_aligned = goal
         if cfg.align and cfg.keep_identity:
-            # The mesh policy's identity check: the goal as given is kept when the predicted
-            # shape obs + flow lies at least as close to it (Chamfer, real points) as to the
-            # goal aligned by the fit.
+            # The mesh policy's identity check (one pass to each goal, on the real points).
             f_al = iterative_flow(full, obs, goal_aligned, cfg.iterations)
-            f_id = iterative_flow(full, obs, goal, cfg.iterations)
-            keep = chamfer_distance(obs + f_id, goal, om, gm) <= chamfer_distance(
-                obs + f_al, goal_aligned, om, gm
-            )
+            keep, _ = identity_check(full, obs, goal, goal_aligned, f_al, cfg.iterations, om, gm)
             goal_aligned = jnp.where(keep, goal, goal_aligned)
             rot = jnp.where(keep, jnp.eye(3), rot)
             trans = jnp.where(keep, jnp.zeros(3), trans)
+            inl = jnp.where(keep, n, inl)  # as for no alignment
         # The second pass: the flow to the aligned goal, averaged over `cfg.flow_average`'s maps
         # of the scene about the observation's centroid (a cloud's neighbour graph is the same
         # under an isometry, so every map reuses both graphs).
-        centre = jnp.sum(jnp.where(om[:, None], obs[:, :2], 0.0), 0) / jnp.maximum(n, 1)
+        centre = masked_stats(obs[:, :2], om)[0]
         maps = FLOW_AVERAGES[cfg.flow_average]
 
         def second(o, g):

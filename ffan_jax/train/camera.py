@@ -38,7 +38,7 @@ from ffan_jax.errors import InputError
 from ffan_jax.models.graphs import batch_neighbour_graph
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.train.batches import augment_goals, procedural_mix
-from ffan_jax.train.losses import pick_labels
+from ffan_jax.train.losses import pick_accuracies, pick_loss_at
 from ffan_jax.train.parallel import data_parallel_grads, make_sgd_step
 from ffan_jax.train.stages import StageContext, StageSteps, register_steps
 
@@ -48,7 +48,6 @@ __all__ = [
     "camera_batch",
     "camera_clouds",
     "camera_flow_error",
-    "camera_pick_loss",
     "camera_samples_config",
     "make_camera_flownet_step",
 ]
@@ -171,7 +170,7 @@ def camera_samples_config(scfg: dict, grid: int) -> CameraSamples:
 def _check_camera_stage(scfg: dict) -> None:
     if not scfg.get("procedural"):
         raise InputError(
-            "camera_flownet draws its folds in the step: it needs a procedural section"
+            "a camera FlowNet stage draws its folds in the step: it needs a procedural section"
         )
     camera_samples_config(scfg, 25)
 
@@ -214,25 +213,6 @@ register_steps("camera_flownet", StageSteps(_camera_flownet_steps, check=_check_
 register_steps("camera_align_flownet", StageSteps(_camera_flownet_steps, check=_check_camera_stage))
 
 
-def _masked_bce(logits, labels, mask, pick_weight: float):
-    """`weighted_bce` over the real points (mask (B, N) float) of each sample: (B,)."""
-    w = 1.0 + (pick_weight - 1.0) * labels
-    bce = jnp.maximum(logits, 0) - logits * labels + jnp.log1p(jnp.exp(-jnp.abs(logits)))
-    return jnp.sum(w * bce * mask, -1) / jnp.maximum(jnp.sum(mask, -1), 1.0)
-
-
-def camera_pick_loss(l1, l2a, l2b, cloud, mask, picks, arms, sample_mask, sigma, pick_weight):
-    """FFN's permutation-invariant pick loss on clouds: logits (B, N) of PickNet1 and of
-    PickNet2 conditioned on arm 0's / arm 1's grasp, cloud (B, N, 3) with mask (B, N) float,
-    picks (B, 2, 3) the grasped positions, arms (B, 2), sample_mask (B,)."""
-    y0 = pick_labels(cloud, picks[:, 0], sigma) * mask
-    y1 = pick_labels(cloud, picks[:, 1], sigma) * mask
-    a = _masked_bce(l1, y0, mask, pick_weight) + _masked_bce(l2a, y1, mask, pick_weight)
-    b = _masked_bce(l1, y1, mask, pick_weight) + _masked_bce(l2b, y0, mask, pick_weight)
-    per = jnp.where(arms[:, 1], jnp.minimum(a, b), _masked_bce(l1, y0, mask, pick_weight))
-    return jnp.sum(per * sample_mask) / jnp.maximum(jnp.sum(sample_mask), 1.0)
-
-
 def _nearest_seen(cloud, mask, points):
     """The observed point (B, 3) of each cloud nearest each of points (B, 3)."""
     d = jnp.sum((cloud - points[:, None]) ** 2, -1)
@@ -252,8 +232,7 @@ def _check_camera_picknet(scfg: dict) -> None:
 def _camera_picknet_steps(ctx: StageContext):
     scfg = ctx.cfg[ctx.stage]
     cam = camera_samples_config(scfg, ctx.grid)
-    gd, sg, sigma, pw = ctx.graphdef, scfg["gaussian_sigma"], scfg["label_sigma"], None
-    pw = scfg["pick_weight"]
+    gd, sg = ctx.graphdef, scfg["gaussian_sigma"]
     flow_fn = None
     if ctx.flownet is not None:
         fgd, fparams = nnx.split(ctx.flownet)
@@ -261,56 +240,52 @@ def _camera_picknet_steps(ctx: StageContext):
         def flow_fn(b):
             return jax.lax.stop_gradient(_predict(nnx.merge(fgd, fparams), b, cam.k))
 
-    def forward(params, b, picks):
+    def forward(params, batch, keys):
+        """The batch's samples as clouds, their flow, and the pick loss with what it took."""
+        b = camera_clouds(keys, batch["obs"], batch["goal"], cam)
+        b0 = jnp.arange(batch["obs"].shape[0])
+        picks = batch["obs"][b0[:, None], jnp.clip(batch["pick_vertex"], 0)]  # (B, 2, 3)
         nets = nnx.merge(gd, params)
-        flow = b["flow"] if flow_fn is None else flow_fn(b)
         cloud, m = b["obs"], b["obs_mask"]
         mf = m.astype(jnp.float32)
+        flow = jnp.where(m[..., None], b["flow"] if flow_fn is None else flow_fn(b), 0.0)
         go = batch_neighbour_graph(cloud, m, cam.k)
-        flow = jnp.where(m[..., None], flow, 0.0)
         l1 = nets["picknet1"].logits(go, picknet1_features(cloud, flow), mf)
         q0, q1 = (_nearest_seen(cloud, m, picks[:, i]) for i in (0, 1))
         l2a = nets["picknet2"].logits(go, picknet2_features(cloud, flow, q0, sg), mf)
         l2b = nets["picknet2"].logits(go, picknet2_features(cloud, flow, q1, sg), mf)
-        return nets, go, flow, l1, l2a, l2b
-
-    def grasped(batch):
-        b = jnp.arange(batch["obs"].shape[0])
-        return batch["obs"][b[:, None], jnp.clip(batch["pick_vertex"], 0)]  # (B, 2, 3)
+        loss = pick_loss_at(
+            l1,
+            l2a,
+            l2b,
+            cloud,
+            picks,
+            batch["arms"],
+            batch["mask"].astype(jnp.float32),
+            scfg["label_sigma"],
+            scfg["pick_weight"],
+            node_mask=mf,
+        )
+        return loss, (nets, go, cloud, mf, flow, l1, picks)
 
     def loss_fn(params, graph, batch, keys):
         del graph
-        b = camera_clouds(keys, batch["obs"], batch["goal"], cam)
-        picks = grasped(batch)
-        _, _, _, l1, l2a, l2b = forward(params, b, picks)
-        mf = b["obs_mask"].astype(jnp.float32)
-        sm = batch["mask"].astype(jnp.float32)
-        loss = camera_pick_loss(l1, l2a, l2b, b["obs"], mf, picks, batch["arms"], sm, sigma, pw)
+        loss, _ = forward(params, batch, keys)
         return loss, {"loss": loss}
 
     step = make_sgd_step(data_parallel_grads(loss_fn, ctx.mesh), ctx.tx)
 
     @jax.jit
     def evaluate(params, graph, batch, key):
-        keys = jax.random.split(key, batch["obs"].shape[0])
-        loss, _ = loss_fn(params, graph, batch, keys)
-        b = camera_clouds(keys, batch["obs"], batch["goal"], cam)
-        picks = grasped(batch)
-        nets, go, flow, l1, _, _ = forward(params, b, picks)
-        cloud, m = b["obs"], b["obs_mask"]
+        del graph
+        loss, (nets, go, cloud, mf, flow, l1, picks) = forward(
+            params, batch, jax.random.split(key, batch["obs"].shape[0])
+        )
         r = jnp.arange(cloud.shape[0])
         pick1 = cloud[r, jnp.argmax(l1, -1)]
-        d = jnp.linalg.norm(picks - pick1[:, None], axis=-1)
-        d = jnp.where(batch["arms"], d, jnp.inf)
-        hit1 = jnp.min(d, -1) < 0.02
         f2 = picknet2_features(cloud, flow, pick1, sg)
-        pick2 = cloud[r, jnp.argmax(nets["picknet2"].logits(go, f2, m.astype(jnp.float32)), -1)]
-        other = jnp.where(d[:, 0] <= d[:, 1], 1, 0)
-        d2 = jnp.linalg.norm(picks[r, other] - pick2, axis=-1)
-        both = batch["arms"][:, 1] & hit1
-        sm = batch["mask"]
-        acc1 = jnp.sum(hit1 * sm) / jnp.maximum(jnp.sum(sm), 1)
-        acc2 = jnp.sum((d2 < 0.02) * both * sm) / jnp.maximum(jnp.sum(both * sm), 1)
+        pick2 = cloud[r, jnp.argmax(nets["picknet2"].logits(go, f2, mf), -1)]
+        acc1, acc2 = pick_accuracies(picks, batch["arms"], batch["mask"], pick1, pick2, 0.02)
         return {"loss": loss, "pick1_accuracy": acc1, "pick2_accuracy": acc2}
 
     return step, evaluate

@@ -7,7 +7,15 @@ import jax.numpy as jnp
 
 from ffan_jax.errors import InputError
 
-__all__ = ["flow_error_mm", "flow_loss", "pick_labels", "pick_loss_permutation_min", "weighted_bce"]
+__all__ = [
+    "flow_error_mm",
+    "flow_loss",
+    "pick_accuracies",
+    "pick_labels",
+    "pick_loss_at",
+    "pick_loss_permutation_min",
+    "weighted_bce",
+]
 
 
 def _pick_onehot(pick_vertex: jax.Array, n: int) -> jax.Array:
@@ -52,11 +60,14 @@ def pick_labels(points, pick_point, sigma: float):
     return jnp.exp(-d2 / (2 * sigma**2))
 
 
-def weighted_bce(logits, labels, pick_weight: float):
-    """Weighted BCE (paper eq. 1), per sample: mean_i w_i * BCE(p_i, y_i), w = 1 + (pw-1) y."""
+def weighted_bce(logits, labels, pick_weight: float, node_mask=None):
+    """Weighted BCE (paper eq. 1), per sample: mean_i w_i * BCE(p_i, y_i), w = 1 + (pw-1) y;
+    with `node_mask` (B, N) float, the mean over its real nodes."""
     w = 1.0 + (pick_weight - 1.0) * labels
     bce = jnp.maximum(logits, 0) - logits * labels + jnp.log1p(jnp.exp(-jnp.abs(logits)))
-    return jnp.mean(w * bce, -1)  # (B,)
+    if node_mask is None:
+        return jnp.mean(w * bce, -1)  # (B,)
+    return jnp.sum(w * bce * node_mask, -1) / jnp.maximum(jnp.sum(node_mask, -1), 1.0)
 
 
 def pick_loss_permutation_min(
@@ -70,21 +81,60 @@ def pick_loss_permutation_min(
     sigma: float,
     pick_weight: float,
 ):
-    """FFN's permutation-invariant pick loss.
+    """FFN's permutation-invariant pick loss, the picks given as vertex ids (B, 2) of obs
+    (`pick_loss_at`)."""
+    b = jnp.arange(obs.shape[0])
+    picks = obs[b[:, None], jnp.clip(pick_vertex, 0)]  # (B, 2, 3)
+    return pick_loss_at(
+        net1_logits, net2_logits_a, net2_logits_b, obs, picks, arms, mask, sigma, pick_weight
+    )
+
+
+def pick_loss_at(
+    net1_logits,
+    net2_logits_a,
+    net2_logits_b,
+    points,
+    picks,
+    arms,
+    mask,
+    sigma: float,
+    pick_weight: float,
+    node_mask=None,
+):
+    """FFN's permutation-invariant pick loss, labels Gaussian around the picks (B, 2, 3).
 
     Assignment A: net 1 targets arm 0's pick and net 2 (conditioned on arm 0's pick) arm 1's;
     B swaps the arms. The loss is min(A, B) per bimanual sample; single-arm samples train net 1
     on their one pick and leave net 2 out. net2_logits_a / _b are net 2's logits conditioned on
-    arm 0's / arm 1's pick. All logits (B, N); obs (B, N, 3); pick_vertex, arms (B, 2).
+    arm 0's / arm 1's pick. All logits (B, N); points (B, N, 3); arms (B, 2); mask (B,) the real
+    samples; node_mask (B, N) float, optional, the real points of padded clouds (the others get
+    no label and no loss).
     """
-    b = jnp.arange(obs.shape[0])
-    p0 = obs[b, jnp.clip(pick_vertex[:, 0], 0)]  # (B, 3)
-    p1 = obs[b, jnp.clip(pick_vertex[:, 1], 0)]
-    y0, y1 = pick_labels(obs, p0, sigma), pick_labels(obs, p1, sigma)
-    l1_0 = weighted_bce(net1_logits, y0, pick_weight)
-    l1_1 = weighted_bce(net1_logits, y1, pick_weight)
-    l2_a = weighted_bce(net2_logits_a, y1, pick_weight)
-    l2_b = weighted_bce(net2_logits_b, y0, pick_weight)
+    y0, y1 = pick_labels(points, picks[:, 0], sigma), pick_labels(points, picks[:, 1], sigma)
+    if node_mask is not None:
+        y0, y1 = y0 * node_mask, y1 * node_mask
+    l1_0 = weighted_bce(net1_logits, y0, pick_weight, node_mask)
+    l1_1 = weighted_bce(net1_logits, y1, pick_weight, node_mask)
+    l2_a = weighted_bce(net2_logits_a, y1, pick_weight, node_mask)
+    l2_b = weighted_bce(net2_logits_b, y0, pick_weight, node_mask)
     both = arms[:, 1]
     per = jnp.where(both, jnp.minimum(l1_0 + l2_a, l1_1 + l2_b), l1_0)  # (B,)
     return jnp.sum(per * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def pick_accuracies(truth, arms, mask, pick1, pick2, radius: float):
+    """PickNet's validation accuracies: (share of samples whose first pick lies within `radius`
+    of a true pick, share of bimanual samples so hit whose second pick lies within `radius` of
+    the other arm's true pick). truth (B, 2, D) true picks; arms (B, 2); mask (B,) the real
+    samples; pick1, pick2 (B, D), pick2 chosen given pick1."""
+    d = jnp.linalg.norm(truth - pick1[:, None], axis=-1)  # (B, 2)
+    d = jnp.where(arms, d, jnp.inf)
+    hit1 = jnp.min(d, -1) < radius
+    b = jnp.arange(truth.shape[0])
+    other = jnp.where(d[:, 0] <= d[:, 1], 1, 0)
+    d2 = jnp.linalg.norm(truth[b, other] - pick2, axis=-1)
+    both = arms[:, 1] & hit1
+    acc1 = jnp.sum(hit1 * mask) / jnp.maximum(jnp.sum(mask), 1)
+    acc2 = jnp.sum((d2 < radius) * both * mask) / jnp.maximum(jnp.sum(both * mask), 1)
+    return acc1, acc2

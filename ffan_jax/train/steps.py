@@ -27,7 +27,12 @@ from ffan_jax.train.batches import (
     procedural_pick_mix,
     turn_scenes,
 )
-from ffan_jax.train.losses import flow_error_mm, flow_loss, pick_loss_permutation_min
+from ffan_jax.train.losses import (
+    flow_error_mm,
+    flow_loss,
+    pick_accuracies,
+    pick_loss_permutation_min,
+)
 from ffan_jax.train.parallel import data_parallel_grads, make_sgd_step
 from ffan_jax.train.stages import StageContext, StageSteps, register_steps
 
@@ -189,20 +194,12 @@ def make_picknet_step(
         b = jnp.arange(obs.shape[0])
         pick1 = obs[b, jnp.argmax(l1, -1)]  # (B, 3)
         gt = obs[b[:, None], jnp.clip(batch["pick_vertex"], 0)]  # (B, 2, 3)
-        d = jnp.linalg.norm(gt - pick1[:, None], axis=-1)  # (B, 2)
-        d = jnp.where(batch["arms"], d, jnp.inf)
-        hit1 = jnp.min(d, -1) < 0.02
         # Net 2, conditioned on the predicted pick 1, must find the other arm's pick.
         l2 = nets["picknet2"].logits(
             graph, picknet2_features(obs, flow, pick1, pcfg["gaussian_sigma"])
         )
         pick2 = obs[b, jnp.argmax(l2, -1)]
-        other = jnp.where(d[:, 0] <= d[:, 1], 1, 0)
-        d2 = jnp.linalg.norm(gt[b, other] - pick2, axis=-1)
-        both = batch["arms"][:, 1] & hit1
-        m = batch["mask"]
-        acc1 = jnp.sum(hit1 * m) / jnp.maximum(jnp.sum(m), 1)
-        acc2 = jnp.sum((d2 < 0.02) * both * m) / jnp.maximum(jnp.sum(both * m), 1)
+        acc1, acc2 = pick_accuracies(gt, batch["arms"], batch["mask"], pick1, pick2, 0.02)
         return {"loss": loss, "pick1_accuracy": acc1, "pick2_accuracy": acc2}
 
     return step, evaluate

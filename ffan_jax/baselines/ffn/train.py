@@ -34,7 +34,7 @@ from ffan_jax.data.procedural import procedural_config
 from ffan_jax.errors import InputError
 from ffan_jax.geometry import map_xy, rotation_2d
 from ffan_jax.train.batches import procedural_mix
-from ffan_jax.train.losses import pick_loss_permutation_min
+from ffan_jax.train.losses import pick_accuracies, pick_loss_permutation_min
 from ffan_jax.train.parallel import data_parallel_grads, make_sgd_step
 from ffan_jax.train.stages import StageContext, StageSteps, register_steps
 
@@ -175,18 +175,11 @@ def make_ffn_picknet_fns(graphdef, tx, cfg: dict, grid: int, spacing: float, flo
         # Accuracy as for 3DPickNet: the chosen cell's centre within 2 cm of a true pick.
         px = 1000.0 * cam.pixel_size  # mm per pixel
         c1 = cells[jnp.argmax(l1, -1)][:, :2]  # (B, 2)
-        d = jnp.linalg.norm(uv_pick - c1[:, None], axis=-1) * px  # (B, 2) mm
-        d = jnp.where(batch["arms"], d, jnp.inf)
-        hit1 = jnp.min(d, -1) < 20.0
         l2 = nets["picknet2"].logits(jnp.concatenate([x, gaussian_image(cam.size, c1, sig)], -1))
         c2 = cells[jnp.argmax(l2, -1)][:, :2]
-        b = jnp.arange(c1.shape[0])
-        other = jnp.where(d[:, 0] <= d[:, 1], 1, 0)
-        d2 = jnp.linalg.norm(uv_pick[b, other] - c2, axis=-1) * px
-        both = batch["arms"][:, 1] & hit1
-        m = batch["mask"]
-        acc1 = jnp.sum(hit1 * m) / jnp.maximum(jnp.sum(m), 1)
-        acc2 = jnp.sum((d2 < 20.0) * both * m) / jnp.maximum(jnp.sum(both * m), 1)
+        acc1, acc2 = pick_accuracies(  # in mm on the table
+            uv_pick * px, batch["arms"], batch["mask"], c1 * px, c2 * px, 20.0
+        )
         return {"loss": loss, "pick1_accuracy": acc1, "pick2_accuracy": acc2}
 
     return step, evaluate
