@@ -399,7 +399,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     with the settings of CKPT/camera_policy.json (else K from policy.json) under explicit
     overrides."""
     from ffan_jax.policy.camera import make_camera_policy
-    from ffan_jax.sim.observe import CloudConfig
+    from ffan_jax.sim.observe import cloud_for_pixel
 
     if os.path.isdir(os.path.join(ckpt_dir, "camera_picknet")):  # both trained on clouds
         flow_stage, pick_stage = "camera_flownet", "camera_picknet"
@@ -419,6 +419,9 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     if unknown:
         raise InputError(f"the camera policy has no settings {sorted(unknown)}")
     settings = {**settings, **overrides}
+    oracle = method == "ffan-gtflow-camera"
+    if oracle:  # the exact flow of each observed point, no alignment (as ffan-gtflow)
+        settings.update(align=False, flow="gt")
     search_points = settings.pop("search_points", None)
     cfg = PolicyConfig(
         gaussian_sigma=pcfg[pick_stage]["gaussian_sigma"],
@@ -427,7 +430,9 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     )
     fgd, fparams = nnx.split(flownet)
     pgd, pparams = nnx.split(picknets)
-    cloud = CloudConfig()
+    # The top camera the FlowNet was trained for: 64 px of 8.4 mm on the table, or as many
+    # more as its pixel is finer (`CameraSamples.pixel`).
+    cloud = cloud_for_pixel(float(fcfg[flow_stage].get("camera", {}).get("pixel", 0.0084)))
     graphdefs, params = {"flownet": fgd, "picknet": pgd}, {"flownet": fparams, "picknet": pparams}
     align_dir = os.path.join(ckpt_dir, "camera_align_flownet")
     if os.path.isdir(align_dir):  # the first pass's FlowNet, trained on near-aligned goals
@@ -450,6 +455,8 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
         "grid": fcfg["data"]["grid"],
     }
     info["align_flownet"] = "align_flownet" in params
+    if oracle:  # `evaluate` gives it the goal as the observed points moved by their exact flow
+        info["goal_input"] = "exact-flow"
     return policy, params, info
 
 
@@ -459,5 +466,8 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
 # bound on what a better FlowNet can give.
 for _m in ("ffan", "ffan-gt", "ffan-noalign", "ffan-gtflow"):
     register_method(_m, _load_ffan)
-# ffan-camera: FFAN on the camera's clouds, no mesh (issue 17, docs/camera.md).
-register_method("ffan-camera", _load_ffan_camera)
+# ffan-camera: FFAN on the camera's clouds, no mesh (issue 17, docs/camera.md);
+# ffan-gtflow-camera: its oracle FlowNet, each observed point's exact flow (from the simulator's
+# mesh states) with the PickNets on the cloud: the bound on what a better camera FlowNet gives.
+for _m in ("ffan-camera", "ffan-gtflow-camera"):
+    register_method(_m, _load_ffan_camera)

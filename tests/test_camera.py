@@ -294,6 +294,7 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
         search_hypotheses=32,
         search_score="shape-chamfer",
         search_refine=1,
+        keep_identity=True,
     )
     for cfg, points in (
         (PolicyConfig(ransac=RansacConfig(hypotheses=64, in_plane=True)), None),
@@ -387,6 +388,44 @@ def test_pixel_samples_match_the_top_cameras_cloud(sim):
     assert (top[tmask, 2] > flat[0, 2] + 0.002).mean() > 0.95  # the upper layer
 
 
+def test_pixel_samples_keep_by_farthest_points_as_the_camera_path_does(sim):
+    """keep="fps": n of the seen pixels by farthest-point sampling, as `observe` keeps its
+    points: the kept cloud spans the whole seen cloud (its extremes, where corner picks are),
+    and `farthest_masked` gives `farthest_points`' indices on a real cloud; bad keeps are
+    refused."""
+    from ffan_jax.data.camera import pixel_samples
+    from ffan_jax.sim.folds import flat_cloth
+    from ffan_jax.sim.observe import farthest_masked
+
+    flat = jnp.asarray(flat_cloth(GRID))
+    pixel = 0.01
+    everything = pixel_samples(jax.random.key(1), flat, flat, GRID, 4000, pixel=pixel)
+    all_pts = np.asarray(everything[0])[np.asarray(everything[2])]
+    assert len(all_pts) > 300
+    span = np.ptp(all_pts[:, :2], 0)
+    for keep, slack in (("fps", 1e-6), ("random", None)):
+        pts, _, mask = (
+            np.asarray(x)
+            for x in pixel_samples(jax.random.key(1), flat, flat, GRID, 100, pixel=pixel, keep=keep)
+        )
+        kept = pts[mask]
+        assert len(kept) == 100 and all(any((p == all_pts).all(1)) for p in kept)
+        if slack is not None:  # the corners' pixels are kept
+            assert (np.ptp(kept[:, :2], 0) >= span - slack).all()
+    m = len(all_pts) - 7
+    idx = np.asarray(farthest_masked(jnp.asarray(all_pts), jnp.arange(len(all_pts)) < m, 50))
+    np.testing.assert_array_equal(idx, farthest_points(all_pts[:m], 50))
+    with pytest.raises(ValueError, match="keep must be one of"):
+        pixel_samples(jax.random.key(1), flat, flat, GRID, 100, pixel=pixel, keep="grid")
+    # The camera a FlowNet of finer pixels was trained for: 128 px for 4.2 mm.
+    from ffan_jax.sim.observe import cloud_for_pixel
+
+    assert cloud_for_pixel(0.0084).image_size == 64 and cloud_for_pixel(0.0042).image_size == 128
+    assert sim.camera(64).pixel_size_at_table == pytest.approx(0.0084, rel=0.01)
+    with pytest.raises(ValueError, match="pixel must be > 0"):
+        cloud_for_pixel(0.0)
+
+
 def test_masked_search_ignores_the_padding():
     """`search_candidates` on padded clouds with their masks gives the unpadded clouds' placements,
     fits and scores (an exact flow to each candidate); without the masks the padding moves
@@ -475,16 +514,19 @@ def test_camera_stages_train_validate_and_resume(tiny_data, tmp_path):
         strict=True,
     ):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    # The alignment's camera FlowNet: from camera_flownet, on goals turned and moved.
+    # The alignment's camera FlowNet: from camera_flownet, on goals turned and moved, on clouds
+    # thinned to 24 points or more (validated at full density and on 24 points).
     cfg["camera_align_flownet"] = {
         **cfg["camera_flownet"],
         "init": "camera_flownet",
         "steps": 4,
+        "camera": {**cfg["camera_flownet"]["camera"], "min_points": 24},
         "augment": {"rotate": True, "max_angle_deg": 10.0, "max_translation": 0.05},
     }
     kw_a = {"init_dir": str(run / "camera_flownet"), "progress": False}
     val = train_stage(cfg, str(run / "camera_align_flownet"), "camera_align_flownet", **kw_a)
-    assert np.isfinite(val["flow_error_mm"])
+    assert np.isfinite(val["flow_error_mm"]) and np.isfinite(val["flow_error_24_points_mm"])
+    assert val["zero_flow_24_points_mm"] > 0
     # Both PickNets on the dataset's samples seen as clouds, on camera_flownet's flow.
     cfg["camera_picknet"] = {
         "model": {"width": 16, "heads": 2},
@@ -515,7 +557,27 @@ def test_camera_stages_train_validate_and_resume(tiny_data, tmp_path):
     cfg["camera_flownet"]["camera"]["sampler"] = "mesh"
     with pytest.raises(ValueError, match="camera sampler must be one of"):
         train_stage(cfg, str(tmp_path / "bad"), "camera_flownet", **kw)
+    cfg["camera_flownet"]["camera"].update(sampler="pixels", min_points=200)
+    with pytest.raises(ValueError, match="camera min_points must be 0 or in"):
+        train_stage(cfg, str(tmp_path / "bad"), "camera_flownet", **kw)
     assert not (tmp_path / "bad").exists()
+
+
+def test_thinned_clouds_keep_a_random_subset_of_their_points():
+    """`thin_mask` keeps only real points, between min_points and all of them (fewer real points:
+    all of them), every count in that range reachable, and exactly n with min = max = n."""
+    from ffan_jax.train.camera import thin_mask
+
+    mask = jnp.arange(300) < 250
+    kept = np.stack([np.asarray(thin_mask(jax.random.key(i), mask, 20)) for i in range(300)])
+    counts = kept.sum(1)
+    assert not kept[:, 250:].any() and counts.min() >= 20 and counts.max() <= 250
+    assert (counts < 40).any() and (counts > 150).any()  # log-uniform over [20, 250]
+    assert kept[:, :250].mean(0).max() < 2.5 * kept[:, :250].mean(0).min()  # none favoured
+    exact = thin_mask(jax.random.key(0), mask, 30, 30)
+    assert int(exact.sum()) == 30
+    few = jnp.arange(300) < 12
+    assert np.array_equal(np.asarray(thin_mask(jax.random.key(1), few, 20)), np.asarray(few))
 
 
 def test_grasp_at_the_point_carries_the_vertex_at_its_offset():

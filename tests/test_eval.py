@@ -4,6 +4,7 @@ import json
 import os
 import shutil
 
+import jax
 import numpy as np
 import pytest
 
@@ -53,6 +54,46 @@ def test_camera_input_runs_the_closed_loop_on_clouds(tiny_ckpt, tiny_goals):
             goals_dir=tiny_goals,
             limit=1,
             goal_camera={"tilt": 10},
+        )
+
+
+def test_camera_oracle_flow_moves_each_observed_point_by_its_exact_flow(tiny_ckpt, tiny_goals):
+    """`ffan-gtflow-camera` (`--method ffan-gtflow --input camera`): the goal given to the policy
+    is the observed cloud moved by each point's exact flow (from the mesh states), so the
+    policy's flow is that flow and its places are pick + exact flow; it takes no goal camera."""
+    from ffan_jax.checkpoints import load_policy
+    from ffan_jax.data.camera import surface_flow
+    from ffan_jax.data.goals import load_goal_set
+    from ffan_jax.eval.closed_loop import CameraViews
+    from ffan_jax.sim.cloth import ClothConfig
+    from ffan_jax.sim.observe import CloudConfig
+
+    res = evaluate(
+        "hard", tiny_ckpt, "ffan-gtflow-camera", goals_dir=tiny_goals, workers=1, limit=1
+    )
+    assert res.summary["goal_input"] == "exact-flow" and res.summary["policy"]["flow"] == "gt"
+    assert np.isfinite(res.rows[0]["aligned_mm"])
+    gs = load_goal_set(f"{tiny_goals}/hard.npz")
+    views = CameraViews(ClothConfig(grid=gs.grid), CloudConfig())
+    (obs, om), (goal, gm) = views.exact_goals(gs.start[:1], gs.goals[:1, 0], gs.grid)
+    assert (om == gm).all()
+    flow, _ = surface_flow(obs[0, om[0]], gs.start[0], gs.goals[0, 0], gs.grid)
+    np.testing.assert_allclose(goal[0, om[0]] - obs[0, om[0]], flow, atol=1e-6)
+    policy, params, _ = load_policy(tiny_ckpt, "ffan-gtflow-camera")
+    act = policy(params, obs[0], om[0], goal[0], gm[0], jax.random.key(0))
+    v = np.asarray(act.pick_vertex)
+    for a in np.flatnonzero(np.asarray(act.arms)):
+        np.testing.assert_allclose(act.place[a], goal[0, v[a]], atol=1e-6)
+    with pytest.raises(ValueError, match="the goal must be"):
+        policy(params, obs[0], om[0], goal[0, :-1], gm[0, :-1], jax.random.key(0))
+    with pytest.raises(ValueError, match="takes no goal_camera"):
+        evaluate(
+            "hard",
+            tiny_ckpt,
+            "ffan-gtflow-camera",
+            goals_dir=tiny_goals,
+            limit=1,
+            goal_camera={"height": 0.8},
         )
 
 

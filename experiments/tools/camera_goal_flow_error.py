@@ -1,6 +1,7 @@
 """A bundle's FlowNet on a goal set's (start, final goal) pairs seen by the top camera (issue 17,
 docs/camera.md): each start and each goal state rendered and turned into a cloud of at most
-1,000 points (`ffan_jax.sim.observe`, the closed loop's `CameraViews`), each observed point
+1,000 points (`ffan_jax.sim.observe`, the closed loop's `CameraViews`, with the camera each
+stage was trained for: 64 px, or 128 px for a FlowNet of 4.2 mm pixels), each observed point
 labelled with its material's flow (`ffan_jax.data.camera.surface_flow`), and the flow error
 (mm, mean over the observed points) of one FlowNet pass (K = 1, the policy's second pass on an
 aligned goal) next to zero flow's.
@@ -26,7 +27,7 @@ from ffan_jax.data.goals import load_goal_set
 from ffan_jax.eval.closed_loop import CameraViews
 from ffan_jax.models.graphs import batch_neighbour_graph
 from ffan_jax.sim.cloth import ClothConfig
-from ffan_jax.sim.observe import CloudConfig
+from ffan_jax.sim.observe import cloud_for_pixel
 
 
 def _flow(model, k: int, o, m, g, n):
@@ -45,21 +46,21 @@ def main() -> None:
     ap.add_argument("--stages", default="camera_flownet,flownet")
     args = ap.parse_args()
     gs = load_goal_set(os.path.join(args.goals, f"{args.set}.npz"))
-    cloud = CloudConfig()
-    views = CameraViews(ClothConfig(grid=gs.grid), cloud)
-    obs, om = views.clouds(gs.start.astype(np.float32))
-    goal, gm = views.clouds(gs.final_goals.astype(np.float32))
-    flow = np.zeros_like(obs)
-    for i in range(len(obs)):
-        flow[i, om[i]] = surface_flow(obs[i, om[i]], gs.start[i], gs.final_goals[i], gs.grid)[0]
-    err = np.linalg.norm(flow, axis=-1)
-    zero = 1000.0 * float(err[om].mean())
     for stage in args.stages.split(","):
         stage_dir = os.path.join(args.ckpt, stage)
         if not os.path.isdir(stage_dir):
             print(json.dumps({"stage": stage, "missing": stage_dir}))
             continue
         model, cfg = load_trained(stage_dir, stage)
+        # The camera the stage was trained for (the mesh FlowNet: the 64 px one).
+        cloud = cloud_for_pixel(float(cfg[stage].get("camera", {}).get("pixel", 0.0084)))
+        views = CameraViews(ClothConfig(grid=gs.grid), cloud)
+        obs, om = views.clouds(gs.start.astype(np.float32))
+        goal, gm = views.clouds(gs.final_goals.astype(np.float32))
+        flow = np.zeros_like(obs)
+        for i in range(len(obs)):
+            flow[i, om[i]] = surface_flow(obs[i, om[i]], gs.start[i], gs.final_goals[i], gs.grid)[0]
+        zero = 1000.0 * float(np.linalg.norm(flow, axis=-1)[om].mean())
         k = int(cfg[stage].get("camera", {}).get("k", 8))
 
         one = jax.jit(lambda o, m, g, n, model=model, k=k: _flow(model, k, o, m, g, n))
@@ -72,6 +73,7 @@ def main() -> None:
             "flow_error_mm": 1000.0 * float(e[om].mean()),
             "zero_flow_mm": zero,
             "observed_points_mean": float(om.sum(1).mean()),
+            "image_size": cloud.image_size,
         }
         print(json.dumps(row), flush=True)
 

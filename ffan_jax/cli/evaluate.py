@@ -109,7 +109,8 @@ def add(sub) -> None:
     e.add_argument(
         "--method",
         default="ffan",
-        help="ffan, ffan-gt, ffan-noalign, ffan-gtflow (oracle flow), ffn (comma list), or all",
+        help="ffan, ffan-gt, ffan-noalign, ffan-gtflow (oracle flow; with --input camera, each "
+        "observed point's exact flow), ffn (comma list), or all",
     )
     e.add_argument(
         "--input",

@@ -23,11 +23,14 @@ import jax.numpy as jnp
 import jraph
 import numpy as np
 
+from ffan_jax.errors import InputError
 from ffan_jax.geometry import carry_on_triangles, closest_on_triangles, grid_triangles
 from ffan_jax.sim.cloth import Camera, ClothConfig
-from ffan_jax.sim.observe import CloudConfig, depth_to_cloud
+from ffan_jax.sim.observe import CloudConfig, depth_to_cloud, farthest_masked
 
-__all__ = ["camera_sample", "pixel_samples", "surface_flow", "surface_samples"]
+__all__ = ["KEEPS", "camera_sample", "pixel_samples", "surface_flow", "surface_samples"]
+
+KEEPS = ("random", "fps")  # how `pixel_samples` keeps n of its pixels
 
 
 def surface_flow(points: np.ndarray, obs_mesh: np.ndarray, goal_mesh: np.ndarray, grid: int):
@@ -107,8 +110,9 @@ def pixel_samples(
     n: int,
     *,
     pixel: float = 0.0084,
-    side: int = 80,
+    side: int | None = None,
     reach: int | None = None,
+    keep: str = "random",
 ):
     """The mesh state `mesh` (grid^2, 3) as a top depth camera's cloud, in JAX: (points (n, 3),
     flow (n, 3) to the state `goal_mesh`, mask (n,) of real points).
@@ -119,12 +123,18 @@ def pixel_samples(
     over it, as a depth image returns the top surface, so folded layers hide what is under them
     and the cloud's size follows the visible area. A point's flow is exact (its barycentric
     weights on that triangle, carried to the goal state). When more than `n` pixels see cloth,
-    `n` of them are kept at random (the camera path keeps 1,000 by farthest-point sampling).
+    `n` of them are kept: at random (`keep="random"`), or by farthest-point sampling from the
+    point nearest the centroid (`keep="fps"`, what the camera path does, `observe`).
 
     Each triangle is tested against the (2 `reach` + 1)^2 pixels around its centroid's
     (default: enough for the simulator's cloth, `ClothConfig.side`, stretched by 10%, on this
-    grid); `side` pixels per axis cover the cloth around its centroid (80 x 8.4 mm = 0.67 m).
+    grid); `side` pixels per axis cover the cloth around its centroid (default: 0.67 m, 80 of
+    the 8.4 mm pixels).
     """
+    if keep not in KEEPS:
+        raise InputError(f"keep must be one of {KEEPS}, got {keep!r}")
+    if side is None:
+        side = int(np.ceil(80 * 0.0084 / pixel - 1e-6))
     if reach is None:
         # A corner of a right triangle of legs h lies within (2/3) sqrt(2) h of its centroid.
         h = ClothConfig().side / (grid - 1)
@@ -164,9 +174,20 @@ def pixel_samples(
     winner = jraph.segment_min(cand, pid, num_segments=cells + 1)[:cells]
     seen = winner < m
     score = jnp.where(seen, jax.random.uniform(k_pick, (cells,)), -1.0)
-    _, keep = jax.lax.top_k(score, n)
-    real = seen[keep]
-    sel = jnp.where(real, winner[keep], 0)
+    if keep == "fps":
+        # The seen pixels first (at most `cap`, enough for the cloth stretched by 10%), then n
+        # of them by farthest-point sampling, as the camera path keeps its 1,000.
+        cap = min(cells, int(np.ceil(1.25 * (ClothConfig().side / pixel) ** 2)) + n)
+        _, cand = jax.lax.top_k(score, cap)
+        c_real = seen[cand]
+        c_pts = jnp.where(c_real[:, None], pts[jnp.where(c_real, winner[cand], 0)], 0.0)
+        idx = farthest_masked(c_pts, c_real, n)
+        kept = cand[idx]
+        real = seen[kept] & (jnp.arange(n) < jnp.sum(c_real))
+    else:
+        _, kept = jax.lax.top_k(score, n)
+        real = seen[kept]
+    sel = jnp.where(real, winner[kept], 0)
     return (
         jnp.where(real[:, None], pts[sel], 0.0),
         jnp.where(real[:, None], flow[sel], 0.0),

@@ -82,6 +82,19 @@ class CameraViews:
             out.append(pad_cloud(observe(self.sim, self.cfg), self.cfg.max_points))
         return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
 
+    def exact_goals(self, states: np.ndarray, goals: np.ndarray, grid: int):
+        """The observation clouds of `states` and, as the goal, each observed point moved by
+        its exact flow to the goal state (`ffan_jax.data.camera.surface_flow`), index-matched
+        with the same mask: ((cloud, mask), (goal cloud, mask)), the oracle's input."""
+        from ffan_jax.data.camera import surface_flow
+
+        cloud, mask = self.clouds(states)
+        moved = cloud.copy()
+        for i, (m, x, g) in enumerate(zip(mask, states, goals, strict=True)):
+            flow, _ = surface_flow(cloud[i, m], x.astype(np.float64), g.astype(np.float64), grid)
+            moved[i, m] = cloud[i, m] + flow
+        return (cloud, mask), (moved, mask.copy())
+
 
 def evaluate(
     set_name: str,
@@ -135,6 +148,9 @@ def evaluate(
     camera = info.get("input") == "camera"
     if goal_camera is not None and not camera:
         raise InputError(f"goal_camera is for camera input; {method} takes the mesh")
+    exact = info.get("goal_input") == "exact-flow"  # the oracle: goal = obs + exact flow
+    if exact and goal_camera:
+        raise InputError(f"{method} sees no goal cloud: it takes no goal_camera")
     if camera:  # the policy sees clouds from the top camera: obs and goal rendered each step
         views = CameraViews(cloth, CloudConfig(**info["cloud"]))
         goal_views = views
@@ -178,7 +194,9 @@ def evaluate(
             live = np.flatnonzero(gs.num_steps[:g_count] > s)
             obs = positions[live].astype(np.float32)
             goal = gs.goals[live, s].astype(np.float32)
-            if camera:
+            if camera and exact:
+                obs, goal = views.exact_goals(obs, goal, gs.grid)
+            elif camera:
                 obs, goal = views.clouds(obs), goal_views.clouds(goal)
             # A goal's key is the one it gets in an unsharded run: shards give the same result.
             full_live = np.flatnonzero(all_steps > s)

@@ -8,16 +8,18 @@ policy(params, obs, obs_mask, goal, goal_mask, key) -> `Action`, pure and jit-sa
    paper) is iterative flow (Alg. 1) from the observed points to the goal cloud, FlowNet taking
    the goal on its own graph (so the goal's size and point order are free), and RANSAC on the
    real observed points and their flow (`ransac_align`'s mask); `first_pass="search"` is the
-   mesh policy's `rotation_search` on the clouds (masked), run on `search_points` points of
-   each cloud drawn at random (all: None) to keep the call short, its `search_refine`
-   re-estimates on the full clouds. Either gives T with goal ~ T obs, and the goal cloud is
-   moved by T^-1 onto the observation;
+   mesh policy's `rotation_search` on the clouds (masked) with its `search_refine`
+   re-estimates, both on `search_points` points of each cloud drawn at random (all: None) to
+   keep the call short (a FlowNet trained on thinned clouds, `camera.min_points`, is made for
+   it). Either gives T with goal ~ T obs, and the goal cloud is moved by T^-1 onto the
+   observation;
 3. iterative flow again, to the aligned goal;
 4. PickNet1 and PickNet2 on the observed cloud's graph (padded points never win), picks are
    observed points, and place = pick + flow.
 
 With `cfg.keep_identity` the goal as given is kept when it explains the predicted shape at least
-as well as the aligned goal (the mesh policy's identity check, on the real points). The
+as well as the aligned goal (the mesh policy's identity check, on the real points of the first
+pass's clouds, by the first pass's FlowNet when they are subsampled). The
 second pass and the picks may be averaged over the scene's maps (`flow_average`,
 `pick_average`, `pick_combine`) as in the mesh policy. Shape rounds, turns and the identity
 tolerance are mesh-only: `cfg` must leave them at their defaults.
@@ -25,7 +27,6 @@ tolerance are mesh-only: `cfg` must leave them at their defaults.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 
 import jax
@@ -42,7 +43,6 @@ from ffan_jax.policy.alignment import (
     identity_check,
     iterative_flow,
     masked_stats,
-    refine_alignment,
     rotation_search,
 )
 from ffan_jax.policy.config import FLOW_AVERAGES, PolicyConfig
@@ -74,7 +74,7 @@ def make_camera_policy(
     """graphdefs: {"flownet", "picknet"} NNX graph definitions, and optionally
     "align_flownet", the first pass's FlowNet (the search's candidates and refinements; params
     then has it too); k: neighbours per point; search_points: the points per cloud of
-    `first_pass="search"`'s candidates (None: all)."""
+    `first_pass="search"`'s candidates, refinements and identity check (None: all)."""
     default = PolicyConfig()
     changed = [f for f in _MESH_ONLY if getattr(cfg, f) != getattr(default, f)]
     if changed:
@@ -117,38 +117,48 @@ def make_camera_policy(
         full = flow_fn(go, om, gg, gm)
         first_full = flow_fn(go, om, gg, gm, align_net)  # the first pass's
         n = jnp.sum(om).astype(jnp.int32)
-        if cfg.align and cfg.first_pass == "search":
-            # The candidates on `search_points` points of each cloud (all: the full graphs).
-            sub = first_full
-            so, som, sg, sgm = obs, om, goal, gm
-            if search_points is not None and search_points < max(obs.shape[0], goal.shape[0]):
-                n_o, n_g = (min(search_points, x.shape[0]) for x in (obs, goal))
-                so, som = _subsample(obs, om, n_o, jax.random.fold_in(key, 11))
-                sg, sgm = _subsample(goal, gm, n_g, jax.random.fold_in(key, 12))
-                sub = flow_fn(
-                    batch_neighbour_graph(so[None], som[None], k),
-                    som,
-                    batch_neighbour_graph(sg[None], sgm[None], k),
-                    sgm,
-                    align_net,
+        if cfg.flow == "gt":  # the oracle: the goal is obs + the exact flow, point for point
+            if goal.shape != obs.shape:
+                raise InputError(
+                    f"flow='gt' takes the goal as obs + flow, index-matched: the goal must be "
+                    f"{obs.shape}, got {goal.shape}"
                 )
-            coarse = dataclasses.replace(cfg, search_refine=0)
-            res = rotation_search(sub, so, sg, key, coarse, obs_mask=som, goal_mask=sgm)
-            res = refine_alignment(first_full, obs, goal, res, key, cfg, om)  # full clouds
+            flow = jnp.where(om[:, None], goal - obs, 0.0)
+            return _act(picknets, go, omf, obs, om, flow, cfg, jnp.eye(3), jnp.zeros(3), n)
+        # The first pass's clouds: `search_points` of each cloud's points at random (on their own
+        # graphs), or the full clouds on their graphs.
+        sub, so, som, sg, sgm = first_full, obs, om, goal, gm
+        check = full  # the identity check's FlowNet: the main one on the full clouds
+        search = cfg.align and cfg.first_pass == "search"
+        if search and search_points is not None and search_points < max(len(obs), len(goal)):
+            n_o, n_g = (min(search_points, x.shape[0]) for x in (obs, goal))
+            so, som = _subsample(obs, om, n_o, jax.random.fold_in(key, 11))
+            sg, sgm = _subsample(goal, gm, n_g, jax.random.fold_in(key, 12))
+            sub = flow_fn(
+                batch_neighbour_graph(so[None], som[None], k),
+                som,
+                batch_neighbour_graph(sg[None], sgm[None], k),
+                sgm,
+                align_net,
+            )
+            check = sub
+        if search:
+            res = rotation_search(sub, so, sg, key, cfg, obs_mask=som, goal_mask=sgm)
             rot, trans, inl = res.rotation, res.translation, res.score
-            goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         elif cfg.align:
             first = iterative_flow(first_full, obs, goal, cfg.iterations)
             res = ransac_align(obs, first, key, cfg.ransac, mask=om)
             rot, trans, inl = res.rotation, res.translation, res.score
-            goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         else:
             rot, trans, inl = jnp.eye(3), jnp.zeros(3), n
-            goal_aligned = goal
+        goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         if cfg.align and cfg.keep_identity:
-            # The mesh policy's identity check (one pass to each goal, on the real points).
-            f_al = iterative_flow(full, obs, goal_aligned, cfg.iterations)
-            keep, _ = identity_check(full, obs, goal, goal_aligned, f_al, cfg.iterations, om, gm)
+            # The mesh policy's identity check (one pass to each goal, on the real points of the
+            # first pass's clouds: the full clouds, or the subsample with the first pass's
+            # FlowNet).
+            sg_aligned = (sg - trans) @ rot
+            f_al = iterative_flow(check, so, sg_aligned, cfg.iterations)
+            keep, _ = identity_check(check, so, sg, sg_aligned, f_al, cfg.iterations, som, sgm)
             goal_aligned = jnp.where(keep, goal, goal_aligned)
             rot = jnp.where(keep, jnp.eye(3), rot)
             trans = jnp.where(keep, jnp.zeros(3), trans)
@@ -164,27 +174,34 @@ def make_camera_policy(
 
         flow = flow_averaged(second, obs, goal_aligned, maps, centre)
         flow = jnp.where(om[:, None], flow, 0.0)
-
-        def logits1(o, f, _):
-            return picknets["picknet1"].logits(go, picknet1_features(o[None], f[None]), omf)[0]
-
-        def logits2(o, f, p1):
-            f2 = picknet2_features(o[None], f[None], p1[None], cfg.gaussian_sigma)
-            return picknets["picknet2"].logits(go, f2, omf)[0]
-
-        pick_maps = FLOW_AVERAGES[cfg.pick_average]
-        if cfg.pick_combine == "best":
-            v1, v2 = map_best_picks(logits1, logits2, obs, flow, pick_maps, centre)
-        else:
-            mapped = [map_averaged(fn, obs, pick_maps, centre) for fn in (logits1, logits2)]
-            v1 = jnp.argmax(mapped[0](flow))
-            v2 = jnp.argmax(mapped[1](flow, obs[v1]))
-        verts = jnp.stack([v1, v2]).astype(jnp.int32)
-        pick = obs[verts]
-        place = pick + flow[verts]
-        long_enough = jnp.linalg.norm(flow[verts, :2], axis=-1) >= cfg.min_action
-        apart = (jnp.linalg.norm(pick[0, :2] - pick[1, :2]) >= cfg.min_pick_separation) & (v1 != v2)
-        arms = long_enough & jnp.array([True, True]).at[1].set(apart)
-        return make_action(pick, place, verts, arms, flow, rot, trans, inl)
+        return _act(picknets, go, omf, obs, om, flow, cfg, rot, trans, inl)
 
     return policy
+
+
+def _act(picknets, go, omf, obs, om, flow, cfg: PolicyConfig, rot, trans, inl) -> Action:
+    """Both PickNets on the observed cloud's graph `go` (averaged over `cfg.pick_average`'s
+    maps), the picks observed points, place = pick + flow."""
+    centre = masked_stats(obs[:, :2], om)[0]
+
+    def logits1(o, f, _):
+        return picknets["picknet1"].logits(go, picknet1_features(o[None], f[None]), omf)[0]
+
+    def logits2(o, f, p1):
+        f2 = picknet2_features(o[None], f[None], p1[None], cfg.gaussian_sigma)
+        return picknets["picknet2"].logits(go, f2, omf)[0]
+
+    pick_maps = FLOW_AVERAGES[cfg.pick_average]
+    if cfg.pick_combine == "best":
+        v1, v2 = map_best_picks(logits1, logits2, obs, flow, pick_maps, centre)
+    else:
+        mapped = [map_averaged(fn, obs, pick_maps, centre) for fn in (logits1, logits2)]
+        v1 = jnp.argmax(mapped[0](flow))
+        v2 = jnp.argmax(mapped[1](flow, obs[v1]))
+    verts = jnp.stack([v1, v2]).astype(jnp.int32)
+    pick = obs[verts]
+    place = pick + flow[verts]
+    long_enough = jnp.linalg.norm(flow[verts, :2], axis=-1) >= cfg.min_action
+    apart = (jnp.linalg.norm(pick[0, :2] - pick[1, :2]) >= cfg.min_pick_separation) & (v1 != v2)
+    arms = long_enough & jnp.array([True, True]).at[1].set(apart)
+    return make_action(pick, place, verts, arms, flow, rot, trans, inl)

@@ -30,7 +30,15 @@ import numpy as np
 from ffan_jax.errors import InputError
 from ffan_jax.sim.cloth import Camera, ClothSim
 
-__all__ = ["CloudConfig", "depth_to_cloud", "farthest_points", "observe", "pad_cloud"]
+__all__ = [
+    "CloudConfig",
+    "cloud_for_pixel",
+    "depth_to_cloud",
+    "farthest_masked",
+    "farthest_points",
+    "observe",
+    "pad_cloud",
+]
 
 DOWNSAMPLES = ("fps", "voxel")
 
@@ -60,6 +68,15 @@ class CloudConfig:
             raise InputError("need 0 <= dropout < 1, depth_noise >= 0 and voxel > 0")
 
 
+def cloud_for_pixel(pixel: float, **fields) -> CloudConfig:
+    """The `CloudConfig` of the top camera whose pixels cover `pixel` m of the table: 64 px at
+    the default 8.4 mm (`Camera.pixel_size_at_table`), as many more as the pixel is finer (what
+    a camera FlowNet's `CameraSamples.pixel` was trained for); other fields as given."""
+    if not pixel > 0.0:
+        raise InputError(f"pixel must be > 0 m, got {pixel}")
+    return CloudConfig(image_size=int(round(64 * 0.0084 / pixel)), **fields)
+
+
 def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
     """Indices of `count` points of `points` (M, 3) by farthest-point sampling, from the point
     nearest the centroid (deterministic). Jitted: the cloud is padded to the next power of two,
@@ -75,16 +92,28 @@ def farthest_points(points: np.ndarray, count: int) -> np.ndarray:
 
 @functools.partial(jax.jit, static_argnums=(2,))
 def _fps(points: jax.Array, m, count: int) -> jax.Array:
-    real = jnp.arange(points.shape[0]) < m
+    return farthest_masked(points, jnp.arange(points.shape[0]) < m, count)
+
+
+def farthest_masked(points: jax.Array, mask: jax.Array, count: int) -> jax.Array:
+    """(count,) indices into `points` (M, 3) by farthest-point sampling of its real points
+    (`mask` (M,)), from the real point nearest their centroid; pure JAX (jit-safe, `count`
+    static). With fewer real points than `count`, the rest repeat real ones."""
+    real = jnp.asarray(mask, bool)
+    m = jnp.maximum(jnp.sum(real), 1)
+
+    def dist2(c):
+        return jnp.sum((points - c) ** 2, 1)
+
     centre = jnp.sum(jnp.where(real[:, None], points, 0.0), 0) / m
-    first = jnp.argmin(jnp.where(real, jnp.sum((points - centre) ** 2, 1), jnp.inf))
-    d = jnp.where(real, jnp.sum((points - points[first]) ** 2, 1), -1.0)
+    first = jnp.argmin(jnp.where(real, dist2(centre), jnp.inf))
+    d = jnp.where(real, dist2(points[first]), -1.0)
     chosen = jnp.zeros(count, jnp.int32).at[0].set(first)
 
     def body(i, carry):
         chosen, d = carry
         nxt = jnp.argmax(d)
-        d = jnp.minimum(d, jnp.where(real, jnp.sum((points - points[nxt]) ** 2, 1), -1.0))
+        d = jnp.minimum(d, jnp.where(real, dist2(points[nxt]), -1.0))
         return chosen.at[i].set(nxt), d
 
     return jax.lax.fori_loop(1, count, body, (chosen, d))[0]

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from ffan_jax.data.camera import pixel_samples, surface_samples
+from ffan_jax.data.camera import KEEPS, pixel_samples, surface_samples
 from ffan_jax.data.procedural import ProceduralConfig, procedural_config, procedural_samples
 from ffan_jax.errors import InputError
 from ffan_jax.models.graphs import batch_neighbour_graph
@@ -50,6 +50,7 @@ __all__ = [
     "camera_flow_error",
     "camera_samples_config",
     "make_camera_flownet_step",
+    "thin_mask",
 ]
 
 SAMPLERS = ("surface", "pixels")
@@ -66,6 +67,10 @@ class CameraSamples:
     procedural: ProceduralConfig = ProceduralConfig()
     sampler: str = "surface"  # or "pixels" (`SAMPLERS`)
     pixel: float = 0.0084  # m: the "pixels" sampler's pixel on the table
+    keep: str = "random"  # how the "pixels" sampler keeps n_obs / n_goal: or "fps" (`KEEPS`)
+    # > 0: each cloud keeps a random count of its points, log-uniform in [min_points, all], so
+    # the network learns sparser clouds too (the camera policy's search on `search_points`).
+    min_points: int = 0
 
     def __post_init__(self):
         if self.sampler not in SAMPLERS:
@@ -75,8 +80,31 @@ class CameraSamples:
                 f"need k >= 1 and n_obs, n_goal > k, got k={self.k}, n_obs={self.n_obs}, "
                 f"n_goal={self.n_goal}"
             )
+        if self.keep not in KEEPS:
+            raise InputError(f"camera keep must be one of {KEEPS}, got {self.keep!r}")
         if not self.pixel > 0.0:
             raise InputError(f"camera pixel must be > 0 m, got {self.pixel}")
+        if self.min_points and not self.k < self.min_points <= min(self.n_obs, self.n_goal):
+            raise InputError(
+                f"camera min_points must be 0 or in (k, min(n_obs, n_goal)] = ({self.k}, "
+                f"{min(self.n_obs, self.n_goal)}], got {self.min_points}"
+            )
+
+
+def thin_mask(
+    key: jax.Array, mask: jax.Array, min_points: int, max_points: int | None = None
+) -> jax.Array:
+    """A random subset of a cloud's real points (mask (N,)): a count log-uniform in
+    [min_points, max_points] (default: all of them; at most all), each real point as likely."""
+    real = jnp.sum(mask)
+    top = real if max_points is None else jnp.minimum(real, max_points)
+    k_count, k_rank = jax.random.split(key)
+    lo = jnp.log(jnp.maximum(jnp.minimum(min_points, top), 1).astype(jnp.float32))
+    hi = jnp.log(jnp.maximum(top, 1).astype(jnp.float32))
+    count = jnp.round(jnp.exp(lo + (hi - lo) * jax.random.uniform(k_count)))
+    score = jnp.where(mask, jax.random.uniform(k_rank, mask.shape), 2.0)
+    rank = jnp.argsort(jnp.argsort(score))
+    return mask & (rank < count)
 
 
 def camera_clouds(keys: jax.Array, obs_mesh, goal_mesh, cfg: CameraSamples) -> dict:
@@ -86,7 +114,7 @@ def camera_clouds(keys: jax.Array, obs_mesh, goal_mesh, cfg: CameraSamples) -> d
     if cfg.sampler == "pixels":
 
         def sample(key, m, g, n):
-            return pixel_samples(key, m, g, cfg.grid, n, pixel=cfg.pixel)
+            return pixel_samples(key, m, g, cfg.grid, n, pixel=cfg.pixel, keep=cfg.keep)
     else:
 
         def sample(key, m, g, n):
@@ -95,6 +123,9 @@ def camera_clouds(keys: jax.Array, obs_mesh, goal_mesh, cfg: CameraSamples) -> d
     def one(ko, kg, om, gm):
         o, f, m = sample(ko, om, gm, cfg.n_obs)
         g, _, gmask = sample(kg, gm, gm, cfg.n_goal)
+        if cfg.min_points:
+            m = thin_mask(jax.random.fold_in(ko, 3), m, cfg.min_points)
+            gmask = thin_mask(jax.random.fold_in(kg, 3), gmask, cfg.min_points)
         return o, f, m, g, gmask
 
     o, f, m, g, gm = jax.vmap(one)(k_obs, k_goal, obs_mesh, goal_mesh)
@@ -153,7 +184,7 @@ def make_camera_flownet_step(graphdef, tx, flat, cfg: CameraSamples, batch_size:
 
 
 # ---------------------------------------------------------------------------- the stage
-_CAMERA_FIELDS = ("n_obs", "n_goal", "k", "sampler", "pixel")
+_CAMERA_FIELDS = ("n_obs", "n_goal", "k", "sampler", "pixel", "keep", "min_points")
 
 
 def camera_samples_config(scfg: dict, grid: int) -> CameraSamples:
@@ -199,11 +230,28 @@ def _camera_flownet_steps(ctx: StageContext):
         # The validation split's simulator pairs, seen as camera clouds (a fixed key per batch).
         del graph
         keys = jax.random.split(key, batch["obs"].shape[0])
-        b = camera_clouds(keys, batch["obs"], batch["goal"], cam)
+        b = camera_clouds(keys, batch["obs"], batch["goal"], dataclasses.replace(cam, min_points=0))
         sm = batch["mask"].astype(jnp.float32)
-        err = camera_flow_error(nnx.merge(gd, params), b, cam.k, sm)
+        model = nnx.merge(gd, params)
+        err = camera_flow_error(model, b, cam.k, sm)
         zero = _point_mean(jnp.linalg.norm(b["flow"], axis=-1), b, sm)
-        return {"loss": err / 1000.0, "flow_error_mm": err, "zero_flow_mm": zero}
+        out = {"loss": err / 1000.0, "flow_error_mm": err, "zero_flow_mm": zero}
+        if cam.min_points:  # also on clouds of exactly min_points points each (where they have)
+            n = cam.min_points
+
+            def thin(k, m):
+                return thin_mask(jax.random.fold_in(k, 4), m, n, n)
+
+            sparse = {
+                **b,
+                "obs_mask": jax.vmap(thin)(keys, b["obs_mask"]),
+                "goal_mask": jax.vmap(thin)(keys, b["goal_mask"]),
+            }
+            out[f"flow_error_{n}_points_mm"] = camera_flow_error(model, sparse, cam.k, sm)
+            out[f"zero_flow_{n}_points_mm"] = _point_mean(
+                jnp.linalg.norm(b["flow"], axis=-1), sparse, sm
+            )
+        return out
 
     return step, evaluate
 
