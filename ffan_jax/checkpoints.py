@@ -270,18 +270,26 @@ def bundled_policy(ckpt_dir: str) -> dict:
     """The `PolicyConfig` fields of CKPT/policy.json ({} without one; its "_" notes left out).
     Raises ValueError on a field PolicyConfig has not, or an unknown `flow_average` or
     `pick_average`."""
-    path = os.path.join(ckpt_dir, "policy.json")
+    return _policy_file(os.path.join(ckpt_dir, "policy.json"), BUNDLED_POLICY_FIELDS, "policy")
+
+
+def _policy_file(path: str, fields, kind: str) -> dict:
+    """A bundle's settings file: its fields ({} without the file; "_" notes left out), each in
+    `fields`, `flow_average` and `pick_average` known; else an error naming the file."""
     if not os.path.exists(path):
         return {}
-    with open(path) as f:
-        bundled = {k: v for k, v in json.load(f).items() if not k.startswith("_")}
-    unknown = set(bundled) - BUNDLED_POLICY_FIELDS
+    try:
+        with open(path) as f:
+            settings = {k: v for k, v in json.load(f).items() if not k.startswith("_")}
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise InputError(f"{path}: not a JSON object of {kind} settings ({e})") from None
+    unknown = set(settings) - fields
     if unknown:
-        raise InputError(f"{path}: unknown policy fields {sorted(unknown)}")
+        raise InputError(f"{path}: unknown {kind} fields {sorted(unknown)}")
     for field in ("flow_average", "pick_average"):
-        if bundled.get(field, "none") not in FLOW_AVERAGES:
-            raise InputError(f"{path}: unknown {field} {bundled[field]!r}")
-    return bundled
+        if settings.get(field, "none") not in FLOW_AVERAGES:
+            raise InputError(f"{path}: unknown {field} {settings[field]!r}")
+    return settings
 
 
 # method -> loader(ckpt_dir, method, **overrides) -> (policy, params, info); see `load_policy`.
@@ -380,16 +388,9 @@ CAMERA_POLICY_FIELDS = (
 
 def camera_policy_settings(ckpt_dir: str) -> dict:
     """The fields of CKPT/camera_policy.json ({} without one; "_" notes left out); a field not
-    in `CAMERA_POLICY_FIELDS` is an error."""
+    in `CAMERA_POLICY_FIELDS`, or an unknown average, is an error."""
     path = os.path.join(ckpt_dir, "camera_policy.json")
-    if not os.path.exists(path):
-        return {}
-    with open(path) as f:
-        settings = {k: v for k, v in json.load(f).items() if not k.startswith("_")}
-    unknown = set(settings) - CAMERA_POLICY_FIELDS
-    if unknown:
-        raise InputError(f"{path}: unknown camera policy fields {sorted(unknown)}")
-    return settings
+    return _policy_file(path, CAMERA_POLICY_FIELDS, "camera policy")
 
 
 def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):

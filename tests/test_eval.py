@@ -488,6 +488,26 @@ def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
         json.dump({"_why": "test", "flow_average": "mesh", "iterations": 1}, f)
     assert bundled_policy(d) == {"flow_average": "mesh", "iterations": 1}
     assert bundled_policy(tiny_ckpt) == {}  # no policy.json
+    with open(os.path.join(d, "policy.json"), "w") as f:
+        f.write('{"iterations": 1,')  # a file cut short
+    with pytest.raises(ValueError, match="policy.json: not a JSON object of policy settings"):
+        bundled_policy(d)
+    # camera_policy.json, read the same way with the camera policy's fields.
+    from ffan_jax.checkpoints import camera_policy_settings
+
+    path = os.path.join(d, "camera_policy.json")
+    with open(path, "w") as f:
+        json.dump({"_why": "test", "search_points": 64, "first_pass": "search"}, f)
+    assert camera_policy_settings(d) == {"search_points": 64, "first_pass": "search"}
+    for bad, match in (
+        ({"shape_rounds": 2}, "unknown camera policy fields"),
+        ({"pick_average": "quarter"}, "unknown pick_average 'quarter'"),
+        ([1, 2], "not a JSON object of camera policy settings"),
+    ):
+        with open(path, "w") as f:
+            json.dump(bad, f)
+        with pytest.raises(ValueError, match=match):
+            camera_policy_settings(d)
 
 
 def test_flow_validation_tool_runs_for_each_k(tiny_ckpt, capsys):

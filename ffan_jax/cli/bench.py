@@ -199,8 +199,9 @@ def add(sub) -> None:
         "--search-points",
         type=int,
         default=None,
-        help="--input camera, --first-pass search: points per cloud of the search's candidates "
-        "(default: the checkpoint's camera_policy.json, or all)",
+        help="--input camera, --first-pass search: points per cloud of the whole first pass "
+        "(the search's candidates, refinements and identity check; default: the checkpoint's "
+        "camera_policy.json, or all)",
     )
 
     p = bench("scaling", _scaling, "data-parallel training and evaluation by device count")
