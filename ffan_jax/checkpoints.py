@@ -338,8 +338,9 @@ def _load_ffan(ckpt_dir: str, method: str, **overrides):
     flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, "picknet")
     # A checkpoint may carry the policy settings validated for it (e.g. K, chosen on the
     # validation flow error as the paper does); explicit overrides win.
-    if "search_points" in overrides:
-        raise InputError("search_points is the camera policy's setting (--input camera)")
+    for name in ("search_points", "fit_turns"):
+        if name in overrides:
+            raise InputError(f"{name} is the camera policy's setting (--input camera)")
     overrides = {**bundled_policy(ckpt_dir), **overrides}
     ransac = overrides.pop("ransac", RansacConfig(in_plane=True))
     cfg = PolicyConfig(
@@ -371,11 +372,11 @@ def _load_ffan(ckpt_dir: str, method: str, **overrides):
 
 
 # The camera policy's settings a bundle may carry in CKPT/camera_policy.json: the
-# `PolicyConfig` fields the camera policy has, and `search_points` (`make_camera_policy`).
+# `PolicyConfig` fields the camera policy has, `search_points` and `fit_turns`
+# (`make_camera_policy`).
 CAMERA_POLICY_FIELDS = (
     BUNDLED_POLICY_FIELDS
     - {
-        "shape_rounds",
         "shape_max_deg",
         "shape_sigma",
         "shape_static",
@@ -383,7 +384,7 @@ CAMERA_POLICY_FIELDS = (
         "identity_tolerance",
         "turns",
     }
-) | {"search_points"}
+) | {"search_points", "fit_turns"}
 
 
 def camera_policy_settings(ckpt_dir: str) -> dict:
@@ -424,6 +425,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     if oracle:  # the exact flow of each observed point, no alignment (as ffan-gtflow)
         settings.update(align=False, flow="gt")
     search_points = settings.pop("search_points", None)
+    fit_turns = int(settings.pop("fit_turns", 1))
     cfg = PolicyConfig(
         gaussian_sigma=pcfg[pick_stage]["gaussian_sigma"],
         ransac=settings.pop("ransac", RansacConfig(in_plane=True)),
@@ -439,7 +441,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     if os.path.isdir(align_dir):  # the first pass's FlowNet, trained on near-aligned goals
         align_net, _ = load_trained(align_dir, "camera_align_flownet")
         graphdefs["align_flownet"], params["align_flownet"] = nnx.split(align_net)
-    policy = make_camera_policy(graphdefs, cfg, k, search_points)
+    policy = make_camera_policy(graphdefs, cfg, k, search_points, fit_turns)
     info = {
         "ckpt": ckpt_dir,
         "method": method,
@@ -448,7 +450,12 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
         # cloth at them (`ClothConfig.grasp_at`), as a gripper would, not at the nearest vertex.
         "grasp_at": "point",
         "cloud": dataclasses.asdict(cloud),
-        "policy": {**dataclasses.asdict(cfg), "search_points": search_points, "k": k},
+        "policy": {
+            **dataclasses.asdict(cfg),
+            "search_points": search_points,
+            "fit_turns": fit_turns,
+            "k": k,
+        },
         "flow_stage": flow_stage,
         "pick_stage": pick_stage,
         "flownet_config": fcfg[flow_stage]["model"],

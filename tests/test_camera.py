@@ -295,6 +295,7 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
         search_score="shape-chamfer",
         search_refine=1,
         keep_identity=True,
+        shape_rounds=1,
     )
     for cfg, points in (
         (PolicyConfig(ransac=RansacConfig(hypotheses=64, in_plane=True)), None),
@@ -302,7 +303,8 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
         (PolicyConfig(align=False), None),
     ):
         gds = {"flownet": fgd, "picknet": pgd}
-        policy = jax.jit(make_camera_policy(gds, cfg, k=6, search_points=points))
+        turns = 1 if points is None else 2  # the search's fit also tried turned
+        policy = jax.jit(make_camera_policy(gds, cfg, k=6, search_points=points, fit_turns=turns))
         if points is not None:  # the search on an alignment FlowNet of its own
             al = create_model("flownet", {"width": 32, "heads": 4, "edge_features": True}, seed=5)
             agd, ap = nnx.split(al)
@@ -325,10 +327,14 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
     assert np.abs(np.asarray(again.flow) - flow).max() <= 1e-5
     with pytest.raises(ValueError, match="the camera policy has no"):
         make_camera_policy({"flownet": fgd, "picknet": pgd}, PolicyConfig(turns=2))
+    with pytest.raises(ValueError, match="the camera policy has no"):
+        make_camera_policy(gds, PolicyConfig(shape_rounds=1, shape_static=0.01))
     with pytest.raises(ValueError, match="scores by 'inliers' or 'shape-chamfer'"):
         make_camera_policy(gds, PolicyConfig(first_pass="search", search_score="chamfer"))
     with pytest.raises(ValueError, match="search_points must exceed k"):
         make_camera_policy(gds, search, k=6, search_points=6)
+    with pytest.raises(ValueError, match="fit_turns must be >= 1"):
+        make_camera_policy(gds, search, k=6, fit_turns=0)
 
 
 def test_graph_and_camera_policy_refuse_bad_clouds():
@@ -524,9 +530,11 @@ def test_camera_stages_train_validate_and_resume(tiny_data, tmp_path):
         "augment": {"rotate": True, "max_angle_deg": 10.0, "max_translation": 0.05},
     }
     kw_a = {"init_dir": str(run / "camera_flownet"), "progress": False}
+    cfg["camera_align_flownet"]["flow_weight"] = 4.0  # the weighted loss trains as well
     val = train_stage(cfg, str(run / "camera_align_flownet"), "camera_align_flownet", **kw_a)
     assert np.isfinite(val["flow_error_mm"]) and np.isfinite(val["flow_error_24_points_mm"])
-    assert val["zero_flow_24_points_mm"] > 0
+    assert val["zero_flow_24_points_mm"] > 0 and val["top_zero_flow_mm"] > val["zero_flow_mm"]
+    assert np.isfinite(val["top_flow_error_mm"])
     # Both PickNets on the dataset's samples seen as clouds, on camera_flownet's flow.
     cfg["camera_picknet"] = {
         "model": {"width": 16, "heads": 2},
@@ -560,7 +568,30 @@ def test_camera_stages_train_validate_and_resume(tiny_data, tmp_path):
     cfg["camera_flownet"]["camera"].update(sampler="pixels", min_points=200)
     with pytest.raises(ValueError, match="camera min_points must be 0 or in"):
         train_stage(cfg, str(tmp_path / "bad"), "camera_flownet", **kw)
+    cfg["camera_flownet"]["camera"]["min_points"] = 0
+    cfg["camera_flownet"]["flow_weight"] = -1.0
+    with pytest.raises(ValueError, match="flow_weight must be a number >= 0"):
+        train_stage(cfg, str(tmp_path / "bad"), "camera_flownet", **kw)
     assert not (tmp_path / "bad").exists()
+
+
+def test_flow_weights_favour_the_points_that_move_most():
+    """`flow_weights`: 1 + w x |flow| / the sample's largest over its real points (padding
+    ignored), and `top_flow_error` reads the error at each sample's point of largest flow."""
+    from ffan_jax.train.camera import flow_weights, top_flow_error
+
+    flow = jnp.zeros((2, 4, 3)).at[0, 0, 0].set(0.2).at[0, 1, 1].set(0.1).at[1, 2, 2].set(0.05)
+    flow = flow.at[1, 3, 0].set(9.0)  # a padded point's flow is ignored
+    mask = jnp.array([[True, True, True, False], [True, True, True, False]])
+    b = {"flow": flow, "obs_mask": mask}
+    w = np.asarray(flow_weights(b, 4.0))
+    np.testing.assert_allclose(w[0, :3], [5.0, 3.0, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(w[1, :3], [1.0, 1.0, 5.0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(flow_weights(b, 0.0)), 1.0)
+    e = jnp.array([[0.001, 0.002, 0.003, 0.0], [0.004, 0.005, 0.006, 0.0]])
+    np.testing.assert_allclose(float(top_flow_error(e, b)), 1000.0 * (0.001 + 0.006) / 2, rtol=1e-5)
+    one = jnp.array([0.0, 1.0])  # the second sample alone
+    np.testing.assert_allclose(float(top_flow_error(e, b, one)), 6.0, rtol=1e-5)
 
 
 def test_thinned_clouds_keep_a_random_subset_of_their_points():
@@ -605,3 +636,75 @@ def test_grasp_at_the_point_carries_the_vertex_at_its_offset():
     assert simulator_record(ClothConfig(grid=GRID, grasp_at="point"))["grasp_at"] == "point"
     with pytest.raises(ValueError, match="grasp_at must be"):
         ClothConfig(grasp_at="nearest")
+
+
+def test_shape_rounds_on_clouds_register_the_top_layer_of_padded_clouds():
+    """The camera policy's shape rounds: `top_layer` keeps the real points no higher layer
+    covers, and `shape_align_in_plane` over masked clouds finds a small turn whatever the
+    padding holds; with a hidden layer left in, the centroids disagree and the fit is off."""
+    from ffan_jax.align.shape import shape_align_in_plane, top_layer
+    from ffan_jax.geometry import rotation_z
+
+    xs = np.linspace(-0.1, 0.1, 21, dtype=np.float32)
+    sheet = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    # An L-shaped sheet (not symmetric under small turns) and a flap folded onto its corner.
+    sheet = sheet[(sheet[:, 0] < 0.0) | (sheet[:, 1] < 0.0)]
+    base = np.concatenate([sheet, np.zeros((len(sheet), 1), np.float32)], 1)
+    flap = base[(base[:, 0] < -0.05) & (base[:, 1] < -0.05)] + [0.0, 0.0, 0.004]
+    pred = np.concatenate([base, flap])
+    pts, mask = pad_cloud(pred, len(pred) + 20)
+    pts[len(pred) :] = 0.3  # padding far off: it must count nowhere
+    seen = np.asarray(top_layer(jnp.asarray(pts), jnp.asarray(mask), 0.006, 0.003))
+    under = (base[:, 0] < -0.05) & (base[:, 1] < -0.05)
+    assert not seen[len(pred) :].any() and seen[len(base) : len(pred)].all()  # padding; flap
+    np.testing.assert_array_equal(seen[: len(base)], ~under)  # the sheet under the flap is hidden
+    # The goal: the visible surface (sheet points once each), turned by 3 deg and moved.
+    angle = np.deg2rad(3.0)
+    rot = np.asarray(rotation_z(angle))
+    goal = base @ rot.T + [0.01, -0.02, 0.0]
+    g, gm = pad_cloud(goal, len(goal) + 7)
+    g[len(goal) :] = -0.4
+    r, t = shape_align_in_plane(
+        jnp.asarray(pts), jnp.asarray(g), sigma=0.01, src_mask=jnp.asarray(seen), dst_mask=gm
+    )
+    got = float(np.arctan2(r[1, 0], r[0, 0]))
+    assert abs(np.rad2deg(got - angle)) < 0.2
+    moved = base @ np.asarray(r).T + np.asarray(t)
+    assert np.abs(moved - goal).max() < 0.002
+    # All real points (the hidden layer too): the flap pulls the centroid, the fit is worse.
+    r2, t2 = shape_align_in_plane(
+        jnp.asarray(pts), jnp.asarray(g), sigma=0.01, src_mask=jnp.asarray(mask), dst_mask=gm
+    )
+    assert np.abs(base @ np.asarray(r2).T + np.asarray(t2) - goal).max() > 0.004
+
+
+def test_best_turned_fit_keeps_the_turn_that_explains_the_goal():
+    """`best_turned_fit` tries the fit composed with turns of the observation about its
+    centroid: on an L-shaped cloth (no quarter-turn symmetry) with a fit a quarter turn off,
+    the turned fit that undoes it explains the goal exactly and is kept; with one turn the fit
+    is returned unchanged."""
+    from ffan_jax.geometry import rotation_z
+    from ffan_jax.policy import PolicyConfig
+    from ffan_jax.policy.camera import best_turned_fit
+
+    xs = np.linspace(-0.1, 0.1, 11, dtype=np.float32)
+    sheet = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    sheet = sheet[(sheet[:, 0] < 0.0) | (sheet[:, 1] < 0.0)] + [0.03, -0.02]
+    pts = np.concatenate([sheet, np.zeros((len(sheet), 1), np.float32)], 1)
+    o, om = pad_cloud(pts, len(pts) + 5)
+    g, gm = pad_cloud(pts[::-1], len(pts) + 9)  # the goal is the cloth as it lies
+
+    def still(obs, goal):  # a FlowNet that predicts no motion
+        return jnp.zeros_like(obs)
+
+    c = np.zeros(3, np.float32)
+    c[:2] = pts[:, :2].mean(0)
+    rot = np.asarray(rotation_z(np.pi / 2), np.float32)  # a quarter turn off
+    trans = c - rot @ c
+    cfg = PolicyConfig(iterations=1)
+    r, t = best_turned_fit(still, jnp.asarray(o), om, jnp.asarray(g), gm, rot, trans, 4, cfg)
+    np.testing.assert_allclose(np.asarray(r), np.eye(3), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(t), 0.0, atol=1e-6)
+    r1, t1 = best_turned_fit(still, jnp.asarray(o), om, jnp.asarray(g), gm, rot, trans, 1, cfg)
+    np.testing.assert_allclose(np.asarray(r1), rot, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(t1), trans, atol=1e-6)

@@ -500,7 +500,7 @@ def test_checkpoint_policy_json_sets_defaults(tiny_ckpt, tmp_path):
         json.dump({"_why": "test", "search_points": 64, "first_pass": "search"}, f)
     assert camera_policy_settings(d) == {"search_points": 64, "first_pass": "search"}
     for bad, match in (
-        ({"shape_rounds": 2}, "unknown camera policy fields"),
+        ({"shape_static": 0.01}, "unknown camera policy fields"),
         ({"pick_average": "quarter"}, "unknown pick_average 'quarter'"),
         ([1, 2], "not a JSON object of camera policy settings"),
     ):

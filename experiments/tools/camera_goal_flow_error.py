@@ -4,7 +4,9 @@ docs/camera.md): each start and each goal state rendered and turned into a cloud
 stage was trained for: 64 px, or 128 px for a FlowNet of 4.2 mm pixels), each observed point
 labelled with its material's flow (`ffan_jax.data.camera.surface_flow`), and the flow error
 (mm, mean over the observed points) of one FlowNet pass (K = 1, the policy's second pass on an
-aligned goal) next to zero flow's.
+aligned goal) next to zero flow's. `pick_flow_error_mm` is the error at the observed point
+nearest each of the goal's first expert pick vertices (where the policy's place comes from:
+place = pick + flow), `pick_offset_mm` that point's distance from its vertex.
 
 Usage: python experiments/tools/camera_goal_flow_error.py CKPT [--goals DIR] [--set aligned]
        [--stages camera_flownet,flownet]
@@ -66,12 +68,24 @@ def main() -> None:
         one = jax.jit(lambda o, m, g, n, model=model, k=k: _flow(model, k, o, m, g, n))
         pred = np.stack([np.asarray(one(*a)) for a in zip(obs, om, goal, gm, strict=True)])
         e = np.linalg.norm(pred - flow, axis=-1)
+        pick_e, pick_d = [], []
+        for i in range(len(obs)):
+            for v in gs.pick_vertex[i, 0]:
+                if v < 0:
+                    continue
+                d = np.linalg.norm(obs[i] - gs.start[i, v], axis=-1)
+                d[~om[i]] = np.inf
+                j = int(np.argmin(d))
+                pick_e.append(e[i, j])
+                pick_d.append(d[j])
         row = {
             "stage": stage,
             "set": args.set,
             "goals": len(obs),
             "flow_error_mm": 1000.0 * float(e[om].mean()),
             "zero_flow_mm": zero,
+            "pick_flow_error_mm": 1000.0 * float(np.mean(pick_e)),
+            "pick_offset_mm": 1000.0 * float(np.mean(pick_d)),
             "observed_points_mean": float(om.sum(1).mean()),
             "image_size": cloud.image_size,
         }

@@ -24,32 +24,57 @@ import jax.numpy as jnp
 from ffan_jax.errors import InputError
 from ffan_jax.geometry import rotation_z
 
-__all__ = ["chamfer_distance", "kernel_correlation", "shape_align_in_plane"]
+__all__ = [
+    "chamfer_distance",
+    "cloud_spacing",
+    "kernel_correlation",
+    "shape_align_in_plane",
+    "top_layer",
+]
 
 
 def kernel_correlation(
-    x: jax.Array, y: jax.Array, sigma: float, weights: jax.Array | None = None
+    x: jax.Array,
+    y: jax.Array,
+    sigma: float,
+    weights: jax.Array | None = None,
+    y_mask: jax.Array | None = None,
 ) -> jax.Array:
     """sum_ij w_i exp(-|x_i - y_j|^2 / (4 sigma^2)) / (sum_i w_i M), x (N, 3), y (M, 3), and
-    weights w (N,) on x's points (default all 1)."""
+    weights w (N,) on x's points (default all 1); `y_mask` (M,), optional: y's real points (M
+    their count)."""
     d2 = jnp.sum(x * x, -1)[:, None] - 2.0 * x @ y.T + jnp.sum(y * y, -1)[None, :]
-    k = jnp.mean(jnp.exp(-jnp.maximum(d2, 0.0) / (4.0 * sigma * sigma)), axis=1)  # (N,)
+    g = jnp.exp(-jnp.maximum(d2, 0.0) / (4.0 * sigma * sigma))
+    if y_mask is None:
+        k = jnp.mean(g, axis=1)  # (N,)
+    else:
+        ym = jnp.asarray(y_mask, g.dtype)
+        k = jnp.sum(g * ym[None, :], axis=1) / jnp.maximum(jnp.sum(ym), 1.0)
     if weights is None:
         return jnp.mean(k)
     return jnp.sum(weights * k) / jnp.maximum(jnp.sum(weights), 1e-12)
 
 
 def chamfer_distance(
-    x: jax.Array, y: jax.Array, x_mask: jax.Array | None = None, y_mask: jax.Array | None = None
+    x: jax.Array,
+    y: jax.Array,
+    x_mask: jax.Array | None = None,
+    y_mask: jax.Array | None = None,
+    tolerance: float | jax.Array = 0.0,
 ) -> jax.Array:
     """The symmetric Chamfer distance of x (N, 3) and y (M, 3): the mean, over both clouds, of
     each point's distance to the other cloud's nearest point (m), half from each side. Unlike
     `kernel_correlation` it grows with how far off the unmatched parts lie, so it tells a
     predicted shape that misses part of a goal from one that covers it. In float32 it is exact
     to about 0.01 mm (the expanded |x - y|^2). `x_mask` (N,) and `y_mask` (M,), optional: the
-    real points of padded clouds (the others neither count nor are matched)."""
+    real points of padded clouds (the others neither count nor are matched). `tolerance` (m):
+    each nearest distance counts as max(d - tolerance, 0), so that two samplings of one surface
+    at spacing h (a camera cloud and a goal cloud turned off its pixel lattice) score about 0
+    with a tolerance of about h / 2, as two copies of one lattice do."""
     d2 = jnp.sum(x * x, -1)[:, None] - 2.0 * x @ y.T + jnp.sum(y * y, -1)[None, :]
     d = jnp.sqrt(jnp.maximum(d2, 0.0))
+    if not (isinstance(tolerance, (int, float)) and tolerance == 0.0):
+        d = jnp.maximum(d - tolerance, 0.0)
     if x_mask is None and y_mask is None:
         return 0.5 * (jnp.mean(jnp.min(d, axis=1)) + jnp.mean(jnp.min(d, axis=0)))
     xm = jnp.ones(x.shape[0], bool) if x_mask is None else jnp.asarray(x_mask, bool)
@@ -60,18 +85,25 @@ def chamfer_distance(
     return 0.5 * (to_y + to_x)
 
 
-def _best_angle(s0, d0, angles, sigma, weights=None):
+def _best_angle(s0, d0, angles, sigma, weights=None, d_mask=None):
     """The angle of `angles` (a uniform grid) maximising the kernel correlation, refined by a
     parabola through the best and its neighbours."""
     n = angles.shape[0]
-    scores = jax.vmap(lambda a: kernel_correlation(s0 @ rotation_z(a).T, d0, sigma, weights))(
-        angles
-    )
+    scores = jax.vmap(
+        lambda a: kernel_correlation(s0 @ rotation_z(a).T, d0, sigma, weights, d_mask)
+    )(angles)
     i = jnp.clip(jnp.argmax(scores), 1, n - 2)
     lo, mid, hi = scores[i - 1], scores[i], scores[i + 1]
     denom = lo - 2.0 * mid + hi
     shift = jnp.where(denom < 0, 0.5 * (lo - hi) / jnp.where(denom < 0, denom, -1.0), 0.0)
     return angles[i] + jnp.clip(shift, -1.0, 1.0) * (angles[1] - angles[0])
+
+
+def _masked_mean(x: jax.Array, mask: jax.Array | None) -> jax.Array:
+    if mask is None:
+        return x.mean(0)
+    m = jnp.asarray(mask, x.dtype)
+    return jnp.sum(x * m[:, None], 0) / jnp.maximum(jnp.sum(m), 1.0)
 
 
 def shape_align_in_plane(
@@ -81,21 +113,48 @@ def shape_align_in_plane(
     steps: int = 17,
     sigma: float = 0.01,
     weights: jax.Array | None = None,
+    src_mask: jax.Array | None = None,
+    dst_mask: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """(R (3, 3), t (3,)) with dst ~ R src + t, R a rotation about z by at most `max_deg`:
     src's centroid goes onto dst's, and the angle maximises `kernel_correlation`, first over
     `steps` angles in [-max_deg, max_deg], then over 9 angles within one coarse step of the best
     (each refined by a parabola). src (N, 3) and dst (M, 3) need not correspond point by point.
-    `weights` (N,) weigh src's points in the correlation only (the centroids stay unweighted)."""
+    `weights` (N,) weigh src's points in the correlation only (the centroids stay unweighted).
+    `src_mask` (N,) and `dst_mask` (M,), optional: the real points of padded clouds (the others
+    count in neither the centroids nor the correlation)."""
     if steps < 3 or max_deg <= 0.0 or sigma <= 0.0:
         raise InputError(
             f"need steps >= 3, max_deg > 0 and sigma > 0, got {steps}, {max_deg}, {sigma}"
         )
-    cs, cd = src.mean(0), dst.mean(0)
+    cs, cd = _masked_mean(src, src_mask), _masked_mean(dst, dst_mask)
     s0, d0 = src - cs, dst - cd
+    if src_mask is not None:
+        sm = jnp.asarray(src_mask, src.dtype)
+        weights = sm if weights is None else weights * sm
     coarse = jnp.deg2rad(jnp.linspace(-max_deg, max_deg, steps)).astype(src.dtype)
-    a0 = _best_angle(s0, d0, coarse, sigma, weights)
+    a0 = _best_angle(s0, d0, coarse, sigma, weights, dst_mask)
     fine = a0 + jnp.linspace(-1.0, 1.0, 9).astype(src.dtype) * (coarse[1] - coarse[0])
-    angle = _best_angle(s0, d0, fine, sigma, weights)
+    angle = _best_angle(s0, d0, fine, sigma, weights, dst_mask)
     rot = rotation_z(angle).astype(src.dtype)
     return rot, cd - rot @ cs
+
+
+def cloud_spacing(points: jax.Array, mask: jax.Array) -> jax.Array:
+    """The median, over a padded cloud's real points, of each one's distance to its nearest
+    other real point (m): the cloud's sampling spacing."""
+    d2 = jnp.sum((points[:, None] - points[None]) ** 2, -1)
+    ok = mask[None, :] & mask[:, None] & ~jnp.eye(points.shape[0], dtype=bool)
+    nearest = jnp.sqrt(jnp.min(jnp.where(ok, d2, jnp.inf), axis=1))
+    return jnp.nanmedian(jnp.where(mask, nearest, jnp.nan))
+
+
+def top_layer(points: jax.Array, mask: jax.Array, radius: float, height: float) -> jax.Array:
+    """(N,) bool: the real points of a cloud (N, 3) that a camera straight above would see,
+    those with no other real point within `radius` of them in the plane lying more than
+    `height` above them. A predicted shape obs + flow holds the cloth's hidden layers too; a
+    camera goal shows only its top one."""
+    d2 = jnp.sum((points[:, None, :2] - points[None, :, :2]) ** 2, -1)
+    above = (points[None, :, 2] - points[:, None, 2]) > height
+    covered = jnp.any((d2 < radius * radius) & above & mask[None, :], axis=1)
+    return mask & ~covered

@@ -93,6 +93,8 @@ def _policy(args) -> None:
             "first_pass": args.first_pass,
             "search_place": args.search_place,
             "search_points": args.search_points,
+            "shape_rounds": args.shape_rounds,
+            "fit_turns": args.fit_turns,
         }
         overrides = {k: v for k, v in given.items() if v is not None}
         row = bench_camera_policy(ckpt=args.ckpt, repeats=args.repeats, overrides=overrides)
@@ -202,6 +204,12 @@ def add(sub) -> None:
         help="--input camera, --first-pass search: points per cloud of the whole first pass "
         "(the search's candidates, refinements and identity check; default: the checkpoint's "
         "camera_policy.json, or all)",
+    )
+    p.add_argument(
+        "--fit-turns",
+        type=int,
+        default=None,
+        help="--input camera: turned fits tried (default: the checkpoint's camera_policy.json)",
     )
 
     p = bench("scaling", _scaling, "data-parallel training and evaluation by device count")

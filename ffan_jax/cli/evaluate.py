@@ -7,7 +7,8 @@ import sys
 from ffan_jax.cli.common import FLOW_AVERAGES, SEARCH_SCORES, add_alignment_args
 
 # `ffan eval` flags that are `PolicyConfig` fields of the same name, and the camera policy's
-# `search_points` (None: the checkpoint's policy.json or camera_policy.json, or the default);
+# `search_points` and `fit_turns` (None: the checkpoint's policy.json or camera_policy.json,
+# or the default);
 # on/off flags become booleans.
 POLICY_FLAGS = (
     "iterations",
@@ -25,6 +26,7 @@ POLICY_FLAGS = (
     "pick_average",
     "pick_combine",
     "search_points",
+    "fit_turns",
 )
 
 
@@ -152,6 +154,14 @@ def add(sub) -> None:
         help="--input camera, --first-pass search: points per cloud of the whole first pass "
         "(the search's candidates, refinements and identity check; default: the checkpoint's "
         "camera_policy.json, or all)",
+    )
+    e.add_argument(
+        "--fit-turns",
+        type=int,
+        default=None,
+        help="--input camera: also try the fit composed with this many turns of the observation "
+        "about its centroid, keeping the one the FlowNet explains best (default: the "
+        "checkpoint's camera_policy.json, or 1: off)",
     )
     e.add_argument(
         "--shape-static",

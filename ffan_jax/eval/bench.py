@@ -180,6 +180,8 @@ def bench_camera_policy(
                     "search_angles",
                     "search_place",
                     "search_points",
+                    "shape_rounds",
+                    "fit_turns",
                 )
             },
         }

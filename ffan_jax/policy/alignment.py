@@ -303,15 +303,23 @@ def alignment_shift(goal, goal_aligned):
 
 
 def identity_check(
-    flow_fn, obs, goal, goal_aligned, flow, iterations: int, obs_mask=None, goal_mask=None
+    flow_fn,
+    obs,
+    goal,
+    goal_aligned,
+    flow,
+    iterations: int,
+    obs_mask=None,
+    goal_mask=None,
+    tolerance=0.0,
 ):
     """`PolicyConfig.keep_identity`'s test: is the goal as given explained at least as well as
     the goal aligned by the fit? `flow` is the flow to `goal_aligned`. Returns (keep, the flow
     to the goal as given): keep () bool when the Chamfer distance of the predicted shape
     obs + flow to its goal is no larger for the goal as given. The masks, optional, name the
-    real points of padded clouds."""
+    real points of padded clouds; `tolerance` is `chamfer_distance`'s."""
     flow_id = iterative_flow(flow_fn, obs, goal, iterations)
-    keep = chamfer_distance(obs + flow_id, goal, obs_mask, goal_mask) <= chamfer_distance(
-        obs + flow, goal_aligned, obs_mask, goal_mask
-    )
+    keep = chamfer_distance(
+        obs + flow_id, goal, obs_mask, goal_mask, tolerance
+    ) <= chamfer_distance(obs + flow, goal_aligned, obs_mask, goal_mask, tolerance)
     return keep, flow_id

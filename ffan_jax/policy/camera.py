@@ -11,18 +11,23 @@ policy(params, obs, obs_mask, goal, goal_mask, key) -> `Action`, pure and jit-sa
    mesh policy's `rotation_search` on the clouds (masked) with its `search_refine`
    re-estimates, both on `search_points` points of each cloud drawn at random (all: None) to
    keep the call short (a FlowNet trained on thinned clouds, `camera.min_points`, is made for
-   it). Either gives T with goal ~ T obs, and the goal cloud is moved by T^-1 onto the
-   observation;
+   it). Either gives T with goal ~ T obs; `cfg.shape_rounds` then refine it as the mesh
+   policy's do (`shape_rounds`: the predicted shape's top layer registered to the aligned goal
+   cloud, by the main FlowNet on all points), `fit_turns` try T composed with turns of the
+   observation about its centroid and keep the one the main FlowNet explains best
+   (`best_turned_fit`), and the goal cloud is moved by T^-1 onto the observation;
 3. iterative flow again, to the aligned goal;
 4. PickNet1 and PickNet2 on the observed cloud's graph (padded points never win), picks are
    observed points, and place = pick + flow.
 
 With `cfg.keep_identity` the goal as given is kept when it explains the predicted shape at least
 as well as the aligned goal (the mesh policy's identity check, on the real points of the first
-pass's clouds, by the first pass's FlowNet when they are subsampled). The
+pass's clouds, by the first pass's FlowNet when they are subsampled), each distance within half
+the goal cloud's spacing counting as none (`_tolerance`). The
 second pass and the picks may be averaged over the scene's maps (`flow_average`,
-`pick_average`, `pick_combine`) as in the mesh policy. Shape rounds, turns and the identity
-tolerance are mesh-only: `cfg` must leave them at their defaults.
+`pick_average`, `pick_combine`) as in the mesh policy. The shape rounds' static weighting and
+guard, turns and the identity tolerance are mesh-only: `cfg` must leave them at their
+defaults.
 """
 
 from __future__ import annotations
@@ -34,8 +39,9 @@ import jax.numpy as jnp
 from flax import nnx
 
 from ffan_jax.align.ransac import ransac_align
+from ffan_jax.align.shape import chamfer_distance, cloud_spacing, shape_align_in_plane, top_layer
 from ffan_jax.errors import InputError
-from ffan_jax.geometry import check_clouds
+from ffan_jax.geometry import check_clouds, rotation_z
 from ffan_jax.models.graphs import batch_neighbour_graph
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.policy import Action, make_action
@@ -48,10 +54,11 @@ from ffan_jax.policy.alignment import (
 from ffan_jax.policy.config import FLOW_AVERAGES, PolicyConfig
 from ffan_jax.policy.maps import flow_averaged, map_averaged, map_best_picks
 
-__all__ = ["make_camera_policy"]
+__all__ = ["best_turned_fit", "make_camera_policy", "shape_rounds"]
 
 _MESH_ONLY = (
-    "shape_rounds",
+    "shape_static",
+    "shape_guard",
     "turns",
     "identity_tolerance",
 )
@@ -70,11 +77,14 @@ def make_camera_policy(
     cfg: PolicyConfig = PolicyConfig(),
     k: int = 8,
     search_points: int | None = None,
+    fit_turns: int = 1,
 ) -> Callable:
     """graphdefs: {"flownet", "picknet"} NNX graph definitions, and optionally
     "align_flownet", the first pass's FlowNet (the search's candidates and refinements; params
     then has it too); k: neighbours per point; search_points: the points per cloud of
-    `first_pass="search"`'s candidates, refinements and identity check (None: all)."""
+    `first_pass="search"`'s candidates, refinements and identity check (None: all);
+    fit_turns: > 1, the fit is also tried composed with that many evenly spaced turns of the
+    observation about its centroid, the best kept (`best_turned_fit`)."""
     default = PolicyConfig()
     changed = [f for f in _MESH_ONLY if getattr(cfg, f) != getattr(default, f)]
     if changed:
@@ -86,6 +96,8 @@ def make_camera_policy(
         )
     if search_points is not None and search_points <= k:
         raise InputError(f"search_points must exceed k = {k}, got {search_points}")
+    if fit_turns < 1:
+        raise InputError(f"fit_turns must be >= 1, got {fit_turns}")
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
     agd = graphdefs.get("align_flownet")
 
@@ -151,6 +163,10 @@ def make_camera_policy(
             rot, trans, inl = res.rotation, res.translation, res.score
         else:
             rot, trans, inl = jnp.eye(3), jnp.zeros(3), n
+        if cfg.align and cfg.shape_rounds:
+            rot, trans = shape_rounds(full, obs, om, goal, gm, rot, trans, cfg)
+        if cfg.align and fit_turns > 1:
+            rot, trans = best_turned_fit(full, obs, om, goal, gm, rot, trans, fit_turns, cfg)
         goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         if cfg.align and cfg.keep_identity:
             # The mesh policy's identity check (one pass to each goal, on the real points of the
@@ -158,7 +174,9 @@ def make_camera_policy(
             # FlowNet).
             sg_aligned = (sg - trans) @ rot
             f_al = iterative_flow(check, so, sg_aligned, cfg.iterations)
-            keep, _ = identity_check(check, so, sg, sg_aligned, f_al, cfg.iterations, som, sgm)
+            keep, _ = identity_check(
+                check, so, sg, sg_aligned, f_al, cfg.iterations, som, sgm, _tolerance(sg, sgm)
+            )
             goal_aligned = jnp.where(keep, goal, goal_aligned)
             rot = jnp.where(keep, jnp.eye(3), rot)
             trans = jnp.where(keep, jnp.zeros(3), trans)
@@ -177,6 +195,73 @@ def make_camera_policy(
         return _act(picknets, go, omf, obs, om, flow, cfg, rot, trans, inl)
 
     return policy
+
+
+# m: a predicted point counts as hidden under a layer this much higher (a layer of the cloth
+# lies about two contact radii, 4 mm, above the one below it).
+_LAYER_HEIGHT = 0.003
+
+
+def shape_rounds(flow_fn, obs, obs_mask, goal, goal_mask, rot, trans, cfg: PolicyConfig):
+    """The mesh policy's shape rounds on clouds: `cfg.shape_rounds` times, the flow to the goal
+    aligned so far by (rot, trans) (goal ~ rot obs + trans), then the predicted shape obs + flow
+    registered in the plane to that aligned goal (`shape_align_in_plane` over both clouds' real
+    points, `cfg.shape_max_deg` and `cfg.shape_sigma`), and its turn composed into the fit,
+    about the aligned goal's centroid (the translation stays the first pass's). A camera goal
+    shows only its top layer, so only the predicted shape's top layer takes part (`top_layer`,
+    within `cfg.shape_sigma` in the plane): with its hidden layers the predicted shape's centroid
+    would not be the goal cloud's. Returns (rot, trans)."""
+    for _ in range(cfg.shape_rounds):
+        aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
+        pred = obs + iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+        seen = top_layer(pred, obs_mask, cfg.shape_sigma, _LAYER_HEIGHT)
+        r_r, _ = shape_align_in_plane(
+            pred,
+            aligned,
+            max_deg=cfg.shape_max_deg,
+            sigma=cfg.shape_sigma,
+            src_mask=seen,
+            dst_mask=goal_mask,
+        )
+        # The turn alone, about the aligned goal's centroid ca (aligned <- r_r^T (aligned - ca)
+        # + ca): the shapes' centroids would move the goal onto the predicted shape, which a
+        # FlowNet that under-folds pulls towards the middle of the cloth, round after round.
+        ca = jnp.zeros(3).at[:2].set(masked_stats(aligned[:, :2], goal_mask)[0])
+        rot, trans = rot @ r_r, trans + rot @ (ca - r_r @ ca)
+    return rot, trans
+
+
+def _tolerance(goal, goal_mask):
+    """The Chamfer tolerance of the camera policy's comparisons: half the goal cloud's spacing.
+    A goal cloud turned off the camera's pixel lattice lies up to half a spacing from a
+    predicted shape on it even where the shape is right; without the tolerance the goal as
+    given, on the lattice, would win every comparison (docs/camera.md, "Shape rounds and turned
+    fits")."""
+    return 0.5 * cloud_spacing(goal, goal_mask)
+
+
+def best_turned_fit(flow_fn, obs, obs_mask, goal, goal_mask, rot, trans, turns: int, cfg):
+    """Of the fit (rot, trans) (goal ~ rot obs + trans) and the fits composed with the
+    observation turned about its centroid c by each of `turns` evenly spaced angles (goal ~ rot
+    (Q (obs - c) + c) + trans), the one whose predicted shape obs + flow lies closest to its
+    aligned goal (Chamfer, the main FlowNet's flow: one pass each). A flat
+    square cloth looks the same after a quarter turn, so every such fit folds it as well, but
+    the FlowNet, which reads absolute positions, is not equivariant and explains a goal best in
+    some orientations (docs/camera.md, "Shape rounds and turned fits"); on a cloth with no such
+    symmetry the turned fits explain the goal worse and are not kept. Returns (rot, trans)."""
+    c = jnp.zeros(3).at[:2].set(masked_stats(obs[:, :2], obs_mask)[0])
+
+    def one(angle):
+        q = rotation_z(angle).astype(obs.dtype)
+        r, t = rot @ q, trans + rot @ (c - q @ c)
+        aligned = (goal - t) @ r
+        f = iterative_flow(flow_fn, obs, aligned, cfg.iterations)
+        return chamfer_distance(obs + f, aligned, obs_mask, goal_mask), r, t
+
+    angles = 2.0 * jnp.pi * jnp.arange(turns) / turns
+    score, rots, ts = jax.lax.map(one, angles)
+    best = jnp.argmin(score)
+    return rots[best], ts[best]
 
 
 def _act(picknets, go, omf, obs, om, flow, cfg: PolicyConfig, rot, trans, inl) -> Action:

@@ -87,7 +87,9 @@ class PolicyConfig:
     # After either first pass (estimated correspondence only), `shape_rounds` times: the flow
     # to the goal aligned so far, then `shape_align_in_plane` of the predicted shape obs + flow
     # to that aligned goal (a residual of at most `shape_max_deg`, kernel width `shape_sigma`
-    # m), composed into the alignment. 0 = the paper's RANSAC alone.
+    # m), composed into the alignment. 0 = the paper's RANSAC alone. The camera policy's rounds
+    # register the predicted shape's top layer and compose only the turn
+    # (`ffan_jax.policy.camera.shape_rounds`).
     shape_rounds: int = 0
     shape_max_deg: float = 8.0
     shape_sigma: float = 0.01

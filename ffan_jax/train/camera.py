@@ -7,7 +7,9 @@ observation and goal states seen from above (`CameraSamples.sampler`: "pixels",
 the visible cloth; or "surface", `surface_samples`, `n_obs` and `n_goal` points at random on the
 top surface), each cloud in its own random order and on its own k-nearest-neighbour graph
 (`ffan_jax.models.graphs`), and the label each observed point's exact flow. The loss is the
-mean end-point error over the observed points.
+mean end-point error over the observed points, each weighted by 1 + `flow_weight` x its flow
+over the sample's largest (`flow_weights`; 0, plain mean, by default). Validation also gives
+the error at each sample's point of largest flow (`top_flow_error_mm`), where a fold's pick is.
 
 The `camera_flownet` stage (registered in `ffan_jax.checkpoints.STAGES` and here in
 `ffan_jax.train.stages.STEPS`) trains FFAN's FlowNet so, usually from the mesh-trained
@@ -49,8 +51,11 @@ __all__ = [
     "camera_clouds",
     "camera_flow_error",
     "camera_samples_config",
+    "flow_weights",
     "make_camera_flownet_step",
+    "point_errors",
     "thin_mask",
+    "top_flow_error",
 ]
 
 SAMPLERS = ("surface", "pixels")
@@ -147,17 +152,41 @@ def _predict(model, b: dict, k: int):
     return model(go, b["obs"], b["goal"], om, gg, gm)
 
 
+def point_errors(model, b: dict, k: int) -> jax.Array:
+    """End-point error (B, N), m, of each point of a camera batch (0 where padded)."""
+    d = _predict(model, b, k) - b["flow"]
+    # sqrt(|d|^2 + eps): a padded point's d is 0, where the norm's gradient is NaN.
+    return jnp.sqrt(jnp.sum(d * d, -1) + 1e-12) * b["obs_mask"]
+
+
 def camera_flow_error(model, b: dict, k: int, sample_mask=None) -> jax.Array:
     """Mean end-point error (mm) over the observed points of a camera batch (of the samples
     where `sample_mask` (B,) is 1, when given)."""
-    d = _predict(model, b, k) - b["flow"]
-    # sqrt(|d|^2 + eps): a padded point's d is 0, where the norm's gradient is NaN.
-    return _point_mean(jnp.sqrt(jnp.sum(d * d, -1) + 1e-12), b, sample_mask)
+    return _point_mean(point_errors(model, b, k), b, sample_mask)
 
 
-def _point_mean(x, b: dict, sample_mask=None) -> jax.Array:
-    """1000 x the mean of x (B, N) over the real observed points (of the real samples)."""
+def flow_weights(b: dict, flow_weight: float) -> jax.Array:
+    """Loss weights (B, N): 1 + flow_weight x |flow| / the sample's largest |flow|, so the
+    point that moves most (a fold's pick, where the policy's place comes from) counts
+    1 + flow_weight times a still one."""
+    mag = jnp.linalg.norm(b["flow"], axis=-1) * b["obs_mask"]
+    return 1.0 + flow_weight * mag / jnp.maximum(jnp.max(mag, -1, keepdims=True), 1e-6)
+
+
+def top_flow_error(e: jax.Array, b: dict, sample_mask=None) -> jax.Array:
+    """Mean (mm) over samples of e (B, N) at each sample's observed point of largest flow."""
+    mag = jnp.where(b["obs_mask"], jnp.linalg.norm(b["flow"], axis=-1), -1.0)
+    at = jnp.take_along_axis(e, jnp.argmax(mag, -1)[:, None], -1)[:, 0]
+    sm = jnp.ones_like(at) if sample_mask is None else sample_mask
+    return 1000.0 * jnp.sum(at * sm) / jnp.maximum(jnp.sum(sm), 1.0)
+
+
+def _point_mean(x, b: dict, sample_mask=None, weight=None) -> jax.Array:
+    """1000 x the mean of x (B, N) over the real observed points (of the real samples),
+    weighted by `weight` (B, N) when given."""
     m = b["obs_mask"].astype(jnp.float32)
+    if weight is not None:
+        m = m * weight
     if sample_mask is not None:
         m = m * sample_mask[:, None]
     return 1000.0 * jnp.sum(x * m) / jnp.maximum(jnp.sum(m), 1.0)
@@ -203,6 +232,9 @@ def _check_camera_stage(scfg: dict) -> None:
         raise InputError(
             "a camera FlowNet stage draws its folds in the step: it needs a procedural section"
         )
+    w = scfg.get("flow_weight", 0.0)
+    if not (isinstance(w, (int, float)) and w >= 0.0):
+        raise InputError(f"flow_weight must be a number >= 0, got {w!r}")
     camera_samples_config(scfg, 25)
 
 
@@ -212,6 +244,7 @@ def _camera_flownet_steps(ctx: StageContext):
     flat, gd = ctx.flat, ctx.graphdef
 
     aug = scfg.get("augment", {"rotate": False})
+    weight = float(scfg.get("flow_weight", 0.0))
 
     def loss_fn(params, graph, batch, keys):
         del graph  # each cloud gets its own neighbour graph
@@ -220,8 +253,13 @@ def _camera_flownet_steps(ctx: StageContext):
         # so both its cloud and the observed points' flows follow it.
         goal, _ = augment_goals(batch, keys, ctx.grid, aug)
         b = camera_clouds(keys, batch["obs"], goal, cam)
-        err = camera_flow_error(nnx.merge(gd, params), b, cam.k)
-        return err / 1000.0, {"loss": err / 1000.0, "flow_error_mm": err}
+        e = point_errors(nnx.merge(gd, params), b, cam.k)
+        err = _point_mean(e, b)
+        # `flow_weight`: the points that move most weigh more (the mean error is still shown).
+        loss = err / 1000.0
+        if weight:
+            loss = _point_mean(e, b, weight=flow_weights(b, weight)) / 1000.0
+        return loss, {"loss": loss, "flow_error_mm": err}
 
     step = make_sgd_step(data_parallel_grads(loss_fn, ctx.mesh), ctx.tx)
 
@@ -233,9 +271,13 @@ def _camera_flownet_steps(ctx: StageContext):
         b = camera_clouds(keys, batch["obs"], batch["goal"], dataclasses.replace(cam, min_points=0))
         sm = batch["mask"].astype(jnp.float32)
         model = nnx.merge(gd, params)
-        err = camera_flow_error(model, b, cam.k, sm)
+        e = point_errors(model, b, cam.k)
+        err = _point_mean(e, b, sm)
         zero = _point_mean(jnp.linalg.norm(b["flow"], axis=-1), b, sm)
         out = {"loss": err / 1000.0, "flow_error_mm": err, "zero_flow_mm": zero}
+        # At each sample's point of largest flow (where a fold's pick is), next to zero flow's.
+        out["top_flow_error_mm"] = top_flow_error(e, b, sm)
+        out["top_zero_flow_mm"] = top_flow_error(jnp.linalg.norm(b["flow"], axis=-1), b, sm)
         if cam.min_points:  # also on clouds of exactly min_points points each (where they have)
             n = cam.min_points
 
