@@ -338,7 +338,7 @@ def _load_ffan(ckpt_dir: str, method: str, **overrides):
     flownet, fcfg, picknets, pcfg = load_flow_and_picks(ckpt_dir, "picknet")
     # A checkpoint may carry the policy settings validated for it (e.g. K, chosen on the
     # validation flow error as the paper does); explicit overrides win.
-    for name in ("search_points", "fit_turns"):
+    for name in CAMERA_ONLY_FIELDS:
         if name in overrides:
             raise InputError(f"{name} is the camera policy's setting (--input camera)")
     overrides = {**bundled_policy(ckpt_dir), **overrides}
@@ -371,9 +371,11 @@ def _load_ffan(ckpt_dir: str, method: str, **overrides):
     return policy, params, info
 
 
+# `make_camera_policy`'s own settings, which the mesh policy refuses.
+CAMERA_ONLY_FIELDS = ("search_points", "fit_turns", "pick_reach")
+
 # The camera policy's settings a bundle may carry in CKPT/camera_policy.json: the
-# `PolicyConfig` fields the camera policy has, `search_points` and `fit_turns`
-# (`make_camera_policy`).
+# `PolicyConfig` fields the camera policy has and `CAMERA_ONLY_FIELDS`.
 CAMERA_POLICY_FIELDS = (
     BUNDLED_POLICY_FIELDS
     - {
@@ -384,7 +386,7 @@ CAMERA_POLICY_FIELDS = (
         "identity_tolerance",
         "turns",
     }
-) | {"search_points", "fit_turns"}
+) | set(CAMERA_ONLY_FIELDS)
 
 
 def camera_policy_settings(ckpt_dir: str) -> dict:
@@ -426,6 +428,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
         settings.update(align=False, flow="gt")
     search_points = settings.pop("search_points", None)
     fit_turns = int(settings.pop("fit_turns", 1))
+    pick_reach = float(settings.pop("pick_reach", 0.0))
     cfg = PolicyConfig(
         gaussian_sigma=pcfg[pick_stage]["gaussian_sigma"],
         ransac=settings.pop("ransac", RansacConfig(in_plane=True)),
@@ -441,7 +444,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     if os.path.isdir(align_dir):  # the first pass's FlowNet, trained on near-aligned goals
         align_net, _ = load_trained(align_dir, "camera_align_flownet")
         graphdefs["align_flownet"], params["align_flownet"] = nnx.split(align_net)
-    policy = make_camera_policy(graphdefs, cfg, k, search_points, fit_turns)
+    policy = make_camera_policy(graphdefs, cfg, k, search_points, fit_turns, pick_reach)
     info = {
         "ckpt": ckpt_dir,
         "method": method,
@@ -454,6 +457,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
             **dataclasses.asdict(cfg),
             "search_points": search_points,
             "fit_turns": fit_turns,
+            "pick_reach": pick_reach,
             "k": k,
         },
         "flow_stage": flow_stage,

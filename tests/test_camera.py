@@ -1,6 +1,8 @@
 """Camera input (issue 17, its foundations): a depth image to the cloth's cloud, graphs over
 clouds with no mesh, and training labels carried on the mesh's surface."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -77,6 +79,43 @@ def test_bad_depth_images_are_refused_naming_what_is_wrong(sim):
         rng=np.random.default_rng(0),
     )
     assert len(noisy) < len(pts) and np.isfinite(noisy).all()
+
+
+def test_a_cloth_running_out_of_view_is_seen_at_the_image_border(sim):
+    """`border_pixels` counts the cloth pixels on a depth image's outermost rows and columns:
+    none for the flat cloth in the middle of the table, some when it is moved 20 cm aside (its
+    far side out of the camera's 27 cm half-width), and the closed loop's `CameraViews`
+    records them for every state it renders."""
+    from ffan_jax.eval.closed_loop import CameraViews
+    from ffan_jax.sim.observe import border_pixels
+
+    sim.reset()
+    flat = sim.positions()
+    cam = sim.camera(64)
+    assert border_pixels(sim.render_depth(64), cam, surface_offset=sim.cfg.radius) == 0
+    aside = flat + [0.2, 0.0, 0.0]
+    sim.reset(aside)
+    depth = sim.render_depth(64)
+    cut = border_pixels(depth, cam, surface_offset=sim.cfg.radius)
+    assert 5 <= cut <= 64  # part of one column of the image
+    nan = depth.copy()
+    nan[0, 0] = np.nan
+    assert border_pixels(nan, cam, surface_offset=sim.cfg.radius) == cut
+    views = CameraViews(sim.cfg, CloudConfig())
+    views.clouds(np.stack([flat, aside]).astype(np.float32))
+    assert views.border == [0, cut]
+    # A camera higher than the renderer's default far plane (0.87 m) still sees the table as
+    # table: the cloth moved aside is in its view, and its cloud lies on the cloth.
+    high = ClothSim(dataclasses.replace(sim.cfg, camera_height=1.1))
+    try:
+        high.reset(aside)
+        far = high.render_depth(108)
+        assert border_pixels(far, high.camera(108), surface_offset=high.cfg.radius) == 0
+        pts = observe(high, CloudConfig(image_size=108))
+        _, _, dist = closest_on_triangles(pts, high.positions(), grid_triangles(GRID))
+        assert len(pts) >= 100 and dist.max() < 0.002
+    finally:
+        high.close()
 
 
 def test_farthest_points_spread_over_the_cloud():
@@ -335,6 +374,11 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
         make_camera_policy(gds, search, k=6, search_points=6)
     with pytest.raises(ValueError, match="fit_turns must be >= 1"):
         make_camera_policy(gds, search, k=6, fit_turns=0)
+    with pytest.raises(ValueError, match=r"pick_reach must be in \[0, 2\]"):
+        make_camera_policy(gds, search, k=6, pick_reach=-0.5)
+    reach = jax.jit(make_camera_policy(gds, PolicyConfig(align=False), k=6, pick_reach=0.5))
+    act = reach(params, o, om, g, gm, jax.random.key(0))
+    assert np.isfinite(np.asarray(act.pick)[np.asarray(act.arms)]).all()
 
 
 def test_graph_and_camera_policy_refuse_bad_clouds():
@@ -708,3 +752,29 @@ def test_best_turned_fit_keeps_the_turn_that_explains_the_goal():
     r1, t1 = best_turned_fit(still, jnp.asarray(o), om, jnp.asarray(g), gm, rot, trans, 1, cfg)
     np.testing.assert_allclose(np.asarray(r1), rot, atol=1e-6)
     np.testing.assert_allclose(np.asarray(t1), trans, atol=1e-6)
+
+
+def test_reach_out_moves_outline_picks_to_the_cloths_edge_with_the_flow_extrapolated():
+    """A camera's points lie at its pixels' centres, inside the cloth's edge. `reach_out` at
+    0.5 moves a corner point of a padded pixel lattice out by half a pixel along each side (to
+    the corner of its pixel), a side point outwards and an inner point not at all; the flow
+    there is the affine flow field's value, to 0.01 mm."""
+    from ffan_jax.policy.camera import reach_out
+
+    pixel = 0.0084
+    xs = np.arange(10, dtype=np.float32) * pixel
+    grid = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    pts = np.concatenate([grid, np.full((100, 1), 0.002, np.float32)], 1)
+    o, om = pad_cloud(pts, 128)
+    grad = np.array([[0.3, -0.8, 0.1], [0.5, 0.2, -0.05]], np.float32)
+    flow = np.where(om[:, None], o[:, :2] @ grad + [0.01, -0.02, 0.0], 0.0).astype(np.float32)
+    moves = {}
+    for i in (0, 5, 55, 99):  # a corner, a side, an inner point, the opposite corner
+        p, f = reach_out(jnp.asarray(o[i]), jnp.asarray(o), jnp.asarray(om), jnp.asarray(flow), 0.5)
+        p, f = np.asarray(p), np.asarray(f)
+        moves[i] = p - o[i]
+        np.testing.assert_allclose(f, p[:2] @ grad + [0.01, -0.02, 0.0], atol=1e-5)
+    np.testing.assert_allclose(moves[0], [-pixel / 2, -pixel / 2, 0.0], atol=1e-6)
+    np.testing.assert_allclose(moves[99], [pixel / 2, pixel / 2, 0.0], atol=1e-6)
+    assert abs(moves[5][0]) < 1e-6 and -pixel / 2 <= moves[5][1] < -pixel / 8
+    np.testing.assert_allclose(moves[55], 0.0, atol=1e-6)

@@ -1,5 +1,6 @@
 """Closed-loop evaluation end to end with a test checkpoint, and its error paths."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -8,6 +9,7 @@ import jax
 import numpy as np
 import pytest
 
+from ffan_jax.data.goals import load_goal_set
 from ffan_jax.eval.closed_loop import evaluate
 from ffan_jax.eval.report import format_table, merge_results, write_results
 
@@ -28,7 +30,7 @@ def test_end_to_end_one_goal(tiny_ckpt, tiny_goals, tmp_path):
     assert "hard" in format_table([summary])
 
 
-def test_camera_input_runs_the_closed_loop_on_clouds(tiny_ckpt, tiny_goals):
+def test_camera_input_runs_the_closed_loop_on_clouds(tiny_ckpt, tiny_goals, tmp_path):
     """`--method ffan-camera` (issue 17): each step the observation and the goal are rendered
     by the top camera and turned into clouds; the metrics stay on the simulator's mesh."""
     res = evaluate("hard", tiny_ckpt, "ffan-camera", goals_dir=tiny_goals, workers=1, limit=2)
@@ -44,6 +46,18 @@ def test_camera_input_runs_the_closed_loop_on_clouds(tiny_ckpt, tiny_goals):
         "hard", tiny_ckpt, "ffan-camera", goals_dir=tiny_goals, workers=1, limit=1, goal_camera=cam
     )
     assert other.summary["goal_camera"] == cam and np.isfinite(other.rows[0]["aligned_mm"])
+    assert res.summary["camera_border_px"] == {"goals": {}, "observations": {}}
+    # A goal 20 cm aside runs out of the camera's view: a warning, and summary.json names it.
+    gs = load_goal_set(os.path.join(tiny_goals, "hard.npz"))
+    aside = str(tmp_path / "aside")
+    os.makedirs(aside)
+    dataclasses.replace(gs, goals=gs.goals + np.float32([0.2, 0.0, 0.0])).save(
+        os.path.join(aside, "hard.npz")
+    )
+    with pytest.warns(UserWarning, match="reaches the camera image's border in 1 goals'"):
+        cut = evaluate("hard", tiny_ckpt, "ffan-camera", goals_dir=aside, workers=1, limit=1)
+    border = cut.summary["camera_border_px"]
+    assert list(border["goals"]) == [str(gs.names[0])] and border["observations"] == {}
     with pytest.raises(ValueError, match="goal_camera is for camera input"):
         evaluate("hard", tiny_ckpt, "ffan", goals_dir=tiny_goals, limit=1, goal_camera=cam)
     with pytest.raises(ValueError, match="unknown goal_camera fields"):

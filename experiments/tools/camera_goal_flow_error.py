@@ -6,16 +6,28 @@ labelled with its material's flow (`ffan_jax.data.camera.surface_flow`), and the
 (mm, mean over the observed points) of one FlowNet pass (K = 1, the policy's second pass on an
 aligned goal) next to zero flow's. `pick_flow_error_mm` is the error at the observed point
 nearest each of the goal's first expert pick vertices (where the policy's place comes from:
-place = pick + flow), `pick_offset_mm` that point's distance from its vertex.
+place = pick + flow), `pick_offset_mm` that point's distance from its vertex, and
+`pick_flow_length_ratio_median` the predicted flow's length there over the exact flow's (in
+the plane; under 1: the FlowNet under-folds).
 
 Usage: python experiments/tools/camera_goal_flow_error.py CKPT [--goals DIR] [--set aligned]
-       [--stages camera_flownet,flownet]
+       [--stages camera_flownet,flownet] [--image-size PX] [--pick-reach R]
 
 Each stage is the bundle's directory of that name (`camera_flownet`: trained on camera clouds;
 `flownet`: the mesh FlowNet, given the clouds on 8-neighbour graphs); one JSON line each.
+`--image-size` renders both clouds with a camera of that many pixels instead of the one each
+stage was trained for (still cut to 1,000 points by farthest-point sampling).
+
+`grasp_error_mm` is what a pick at that observed point does to the cloth: the gripper takes the
+vertex nearest it at its offset (`ClothConfig.grasp_at="point"`), so that vertex lands off its
+goal position by the flow's error there; `grasped_pick_vertex_pct` is how often that vertex is
+the expert's. With `--pick-reach R` the same for the pick moved out by `policy.camera.reach_out`
+(`reach_*`, the flow extrapolated by the predicted flow's gradient) and, as a bound, by the
+exact flow's (`reach_exact_gradient_grasp_error_mm`).
 """
 
 import argparse
+import dataclasses
 import json
 import os
 
@@ -28,6 +40,7 @@ from ffan_jax.data.camera import surface_flow
 from ffan_jax.data.goals import load_goal_set
 from ffan_jax.eval.closed_loop import CameraViews
 from ffan_jax.models.graphs import batch_neighbour_graph
+from ffan_jax.policy.camera import reach_out
 from ffan_jax.sim.cloth import ClothConfig
 from ffan_jax.sim.observe import cloud_for_pixel
 
@@ -46,6 +59,8 @@ def main() -> None:
     ap.add_argument("--goals", default="datasets/goals")
     ap.add_argument("--set", default="aligned")
     ap.add_argument("--stages", default="camera_flownet,flownet")
+    ap.add_argument("--image-size", type=int, default=None, help="px, both clouds' camera")
+    ap.add_argument("--pick-reach", type=float, default=None, help="the picks moved out so")
     args = ap.parse_args()
     gs = load_goal_set(os.path.join(args.goals, f"{args.set}.npz"))
     for stage in args.stages.split(","):
@@ -56,6 +71,8 @@ def main() -> None:
         model, cfg = load_trained(stage_dir, stage)
         # The camera the stage was trained for (the mesh FlowNet: the 64 px one).
         cloud = cloud_for_pixel(float(cfg[stage].get("camera", {}).get("pixel", 0.0084)))
+        if args.image_size is not None:
+            cloud = dataclasses.replace(cloud, image_size=args.image_size)
         views = CameraViews(ClothConfig(grid=gs.grid), cloud)
         obs, om = views.clouds(gs.start.astype(np.float32))
         goal, gm = views.clouds(gs.final_goals.astype(np.float32))
@@ -68,8 +85,16 @@ def main() -> None:
         one = jax.jit(lambda o, m, g, n, model=model, k=k: _flow(model, k, o, m, g, n))
         pred = np.stack([np.asarray(one(*a)) for a in zip(obs, om, goal, gm, strict=True)])
         e = np.linalg.norm(pred - flow, axis=-1)
-        pick_e, pick_d = [], []
+        pick_e, pick_d, ratio = [], [], []
+        grasp = {"": [], "reach_": [], "reach_exact_gradient_": []}
+        hit = {"": [], "reach_": []}
         for i in range(len(obs)):
+            true_flow = gs.final_goals[i] - gs.start[i]  # each vertex's
+
+            def grasped(point, point_flow, i=i, true_flow=true_flow):
+                u = int(np.argmin(np.linalg.norm(gs.start[i] - point, axis=-1)))
+                return u, float(np.linalg.norm(point_flow - true_flow[u]))
+
             for v in gs.pick_vertex[i, 0]:
                 if v < 0:
                     continue
@@ -78,6 +103,20 @@ def main() -> None:
                 j = int(np.argmin(d))
                 pick_e.append(e[i, j])
                 pick_d.append(d[j])
+                ratio.append(np.linalg.norm(pred[i, j, :2]) / np.linalg.norm(flow[i, j, :2]))
+                u, err = grasped(obs[i, j], pred[i, j])
+                grasp[""].append(err)
+                hit[""].append(u == v)
+                if args.pick_reach is not None:
+                    for name, f in (("reach_", pred[i]), ("reach_exact_gradient_", flow[i])):
+                        p2, f2 = reach_out(
+                            *map(jnp.asarray, (obs[i, j], obs[i], om[i], f)), args.pick_reach
+                        )
+                        f2 = np.asarray(f2) + (pred[i, j] - f[j])  # the predicted flow there
+                        u2, err2 = grasped(np.asarray(p2), f2)
+                        grasp[name].append(err2)
+                        if name == "reach_":
+                            hit[name].append(u2 == v)
         row = {
             "stage": stage,
             "set": args.set,
@@ -86,8 +125,16 @@ def main() -> None:
             "zero_flow_mm": zero,
             "pick_flow_error_mm": 1000.0 * float(np.mean(pick_e)),
             "pick_offset_mm": 1000.0 * float(np.mean(pick_d)),
+            "pick_flow_length_ratio_median": float(np.median(ratio)),
+            **{f"{n}grasp_error_mm": 1000.0 * float(np.mean(x)) for n, x in grasp.items() if x},
+            **{
+                f"{n}grasped_pick_vertex_pct": 100.0 * float(np.mean(x))
+                for n, x in hit.items()
+                if x
+            },
             "observed_points_mean": float(om.sum(1).mean()),
             "image_size": cloud.image_size,
+            **({"pick_reach": args.pick_reach} if args.pick_reach is not None else {}),
         }
         print(json.dumps(row), flush=True)
 

@@ -95,6 +95,7 @@ def _policy(args) -> None:
             "search_points": args.search_points,
             "shape_rounds": args.shape_rounds,
             "fit_turns": args.fit_turns,
+            "pick_reach": args.pick_reach,
         }
         overrides = {k: v for k, v in given.items() if v is not None}
         row = bench_camera_policy(ckpt=args.ckpt, repeats=args.repeats, overrides=overrides)
@@ -210,6 +211,13 @@ def add(sub) -> None:
         type=int,
         default=None,
         help="--input camera: turned fits tried (default: the checkpoint's camera_policy.json)",
+    )
+    p.add_argument(
+        "--pick-reach",
+        type=float,
+        default=None,
+        help="--input camera: picks moved out to the cloth's edge by this (default: the "
+        "checkpoint's camera_policy.json)",
     )
 
     p = bench("scaling", _scaling, "data-parallel training and evaluation by device count")

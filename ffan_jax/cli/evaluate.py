@@ -7,9 +7,8 @@ import sys
 from ffan_jax.cli.common import FLOW_AVERAGES, SEARCH_SCORES, add_alignment_args
 
 # `ffan eval` flags that are `PolicyConfig` fields of the same name, and the camera policy's
-# `search_points` and `fit_turns` (None: the checkpoint's policy.json or camera_policy.json,
-# or the default);
-# on/off flags become booleans.
+# `search_points`, `fit_turns` and `pick_reach` (None: the checkpoint's policy.json or
+# camera_policy.json, or the default); on/off flags become booleans.
 POLICY_FLAGS = (
     "iterations",
     "first_pass",
@@ -27,6 +26,7 @@ POLICY_FLAGS = (
     "pick_combine",
     "search_points",
     "fit_turns",
+    "pick_reach",
 )
 
 
@@ -162,6 +162,14 @@ def add(sub) -> None:
         help="--input camera: also try the fit composed with this many turns of the observation "
         "about its centroid, keeping the one the FlowNet explains best (default: the "
         "checkpoint's camera_policy.json, or 1: off)",
+    )
+    e.add_argument(
+        "--pick-reach",
+        type=float,
+        default=None,
+        help="--input camera: move each pick on the cloud's outline out towards the cloth's edge "
+        "by this times its offset from its neighbours' centroid, the place by the flow "
+        "extrapolated there (0-2; default: the checkpoint's camera_policy.json, or 0: off)",
     )
     e.add_argument(
         "--shape-static",

@@ -182,6 +182,7 @@ def bench_camera_policy(
                     "search_points",
                     "shape_rounds",
                     "fit_turns",
+                    "pick_reach",
                 )
             },
         }

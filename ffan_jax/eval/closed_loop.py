@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+import warnings
 from collections.abc import Callable
 
 import jax
@@ -32,7 +33,7 @@ from ffan_jax.eval.metrics import aligned_distance, particle_distance
 from ffan_jax.eval.report import EvalResult, row_stats
 from ffan_jax.sim.cloth import ClothConfig, SimulationDiverged
 from ffan_jax.sim.folds import flat_cloth_edges
-from ffan_jax.sim.observe import CloudConfig, observe, pad_cloud
+from ffan_jax.sim.observe import CloudConfig, border_pixels, depth_to_cloud, pad_cloud
 from ffan_jax.sim.pool import SimPool, worker_sim
 
 __all__ = ["evaluate"]
@@ -67,19 +68,26 @@ def _sim_step(task):
 
 class CameraViews:
     """Mesh states seen by the top camera: padded clouds and masks (`ffan_jax.sim.observe`),
-    rendered on a simulator of this process."""
+    rendered on a simulator of this process. `border` holds, for the states of the last
+    `clouds` call, how many of each depth image's outermost pixels saw the cloth
+    (`border_pixels`: > 0, the cloth may run out of view)."""
 
     def __init__(self, cloth: ClothConfig, cfg: CloudConfig):
         from ffan_jax.sim.cloth import ClothSim
 
         self.sim, self.cfg = ClothSim(cloth), cfg
+        self.border: list[int] = []
 
     def clouds(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(G, N, 3) mesh states -> (G, max_points, 3) clouds, (G, max_points) masks."""
-        out = []
+        out, self.border = [], []
+        camera, inflation = self.sim.camera(self.cfg.image_size), self.sim.cfg.radius
         for x in states:
             self.sim.reset(x)
-            out.append(pad_cloud(observe(self.sim, self.cfg), self.cfg.max_points))
+            depth = self.sim.render_depth(self.cfg.image_size)
+            self.border.append(border_pixels(depth, camera, self.cfg, surface_offset=inflation))
+            cloud = depth_to_cloud(depth, camera, self.cfg, surface_offset=inflation)
+            out.append(pad_cloud(cloud, self.cfg.max_points))
         return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
 
     def exact_goals(self, states: np.ndarray, goals: np.ndarray, grid: int):
@@ -188,6 +196,9 @@ def evaluate(
     log = [[] for _ in range(g_count)]
     policy_seconds = 0.0
     sim_seconds = 0.0
+    # Per goal, the most cloth pixels on a camera image's border (goal, observation): > 0, the
+    # policy saw a cloud that may run out of view.
+    border = np.zeros((g_count, 2), np.int64)
     key = jax.random.key(seed)
     with SimPool(workers, cloth) as pool:
         for s in range(int(gs.num_steps[:g_count].max())):
@@ -197,7 +208,11 @@ def evaluate(
             if camera and exact:
                 obs, goal = views.exact_goals(obs, goal, gs.grid)
             elif camera:
-                obs, goal = views.clouds(obs), goal_views.clouds(goal)
+                obs = views.clouds(obs)
+                obs_border = views.border  # before the goal's views (often the same object)
+                goal = goal_views.clouds(goal)
+                seen = np.stack([goal_views.border, obs_border], 1)
+                border[live] = np.maximum(border[live], seen)
             # A goal's key is the one it gets in an unsharded run: shards give the same result.
             full_live = np.flatnonzero(all_steps > s)
             keys = jax.random.split(jax.random.fold_in(key, s), len(full_live))
@@ -258,6 +273,18 @@ def evaluate(
                 "reason": " | ".join(e["reason"] for e in log[g] if e["reason"]),
             }
         )
+    cut = {
+        side: {str(gs.names[g]): int(border[g, i]) for g in np.flatnonzero(border[:, i])}
+        for i, side in enumerate(("goals", "observations"))
+    }
+    if camera and (cut["goals"] or cut["observations"]):
+        warnings.warn(
+            f"{set_name}: the cloth reaches the camera image's border in {len(cut['goals'])} "
+            f"goals' and {len(cut['observations'])} observations' views (it may run out of "
+            f"view; a higher camera sees it all, e.g. ffan eval --goal-camera-height): "
+            f"summary.json's camera_border_px names them",
+            stacklevel=2,
+        )
     summary = {
         "set": set_name,
         "method": method,
@@ -267,6 +294,7 @@ def evaluate(
         "sim_seconds": sim_seconds,
         "workers": workers,
         "seed": seed,
+        **({"camera_border_px": cut} if camera else {}),
         **info,
     }
     return EvalResult(set_name, rows, summary, positions, gs)

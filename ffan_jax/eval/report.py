@@ -126,6 +126,11 @@ def merge_results(parts: list[str], out_dir: str, goals_dir: str = "datasets/goa
         "policy_seconds": sum(s["policy_seconds"] for s in summaries),
         "sim_seconds": sum(s["sim_seconds"] for s in summaries),
     }
+    if "camera_border_px" in summaries[0]:  # each shard names its own goals
+        summary["camera_border_px"] = {
+            side: {k: v for s in summaries for k, v in s["camera_border_px"][side].items()}
+            for side in ("goals", "observations")
+        }
     gs = subset(load_goal_set(os.path.join(goals_dir, f"{summary['set']}.npz")), np.sort(idx))
     res = EvalResult(summary["set"], rows, summary, np.stack([achieved[i] for i in order]), gs)
     return write_results(res, out_dir)

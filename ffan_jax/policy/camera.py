@@ -54,7 +54,7 @@ from ffan_jax.policy.alignment import (
 from ffan_jax.policy.config import FLOW_AVERAGES, PolicyConfig
 from ffan_jax.policy.maps import flow_averaged, map_averaged, map_best_picks
 
-__all__ = ["best_turned_fit", "make_camera_policy", "shape_rounds"]
+__all__ = ["best_turned_fit", "make_camera_policy", "reach_out", "shape_rounds"]
 
 _MESH_ONLY = (
     "shape_static",
@@ -78,13 +78,16 @@ def make_camera_policy(
     k: int = 8,
     search_points: int | None = None,
     fit_turns: int = 1,
+    pick_reach: float = 0.0,
 ) -> Callable:
     """graphdefs: {"flownet", "picknet"} NNX graph definitions, and optionally
     "align_flownet", the first pass's FlowNet (the search's candidates and refinements; params
     then has it too); k: neighbours per point; search_points: the points per cloud of
     `first_pass="search"`'s candidates, refinements and identity check (None: all);
     fit_turns: > 1, the fit is also tried composed with that many evenly spaced turns of the
-    observation about its centroid, the best kept (`best_turned_fit`)."""
+    observation about its centroid, the best kept (`best_turned_fit`); pick_reach: > 0, each
+    pick on the cloud's outline moves out towards the cloth's edge, its place by the flow
+    extrapolated there (`reach_out`)."""
     default = PolicyConfig()
     changed = [f for f in _MESH_ONLY if getattr(cfg, f) != getattr(default, f)]
     if changed:
@@ -98,6 +101,8 @@ def make_camera_policy(
         raise InputError(f"search_points must exceed k = {k}, got {search_points}")
     if fit_turns < 1:
         raise InputError(f"fit_turns must be >= 1, got {fit_turns}")
+    if not 0.0 <= pick_reach <= 2.0:
+        raise InputError(f"pick_reach must be in [0, 2], got {pick_reach}")
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
     agd = graphdefs.get("align_flownet")
 
@@ -136,7 +141,9 @@ def make_camera_policy(
                     f"{obs.shape}, got {goal.shape}"
                 )
             flow = jnp.where(om[:, None], goal - obs, 0.0)
-            return _act(picknets, go, omf, obs, om, flow, cfg, jnp.eye(3), jnp.zeros(3), n)
+            return _act(
+                picknets, go, omf, obs, om, flow, cfg, jnp.eye(3), jnp.zeros(3), n, pick_reach
+            )
         # The first pass's clouds: `search_points` of each cloud's points at random (on their own
         # graphs), or the full clouds on their graphs.
         sub, so, som, sg, sgm = first_full, obs, om, goal, gm
@@ -192,7 +199,7 @@ def make_camera_policy(
 
         flow = flow_averaged(second, obs, goal_aligned, maps, centre)
         flow = jnp.where(om[:, None], flow, 0.0)
-        return _act(picknets, go, omf, obs, om, flow, cfg, rot, trans, inl)
+        return _act(picknets, go, omf, obs, om, flow, cfg, rot, trans, inl, pick_reach)
 
     return policy
 
@@ -264,9 +271,10 @@ def best_turned_fit(flow_fn, obs, obs_mask, goal, goal_mask, rot, trans, turns: 
     return rots[best], ts[best]
 
 
-def _act(picknets, go, omf, obs, om, flow, cfg: PolicyConfig, rot, trans, inl) -> Action:
+def _act(picknets, go, omf, obs, om, flow, cfg: PolicyConfig, rot, trans, inl, reach) -> Action:
     """Both PickNets on the observed cloud's graph `go` (averaged over `cfg.pick_average`'s
-    maps), the picks observed points, place = pick + flow."""
+    maps), the picks observed points (moved out by `reach_out` when `reach` > 0), place = pick
+    + flow."""
     centre = masked_stats(obs[:, :2], om)[0]
 
     def logits1(o, f, _):
@@ -284,9 +292,42 @@ def _act(picknets, go, omf, obs, om, flow, cfg: PolicyConfig, rot, trans, inl) -
         v1 = jnp.argmax(mapped[0](flow))
         v2 = jnp.argmax(mapped[1](flow, obs[v1]))
     verts = jnp.stack([v1, v2]).astype(jnp.int32)
-    pick = obs[verts]
-    place = pick + flow[verts]
-    long_enough = jnp.linalg.norm(flow[verts, :2], axis=-1) >= cfg.min_action
+    pick, pick_flow = obs[verts], flow[verts]
+    if reach > 0.0:
+        pick, pick_flow = jax.vmap(lambda p: reach_out(p, obs, om, flow, reach))(pick)
+    place = pick + pick_flow
+    long_enough = jnp.linalg.norm(pick_flow[:, :2], axis=-1) >= cfg.min_action
     apart = (jnp.linalg.norm(pick[0, :2] - pick[1, :2]) >= cfg.min_pick_separation) & (v1 != v2)
     arms = long_enough & jnp.array([True, True]).at[1].set(apart)
     return make_action(pick, place, verts, arms, flow, rot, trans, inl)
+
+
+# The observed points around a pick that `reach_out` fits the flow's gradient on.
+_REACH_NEIGHBOURS = 8
+
+
+def reach_out(point, obs, obs_mask, flow, reach: float):
+    """A pick `point` (3,) of the padded cloud `obs` moved out towards the cloth's edge, and the
+    flow there: (point', flow').
+
+    A camera sees the cloth as points at its pixels' centres, so its outline lies inside the
+    cloth's edge, by up to half a pixel at a side and more at a corner, where a gripper should
+    take the cloth. The pick's nearest real points lie on one side of an outline point and all
+    round an inner one, so the pick's offset from their centroid (in the plane) points out of
+    the cloud and is about zero inside it: the pick moves by `reach` times that offset. Its flow
+    is extrapolated to the new point by the flow's gradient, fitted by least squares on those
+    neighbours (exact where the flow is affine, as over a fold's flap)."""
+    d = jnp.where(obs_mask, jnp.sum((obs[:, :2] - point[:2]) ** 2, -1), jnp.inf)
+    _, idx = jax.lax.top_k(-d, _REACH_NEIGHBOURS + 1)  # the point itself and its neighbours
+    real = jnp.isfinite(d[idx])
+    nb, nb_flow = obs[idx], flow[idx]
+    w = real.astype(point.dtype)
+    centre = jnp.sum(w[:, None] * nb[:, :2], 0) / jnp.maximum(jnp.sum(w), 1.0)
+    step = reach * (point[:2] - centre)
+    here = jnp.argmin(d[idx])  # the pick's own row (0: it is an observed point)
+    dx = (nb[:, :2] - nb[here, :2]) * w[:, None]
+    df = (nb_flow - nb_flow[here]) * w[:, None]
+    # Ridge-regularised by a (1 mm)^2 floor so that a line of points gives a finite gradient.
+    grad = jnp.linalg.solve(dx.T @ dx + 1e-6 * jnp.eye(2, dtype=dx.dtype), dx.T @ df)  # (2, 3)
+    moved = point.at[:2].add(step)
+    return moved, nb_flow[here] + step @ grad

@@ -373,6 +373,12 @@ class ClothSim:
             ]
         )
         self._camera = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "top")
+        # The renderer's far plane is `zfar` times the model's extent (about 0.87 m here): a top
+        # camera within 2 cm of it would see the table clamped to it, nearer than the table, so
+        # every pixel would read as cloth. Such a camera gets a far plane at twice its height;
+        # lower cameras' depth (the default's included) is unchanged.
+        if self.cfg.camera_height + 0.02 > m.vis.map.zfar * m.stat.extent:
+            m.vis.map.zfar = 2.0 * self.cfg.camera_height / m.stat.extent
         self._table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
         # INTEGRATION covers eq_active and mocap poses (FULLPHYSICS does not); WARMSTART makes a
         # restored run repeat bit for bit, since the solver starts from the saved accelerations.

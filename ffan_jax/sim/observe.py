@@ -32,6 +32,7 @@ from ffan_jax.sim.cloth import Camera, ClothSim
 
 __all__ = [
     "CloudConfig",
+    "border_pixels",
     "cloud_for_pixel",
     "depth_to_cloud",
     "farthest_masked",
@@ -154,9 +155,7 @@ def depth_to_cloud(
         on = d > 0
         d = np.where(on, d + cfg.depth_noise * rng.standard_normal(d.shape), 0.0)
         d = np.where(rng.random(d.shape) < cfg.dropout, 0.0, d)
-    pts, _ = camera.deproject_image(np.maximum(d, 0.0))
-    pts[:, 2] -= surface_offset
-    pts = pts[pts[:, 2] > cfg.min_height]
+    pts, _ = _cloth_pixels(d, camera, cfg, surface_offset)
     if len(pts) < cfg.min_points:
         raise InputError(
             f"no cloth in view: {len(pts)} points above the table, fewer than min_points "
@@ -166,6 +165,27 @@ def depth_to_cloud(
         pts = _voxel_means(pts, cfg.voxel)
     pts = pts[np.sort(farthest_points(pts, cfg.max_points))]
     return pts.astype(np.float32)
+
+
+def _cloth_pixels(d, camera: Camera, cfg: CloudConfig, surface_offset: float):
+    """The deprojected points (M, 3) of the pixels of a finite depth image that see the cloth
+    (more than `cfg.min_height` above the table), and their (row, col) indices (M, 2)."""
+    pts, rc = camera.deproject_image(np.maximum(d, 0.0))
+    pts[:, 2] -= surface_offset
+    cloth = pts[:, 2] > cfg.min_height
+    return pts[cloth], rc[cloth]
+
+
+def border_pixels(
+    depth: np.ndarray, camera: Camera, cfg: CloudConfig = CloudConfig(), *, surface_offset=0.0
+) -> int:
+    """How many of a top-down depth image's outermost pixels see the cloth (NaN depths count as
+    no return). More than 0: the cloth may run out of the camera's view, and its cloud may lack
+    what lies beyond; a higher camera sees it all."""
+    d = np.asarray(depth, np.float64)
+    _, rc = _cloth_pixels(np.where(np.isfinite(d), d, 0.0), camera, cfg, surface_offset)
+    last = d.shape[0] - 1
+    return int(np.sum((rc == 0).any(1) | (rc == last).any(1)))
 
 
 def observe(sim: ClothSim, cfg: CloudConfig = CloudConfig(), rng=None) -> np.ndarray:
