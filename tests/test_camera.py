@@ -101,6 +101,8 @@ def test_a_cloth_running_out_of_view_is_seen_at_the_image_border(sim):
     nan = depth.copy()
     nan[0, 0] = np.nan
     assert border_pixels(nan, cam, surface_offset=sim.cfg.radius) == cut
+    with pytest.raises(ValueError, match="must be \\(64, 64\\)"):
+        border_pixels(depth[:, :40], cam)
     views = CameraViews(sim.cfg, CloudConfig())
     views.clouds(np.stack([flat, aside]).astype(np.float32))
     assert views.border == [0, cut]

@@ -8,10 +8,11 @@ aligned goal) next to zero flow's. `pick_flow_error_mm` is the error at the obse
 nearest each of the goal's first expert pick vertices (where the policy's place comes from:
 place = pick + flow), `pick_offset_mm` that point's distance from its vertex, and
 `pick_flow_length_ratio_median` the predicted flow's length there over the exact flow's (in
-the plane; under 1: the FlowNet under-folds).
+the plane; under 1: the FlowNet under-folds); `--per-pick` also prints it for each pick, with
+its goal's name and the exact flow's length.
 
 Usage: python experiments/tools/camera_goal_flow_error.py CKPT [--goals DIR] [--set aligned]
-       [--stages camera_flownet,flownet] [--image-size PX] [--pick-reach R]
+       [--stages camera_flownet,flownet] [--image-size PX] [--pick-reach R] [--per-pick]
 
 Each stage is the bundle's directory of that name (`camera_flownet`: trained on camera clouds;
 `flownet`: the mesh FlowNet, given the clouds on 8-neighbour graphs); one JSON line each.
@@ -61,6 +62,7 @@ def main() -> None:
     ap.add_argument("--stages", default="camera_flownet,flownet")
     ap.add_argument("--image-size", type=int, default=None, help="px, both clouds' camera")
     ap.add_argument("--pick-reach", type=float, default=None, help="the picks moved out so")
+    ap.add_argument("--per-pick", action="store_true", help="a JSON line per expert pick too")
     args = ap.parse_args()
     gs = load_goal_set(os.path.join(args.goals, f"{args.set}.npz"))
     for stage in args.stages.split(","):
@@ -104,6 +106,16 @@ def main() -> None:
                 pick_e.append(e[i, j])
                 pick_d.append(d[j])
                 ratio.append(np.linalg.norm(pred[i, j, :2]) / np.linalg.norm(flow[i, j, :2]))
+                if args.per_pick:
+                    pick_row = {
+                        "stage": stage,
+                        "goal": str(gs.names[i]),
+                        "vertex": int(v),
+                        "exact_flow_mm": 1000.0 * float(np.linalg.norm(flow[i, j, :2])),
+                        "flow_error_mm": 1000.0 * float(e[i, j]),
+                        "flow_length_ratio": float(ratio[-1]),
+                    }
+                    print(json.dumps(pick_row))
                 u, err = grasped(obs[i, j], pred[i, j])
                 grasp[""].append(err)
                 hit[""].append(u == v)

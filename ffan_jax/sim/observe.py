@@ -183,6 +183,10 @@ def border_pixels(
     no return). More than 0: the cloth may run out of the camera's view, and its cloud may lack
     what lies beyond; a higher camera sees it all."""
     d = np.asarray(depth, np.float64)
+    if d.shape != (camera.size, camera.size):
+        raise InputError(
+            f"depth must be ({camera.size}, {camera.size}) for this camera, got {d.shape}"
+        )
     _, rc = _cloth_pixels(np.where(np.isfinite(d), d, 0.0), camera, cfg, surface_offset)
     last = d.shape[0] - 1
     return int(np.sum((rc == 0).any(1) | (rc == last).any(1)))
