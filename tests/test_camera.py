@@ -177,16 +177,23 @@ def test_surface_labels_equal_the_mesh_flow_at_vertices(sim):
     )
 
 
-def test_flow_for_a_camera_goal_ignores_its_point_order_and_size():
+@pytest.mark.parametrize("refine", [0, 4])
+def test_flow_for_a_camera_goal_ignores_its_point_order_and_size(refine):
     """FlowNet with the goal on its own graph: relabelling the goal's points by a random
     permutation changes the observation's flow by at most 1e-5 m, and observation and goal
-    of different sizes run in one jitted function."""
+    of different sizes run in one jitted function; also with a local refinement
+    (`refine_neighbours`, its parameters made random: its last layer starts at zero)."""
     from ffan_jax.models import create_model
     from ffan_jax.models.graphs import batch_neighbour_graph
 
     rng = np.random.default_rng(2)
-    net = create_model("flownet", {"width": 32, "heads": 4, "edge_features": True}, seed=0)
+    model_cfg = {"width": 32, "heads": 4, "edge_features": True, "refine_neighbours": refine}
+    net = create_model("flownet", model_cfg, seed=0)
     gd, params = nnx.split(net)
+    if refine:
+        params = jax.tree.map(
+            lambda x: x + 0.1 * jnp.asarray(rng.standard_normal(x.shape), x.dtype), params
+        )
 
     @jax.jit
     def flow(params, obs, obs_mask, goal, goal_mask):

@@ -701,6 +701,24 @@ def test_align_flownet_starts_from_flownet_is_bundled_and_runs_the_first_pass(
     np.testing.assert_array_equal(np.asarray(c.flow), np.asarray(d.flow))
     with pytest.raises(ValueError, match="align_flownet, or neither"):
         run_policy({k: params[k] for k in ("flownet", "picknet")}, start, goal, graph, None)
+    # Adding stages to a bundle of another flownet: the align_flownet alone is refused (it
+    # started from another flownet); with its own flownet, added in the same call, it is not.
+    from ffan_jax.train.bundle import add_stages
+
+    theirs = str(tmp_path / "theirs")
+    shutil.copytree(out, theirs)
+    path = os.path.join(theirs, "flownet", "config.json")
+    with open(path) as f:
+        their_cfg = json.load(f)
+    their_cfg["flownet"]["lr"] = 0.123
+    with open(path, "w") as f:
+        json.dump(their_cfg, f)
+    with pytest.raises(ValueError, match="started from another flownet than the bundle's"):
+        add_stages(str(run), theirs, ["align_flownet"])
+    assert add_stages(str(run), theirs, ["flownet", "align_flownet"]) == {
+        "flownet": 6,
+        "align_flownet": 3,
+    }
     # Re-bundling a run without it drops the old bundle's align_flownet.
     bundle_run(tiny_ckpt, out)
     assert not os.path.exists(os.path.join(out, "align_flownet"))

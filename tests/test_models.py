@@ -276,3 +276,106 @@ def test_segment_softmax_matches_jraph():
     g0 = jax.grad(lambda x: jnp.sum(w * jraph.segment_softmax(x, seg, 7)))(logits)
     g1 = jax.grad(lambda x: jnp.sum(w * segment_softmax(x, seg, 7)))(logits)
     np.testing.assert_allclose(g1, g0, atol=1e-5)
+
+
+def _refined(seed=0, width=16, neighbours=4, scale=0.1):
+    """A FlowNet with a local refinement whose parameters are all random (the trained one's
+    last layer starts at zero, which would hide what it reads)."""
+    from flax import nnx
+
+    m = create_model(
+        "flownet",
+        {"width": width, "heads": 2, "edge_features": True, "refine_neighbours": neighbours},
+        seed=seed,
+    )
+    gd, params = nnx.split(m)
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.key(seed + 7), len(leaves))
+    leaves = [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+    return nnx.merge(gd, jax.tree.unflatten(tree, leaves))
+
+
+def test_local_refinement_matches_its_per_point_definition():
+    """Each point's correction, computed point by point in numpy: its destination's k nearest
+    real goal points (padded ones never count), their offsets in cm, one shared layer on the
+    point's and each neighbour's features and the offset, max- and mean-pooled, then two dense
+    layers; and a goal with fewer real points than k pools over those it has."""
+    rng = np.random.default_rng(3)
+    r = _refined(neighbours=4).refine
+    f, n, m = 16, 12, 9
+    c_o = jnp.asarray(rng.standard_normal((1, n, f)), jnp.float32)
+    c_g = jnp.asarray(rng.standard_normal((1, m, f)), jnp.float32)
+    dest = jnp.asarray(rng.uniform(-1, 1, (1, n, 3)), jnp.float32)  # decimetres
+    goal = jnp.asarray(rng.uniform(-1, 1, (1, m, 3)), jnp.float32)
+
+    def lin(layer, x):
+        b = 0.0 if layer.bias is None else np.asarray(layer.bias[...])
+        return x @ np.asarray(layer.kernel[...]) + b
+
+    def reference(mask):
+        real = np.flatnonzero(mask)
+        out = []
+        for i in range(n):
+            d = np.linalg.norm(np.asarray(goal[0, real]) - np.asarray(dest[0, i]), axis=1)
+            nb = real[np.argsort(d)[:4]]
+            off = 10.0 * (np.asarray(goal[0, nb]) - np.asarray(dest[0, i]))
+            h = np.maximum(
+                lin(r.obs_in, np.asarray(c_o[0, i]))
+                + lin(r.goal_in, np.asarray(c_g[0, nb]))
+                + lin(r.offset_in, off),
+                0.0,
+            )
+            pooled = np.concatenate([np.asarray(c_o[0, i]), h.max(0), h.mean(0)])
+            out.append(lin(r.out, np.maximum(lin(r.hidden, pooled), 0.0)))
+        return np.stack(out)
+
+    for mask in (np.ones(m, bool), np.arange(m) < 6, np.arange(m) < 3):
+        got = np.asarray(r(c_o, dest, goal, c_g, jnp.asarray(mask[None], jnp.float32)))[0]
+        np.testing.assert_allclose(got, reference(mask), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="refine_neighbours must be an integer >= 1"):
+        create_model("flownet", {"width": 16, "heads": 2, "refine_neighbours": -1})
+
+
+def test_init_partial_carries_the_trained_parameters_over(tmp_path):
+    """A stage whose model adds a refinement to its init's starts from the init's trained
+    parameters, the refinement's left fresh, so it computes the trained model's flow (its last
+    layer is zero); without `init_partial` the configs must be equal, and a model that has no
+    place for a trained parameter is refused by name."""
+    import json
+
+    from flax import nnx
+
+    from ffan_jax.checkpoints import save_params
+    from ffan_jax.train.runs import init_params
+
+    base_cfg = {"width": 16, "heads": 2, "edge_features": True}
+    trained = create_model("flownet", base_cfg, seed=1)
+    run = tmp_path / "flownet"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"seed": 0, "flownet": {"model": base_cfg}}))
+    save_params(str(run), 10, nnx.split(trained)[1])
+    new_cfg = {**base_cfg, "refine_neighbours": 4}
+    cfg = {
+        "flownet": {"model": base_cfg},
+        "camera_flownet": {"model": new_cfg, "init": "flownet", "init_partial": True},
+    }
+    fresh = create_model("flownet", new_cfg, seed=2)
+    gd, params = nnx.split(fresh)
+    started = nnx.merge(gd, init_params("flownet", str(run), "camera_flownet", cfg, params))
+    flat = np.asarray(ClothSim(ClothConfig(grid=GRID)).flat_positions, np.float32)
+    from ffan_jax.models.graphs import batch_neighbour_graph
+
+    o = jnp.asarray(flat[None])
+    g = o + jnp.asarray([0.03, 0.01, 0.0])
+    mask = jnp.ones((1, len(flat)), bool)
+    gr = batch_neighbour_graph(o, mask, 6)
+    args = (gr, o, g, mask.astype(jnp.float32), batch_neighbour_graph(g, mask, 6))
+    np.testing.assert_allclose(started(*args), trained(*args), atol=1e-6)
+    cfg["camera_flownet"]["init_partial"] = False
+    with pytest.raises(ValueError, match="must equal"):
+        init_params("flownet", str(run), "camera_flownet", cfg, params)
+    narrow = {**new_cfg, "width": 8}
+    cfg["camera_flownet"] = {"model": narrow, "init": "flownet", "init_partial": True}
+    small = nnx.split(create_model("flownet", narrow))[1]
+    with pytest.raises(ValueError, match="have no place of that shape"):
+        init_params("flownet", str(run), "camera_flownet", cfg, small)

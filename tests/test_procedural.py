@@ -251,7 +251,7 @@ def test_bad_inputs_raise(cloth):
     assert procedural_config({"fraction": [0.2, 0.4]}).fraction == (0.2, 0.4)
 
 
-def test_flownet_learns_folds_from_procedural_data_alone(tmp_path):
+def test_flownet_learns_folds_from_procedural_data_alone(tmp_path, capsys):
     """The default FlowNet (the paper's architecture, experiments/procedural.py), trained for
     400 steps of batch 8 on procedural folds only, beats zero flow on the committed simulator
     goal set by a wide margin: at most 0.75 x the zero-flow error (21.7 mm). A 600-step run
@@ -265,5 +265,8 @@ def test_flownet_learns_folds_from_procedural_data_alone(tmp_path):
     cfg["data"]["dir"] = str(tmp_path / "no-dataset")  # none needed
     cfg["data"]["goals_dir"] = os.path.join(ROOT, "datasets", "goals")
     val = train_stage(cfg, str(tmp_path / "run"), "flownet", progress=False)
+    # Without the dataset's validation split the run says so (its val rows hold the goal
+    # pairs' metrics alone).
+    assert "no validation split at" in capsys.readouterr().err
     assert val["aligned_zero_flow_mm"] == pytest.approx(21.68, abs=0.01)
     assert val["aligned_flow_error_mm"] <= 0.75 * val["aligned_zero_flow_mm"], val

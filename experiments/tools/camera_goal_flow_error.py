@@ -16,8 +16,12 @@ Usage: python experiments/tools/camera_goal_flow_error.py CKPT [--goals DIR] [--
 
 Each stage is the bundle's directory of that name (`camera_flownet`: trained on camera clouds;
 `flownet`: the mesh FlowNet, given the clouds on 8-neighbour graphs); one JSON line each.
-`--image-size` renders both clouds with a camera of that many pixels instead of the one each
-stage was trained for (still cut to 1,000 points by farthest-point sampling).
+`along_flow_error_by_radius_mm` is the mean error along the exact flow's direction (under 0:
+short of it) over the observed points whose exact flow exceeds 5 cm, binned by each point's
+distance from its cloud's centroid over the cloud's largest (the bins' upper edges are the
+keys; the cloth's corners lie beyond 0.95). `--image-size` renders both clouds with a camera
+of that many pixels instead of the one each stage was trained for (still cut to 1,000 points
+by farthest-point sampling).
 
 `grasp_error_mm` is what a pick at that observed point does to the cloth: the gripper takes the
 vertex nearest it at its offset (`ClothConfig.grasp_at="point"`), so that vertex lands off its
@@ -52,6 +56,29 @@ def _flow(model, k: int, o, m, g, n):
     gg = batch_neighbour_graph(g[None], n[None], k)
     mf, nf = m[None].astype(jnp.float32), n[None].astype(jnp.float32)
     return model(go, o[None], g[None], mf, gg, nf)[0]
+
+
+_RADIUS_BINS = (0.5, 0.8, 0.95, 1.0)
+
+
+def _along_by_radius(obs, om, flow, pred) -> dict:
+    """{bin's upper edge: mean error (mm) along the exact flow} over the points of exact flow
+    over 5 cm, by distance from the cloud's centroid over its largest (see the docstring)."""
+    rad, err = [], []
+    for o, m, f, p in zip(obs, om, flow, pred, strict=True):
+        xy, t, q = o[m, :2], f[m, :2], p[m, :2]
+        r = np.linalg.norm(xy - xy.mean(0), axis=1)
+        length = np.linalg.norm(t, axis=1)
+        far = length > 0.05
+        rad.append((r / r.max())[far])
+        err.append((np.sum(q * t, 1) / np.maximum(length, 1e-9) - length)[far])
+    rad, err = np.concatenate(rad), np.concatenate(err)
+    out, lo = {}, 0.0
+    for hi in _RADIUS_BINS:
+        sel = (rad >= lo) & ((rad < hi) if hi < 1.0 else (rad <= hi))
+        out[f"{hi:g}"] = 1000.0 * float(err[sel].mean()) if sel.any() else None
+        lo = hi
+    return out
 
 
 def main() -> None:
@@ -129,6 +156,7 @@ def main() -> None:
                         grasp[name].append(err2)
                         if name == "reach_":
                             hit[name].append(u2 == v)
+        along = _along_by_radius(obs, om, flow, pred)
         row = {
             "stage": stage,
             "set": args.set,
@@ -144,6 +172,7 @@ def main() -> None:
                 for n, x in hit.items()
                 if x
             },
+            "along_flow_error_by_radius_mm": along,
             "observed_points_mean": float(om.sum(1).mean()),
             "image_size": cloud.image_size,
             **({"pick_reach": args.pick_reach} if args.pick_reach is not None else {}),

@@ -46,7 +46,15 @@ def create_model(name: str, cfg: dict, *, seed: int = 0):
     return MODELS[name](dict(cfg), nnx.Rngs(seed))
 
 
-_GRAPH_FIELDS = {"width", "heads", "query_block", "transformer", "edge_features", "global_context"}
+_GRAPH_FIELDS = {
+    "width",
+    "heads",
+    "query_block",
+    "transformer",
+    "edge_features",
+    "global_context",
+    "refine_neighbours",
+}
 
 
 def _checked(name: str, cfg: dict) -> dict:
@@ -66,8 +74,9 @@ def _flownet(cfg: dict, rngs: nnx.Rngs) -> FlowNet3D:
 def _picknet(name: str, in_features: int) -> Callable[[dict, nnx.Rngs], PickNet3D]:
     def build(cfg: dict, rngs: nnx.Rngs) -> PickNet3D:
         cfg = _checked(name, cfg)
-        if "transformer" in cfg:
-            raise InputError(f"{name}: 'transformer' is a FlowNet field; PickNet has none")
+        for field in ("transformer", "refine_neighbours"):
+            if field in cfg:
+                raise InputError(f"{name}: {field!r} is a FlowNet field; PickNet has none")
         cfg.pop("query_block", None)
         return PickNet3D(in_features=in_features, rngs=rngs, **cfg)
 

@@ -11,6 +11,9 @@ A goal with its own graph (`goal_graph`, e.g. a camera cloud's neighbour graph o
 different sizes and orders; the cross-attention then ranges over the goal's real points
 (`goal_mask`), so the flow does not depend on the goal's point order.
 
+With `refine_neighbours` > 0 the flow then gets a local correction (`refine.LocalRefine`): from
+the goal points nearest each point's predicted destination, as many as that.
+
 T is chosen by `transformer`:
 - "cross": one cross-attention from observation to goal nodes (the architecture of the
   PyTorch peer that `ffan bench train` measures against);
@@ -28,6 +31,7 @@ from flax import nnx
 from ffan_jax.errors import InputError
 from ffan_jax.models.attention import CrossAttention, DCPTransformer
 from ffan_jax.models.gat import GATEncoder
+from ffan_jax.models.refine import LocalRefine
 
 # Cloth coordinates and flows are a few centimetres: the network works in decimetres, so its
 # inputs and outputs are O(1).
@@ -47,6 +51,7 @@ class FlowNet3D(nnx.Module):
         query_block: int = 0,
         transformer: str = "cross",
         edge_features: bool = False,
+        refine_neighbours: int = 0,
         rngs: nnx.Rngs,
     ):
         if transformer not in TRANSFORMERS:
@@ -65,6 +70,18 @@ class FlowNet3D(nnx.Module):
         )
         self.head1 = nnx.Linear(width, width, rngs=rngs)
         self.head2 = nnx.Linear(width, 3, rngs=rngs)
+        self.refine = (
+            LocalRefine(width, refine_neighbours, rngs=rngs) if refine_neighbours else None
+        )
+
+    def _head(self, c, c_g, obs, goal, goal_mask):
+        """The flow (m) from the attended features c (B, N, F): the head M, then the local
+        correction at its destinations when the model has one."""
+        out = self.head2(jax.nn.relu(self.head1(c)))  # (B, N, 3), decimetres
+        if self.refine is not None:
+            g = POSITION_SCALE * goal[..., :3]
+            out = out + self.refine(c, POSITION_SCALE * obs[..., :3] + out, g, c_g, goal_mask)
+        return out / POSITION_SCALE
 
     def _encode(self, graph: jraph.GraphsTuple, x: jax.Array, mask: jax.Array | None):
         """One cloud (B, N, F_in) on its B graphs (flattened, B * N nodes) -> (B, N, F)."""
@@ -97,7 +114,7 @@ class FlowNet3D(nnx.Module):
             c_o = self._encode(graph, obs, node_mask)
             c_g = self._encode(goal_graph, goal, goal_mask)
             c = c_o + self.transformer(c_o, c_g, goal_mask)
-            flow = self.head2(jax.nn.relu(self.head1(c))) / POSITION_SCALE
+            flow = self._head(c, c_g, obs, goal, goal_mask)
             return flow if node_mask is None else flow * node_mask[..., None]
         b, n, f = obs.shape
         # Both clouds go through the shared encoder in one pass: 2B graphs of N nodes.
@@ -113,7 +130,7 @@ class FlowNet3D(nnx.Module):
         c_o = feats[:v].reshape(b, n, -1)  # (B, N, F)
         c_g = feats[v:].reshape(b, n, -1)
         c = c_o + self.transformer(c_o, c_g, node_mask)  # (B, N, F)
-        flow = self.head2(jax.nn.relu(self.head1(c))) / POSITION_SCALE  # (B, N, 3) in m
+        flow = self._head(c, c_g, obs, goal, node_mask)  # (B, N, 3) in m
         if node_mask is not None:
             flow = flow * node_mask[..., None]
         return flow

@@ -213,7 +213,8 @@ def add_stages(run_dir: str, out_dir: str, stages: list[str]) -> dict:
     """Copy the final parameters of `stages` of the run at `run_dir` into the bundle at
     `out_dir`, whose other stages, policy.json and camera_policy.json are kept; bundle.json
     records each one's run and step under "added". A stage that starts from another (`init`)
-    must have started from the bundle's own (the same config.json). Returns {stage: step}."""
+    must have started from the bundle's own (the same config.json), or from the run's, added
+    in the same call. Returns {stage: step}."""
     if not os.path.exists(os.path.join(out_dir, "bundle.json")):
         raise MissingFileError(f"no bundle at {out_dir} (missing bundle.json) to add stages to")
     found = {}
@@ -229,12 +230,13 @@ def add_stages(run_dir: str, out_dir: str, stages: list[str]) -> dict:
             raise InputError(f"{src} is not a finished {stage} stage (step {step})")
         init = cfg[stage].get("init")
         if init:
-            with open(os.path.join(out_dir, init, "config.json")) as f:
+            # The init as the bundle will hold it: the run's when it comes along.
+            init_dir = os.path.join(run_dir if init in stages else out_dir, init)
+            with open(os.path.join(init_dir, "config.json")) as f:
                 theirs = json.load(f)
             if theirs.get(init) != cfg.get(init):
                 raise InputError(
-                    f"{stage} at {src} started from another {init} than the bundle's "
-                    f"{os.path.join(out_dir, init)}"
+                    f"{stage} at {src} started from another {init} than the bundle's {init_dir}"
                 )
         found[stage] = (src, step)
     steps = {stage: _copy_stage(src, out_dir, stage, step) for stage, (src, step) in found.items()}

@@ -153,13 +153,30 @@ def reuse_stage(src: str, cfg: dict, run_dir: str, stage: str) -> int:
 
 def init_params(init: str, init_dir: str | None, stage: str, cfg: dict, params):
     """The trained parameters of stage `init` (at `init_dir`) to start `stage` from; the two
-    model configs must be equal."""
+    model configs must be equal, or, with the stage's `init_partial`, the stage's model may add
+    modules to the init's: every trained parameter is then carried over (same path and shape)
+    and the added ones keep their fresh values (`params`)."""
     if init_dir is None:
         raise InputError(f"{stage} starts from the trained {init} stage: pass init_dir")
-    if cfg[stage].get("model") != cfg[init].get("model"):
+    partial = cfg[stage].get("init_partial", False)
+    if not isinstance(partial, bool):
+        raise InputError(f"{stage}.init_partial must be true or false, got {partial!r}")
+    if not partial and cfg[stage].get("model") != cfg[init].get("model"):
         raise InputError(
             f"{stage}.model {cfg[stage].get('model')} must equal {init}.model "
             f"{cfg[init].get('model')} to start from it"
         )
     model, _ = load_trained(init_dir, init)
-    return nnx.split(model)[1]
+    trained = nnx.split(model)[1]
+    if not partial:
+        return trained
+    fresh = dict(nnx.to_flat_state(params))
+    old = dict(nnx.to_flat_state(trained))
+    misfit = [p for p, v in old.items() if p not in fresh or fresh[p][...].shape != v[...].shape]
+    if misfit:
+        raise InputError(
+            f"{stage} cannot start from {init}: {len(misfit)} of its trained parameters have no "
+            f"place of that shape in {stage}.model (first: {'/'.join(map(str, misfit[0]))})"
+        )
+    fresh.update(old)
+    return nnx.from_flat_state(fresh)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 
 import jax
@@ -156,6 +157,13 @@ def train_stage(
         grid = int(cfg["data"]["grid"])
         train = placeholder_split(grid, scfg["batch_size"])
         val = optional_split(cfg["data"]["dir"], "val")
+        if val is None:
+            print(
+                f"ffan train: {stage}: no validation split at {cfg['data']['dir']} (`make data` "
+                "makes it); it trains on procedural folds alone and its val rows have no "
+                "validation-split metrics",
+                file=sys.stderr,
+            )
     else:
         train = load_split(cfg["data"]["dir"], "train", cfg["data"].get("train_shards"))
         if cfg["data"].get("max_episode_step") is not None:  # the training split only
