@@ -5,11 +5,11 @@ nearest its predicted destination, trained 2,000 steps on the camera experiment'
 folds. The FlowNet's parameters are carried over and the refinement starts at zero
 (`init_partial`), so the run starts from camera_long's error. As `experiments/camera_more.py`,
 it is trained as this experiment's `camera_align_flownet` stage (no turned goals), so that
-camera_long's `camera_flownet` is reused as it is, and measured in a copy of the bundle with it
-in place of `camera_flownet`:
+camera_long's `camera_flownet` (the bundle's, or `runs/camera_long/camera_flownet`) is reused
+as it is, and measured in a copy of the bundle with it in place of `camera_flownet`:
 
     ffan train --config camera_refine --stage camera_align_flownet \\
-        --reuse camera_flownet=runs/camera_long/camera_flownet --resume --host-devices 2
+        --reuse camera_flownet=checkpoints/ffan/camera_flownet --resume --host-devices 2
     python experiments/tools/swap_stage.py runs/camera_refine/camera_align_flownet \\
         --into checkpoints/ffan --as camera_flownet --out /tmp/ffan-refine
     python experiments/tools/camera_goal_flow_error.py /tmp/ffan-refine --stages camera_flownet

@@ -1,15 +1,15 @@
 """Local flow refinement (issue 17, docs/camera.md, "Local refinement"): a correction to each
 point's flow read from the goal points nearest its predicted destination.
 
-The FlowNet's cross-attention averages over the goal, and a softmax average lands inside a
-cloud's outline: on camera clouds the flow at the cloth's corners, where the picks are, falls
-short by about 3 cm along its direction while inner points are off by under 1 cm
-(docs/camera.md). `LocalRefine` looks where the flow sends each observed point, at that
-destination's `neighbours` nearest real goal points, and from their offsets to it (in cm),
-their features and the point's own, predicts a correction to the flow: a PointNet over the
-neighbourhood (one shared layer, max- and mean-pooled), as a scene-flow network's refinement
-stage reads a local cost volume. Its last layer starts at zero, so a FlowNet that gains it
-starts as the FlowNet it was.
+On camera clouds the FlowNet's flow at the cloth's corners, where the picks are, falls short
+by 2-3 cm along its direction while inner points are off by under 1 cm (docs/camera.md,
+`along_flow_error_by_radius_mm`); a guess at why is that its cross-attention averages over the
+goal, and a softmax average lands inside a cloud's outline. `LocalRefine` looks where the flow
+sends each observed point, at that destination's `neighbours` nearest real goal points, and
+from their offsets to it (in cm), their features and the point's own, predicts a correction to
+the flow: a PointNet over the neighbourhood (one shared layer, max- and mean-pooled), as a
+scene-flow network's refinement stage reads a local cost volume. Its last layer starts at
+zero, so a FlowNet that gains it starts as the FlowNet it was.
 """
 
 from __future__ import annotations
