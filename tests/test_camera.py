@@ -523,7 +523,8 @@ def test_masked_search_ignores_the_padding():
 
     args = (jnp.asarray(po), jnp.asarray(pg), jax.random.key(0), cfg, None, om, gm)
     base = search_candidates(half, jnp.asarray(obs), jnp.asarray(goal), jax.random.key(0), cfg)
-    np.testing.assert_allclose(search_candidates(half, *args).score, base.score, atol=2e-6)
+    # (to chamfer_distance's float32 precision, about 0.01 mm)
+    np.testing.assert_allclose(search_candidates(half, *args).score, base.score, atol=1e-5)
     assert np.ptp(np.asarray(base.score)) > 0.005
     plain = search_candidates(exact, jnp.asarray(po), jnp.asarray(pg), jax.random.key(0), cfg)
     assert np.abs(np.asarray(plain.cands[:, :30]) - np.asarray(base.cands)).max() > 0.05
@@ -533,6 +534,48 @@ def test_masked_search_ignores_the_padding():
     np.testing.assert_allclose(
         chamfer_distance(xp, yp, xm, ym), chamfer_distance(x, y), rtol=1e-5, atol=1e-6
     )
+
+
+def test_rotation_search_fits_only_the_chosen_candidate_as_all_would():
+    """With `search_batch` 1, a shape score and `search_top` 1 `rotation_search` takes the
+    candidates one by one and fits RANSAC to the chosen one alone: its fit is the one
+    `search_candidates` (all candidates at once, `search_batch` 0) fits to every candidate and
+    then picks (the same key), with and without padding masks; with "inliers" it fits all."""
+    from ffan_jax.policy import PolicyConfig, rotation_search, search_candidates
+
+    rng = np.random.default_rng(6)
+    obs = rng.uniform(-0.1, 0.1, (30, 3)).astype(np.float32) * [1, 1, 0.05]
+    goal = obs @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], np.float32).T + [0.02, 0, 0]
+
+    def partway(o, c):  # most of the way to each candidate, with a twist: shapes that differ,
+        # and correspondences noisy enough that RANSAC's fit depends on its key
+        return 0.8 * (c - o) + 0.03 * jnp.sin(40.0 * o[:, ::-1])
+
+    po, om = pad_cloud(obs, 40)
+    pg, gm = pad_cloud(goal, 40)
+    po[30:], pg[30:] = 0.5, -0.5
+    for score in ("shape-chamfer", "inliers"):
+        cfg = PolicyConfig(
+            first_pass="search",
+            search_angles=8,
+            search_place="edges",
+            search_score=score,
+            search_hypotheses=4,
+            search_refine=0,
+            iterations=1,
+        )
+        one_by_one = dataclasses.replace(cfg, search_batch=1)
+        for args in ((obs, goal, None, None), (po, pg, om, gm)):
+            o, g, m_o, m_g = (None if a is None else jnp.asarray(a) for a in args)
+            key = jax.random.key(3)
+            found = search_candidates(partway, o, g, key, cfg, None, m_o, m_g)
+            best = int(jnp.argmax(found.score))
+            res = rotation_search(partway, o, g, key, one_by_one, None, m_o, m_g)
+            np.testing.assert_allclose(res.rotation, found.fits.rotation[best], atol=1e-6)
+            np.testing.assert_allclose(res.translation, found.fits.translation[best], atol=1e-6)
+            assert int(res.score) == int(found.fits.score[best])
+    with pytest.raises(ValueError, match="search_batch"):
+        PolicyConfig(search_batch=-1)
 
 
 def test_camera_stages_train_validate_and_resume(tiny_data, tmp_path):

@@ -401,6 +401,52 @@ def test_shape_align_recovers_a_small_pose_without_correspondences(scene):
             shape_align_in_plane(jnp.asarray(goal), jnp.asarray(goal), **bad)
 
 
+def test_kernel_field_matches_the_pairwise_correlation(scene):
+    """The grid field's correlation is the pairwise sum's to within 0.5% (128 nodes) on a fold
+    4 cm tall, points padded out of either cloud count in neither, and the grid's fit lands
+    where the exact one does, on the same poses as above, with padded clouds."""
+    from ffan_jax.align.shape import kernel_correlation, kernel_field, shape_align_in_plane
+
+    _, goal, _ = scene
+    rng = np.random.default_rng(1)
+    goal = goal - goal.mean(0) * np.array([1.0, 1.0, 0.0], np.float32)
+    layered = goal.copy()
+    layered[goal[:, 0] > 0.05, 2] += 0.006  # a second layer's height on part of the cloth
+    src, dst = jnp.asarray(goal), jnp.asarray(_turned(layered, 5.0))
+    z = jnp.concatenate([src[:, 2], dst[:, 2]])
+    radius = jnp.max(jnp.linalg.norm(jnp.concatenate([src, dst])[:, :2], axis=-1))
+    for sigma in (0.01, 0.02):
+        exact = float(kernel_correlation(src, dst, sigma))
+        corr = kernel_field(dst, sigma, 128, radius, (z.min(), z.max()))
+        assert abs(float(corr(src)) / exact - 1.0) < 5e-3, (sigma, float(corr(src)), exact)
+        w = jnp.asarray(rng.uniform(size=len(goal)).astype(np.float32))
+        exact_w = float(kernel_correlation(src, dst, sigma, weights=w))
+        assert abs(float(corr(src, w)) / exact_w - 1.0) < 5e-3
+    # Padding: garbage rows masked out change nothing.
+    pad = jnp.concatenate([dst, jnp.full((7, 3), 5.0)])
+    mask = jnp.arange(len(pad)) < len(dst)
+    padded = kernel_field(pad, 0.01, 128, radius, (z.min(), z.max()), mask)
+    plain = kernel_field(dst, 0.01, 128, radius, (z.min(), z.max()))
+    np.testing.assert_allclose(float(padded(src)), float(plain(src)), rtol=1e-5)
+    align = jax.jit(shape_align_in_plane, static_argnames="grid")
+    perm = rng.permutation(len(goal))
+    src_pad = jnp.concatenate([src, jnp.full((5, 3), -3.0)])
+    src_mask = jnp.arange(len(src_pad)) < len(src)
+    for deg, t in ((4.0, (0.01, -0.005)), (-6.0, (0.0, 0.02)), (7.5, (0.02, 0.02))):
+        d = jnp.concatenate([jnp.asarray(_turned(goal, deg, t)[perm]), jnp.full((3, 3), 4.0)])
+        d_mask = jnp.arange(len(d)) < len(goal)
+        ests = []
+        for grid in (0, 128):
+            rot, trans = align(src_pad, d, src_mask=src_mask, dst_mask=d_mask, grid=grid)
+            ests.append(np.degrees(np.arctan2(float(rot[1, 0]), float(rot[0, 0]))))
+        # (on this 10 x 10 mesh of 3 cm spacing, sparse for a 1 cm kernel: within 0.15 deg)
+        assert abs(ests[1] - deg) < 0.15 and abs(ests[1] - ests[0]) < 0.15, (deg, ests)
+    with pytest.raises(ValueError, match="grid"):
+        shape_align_in_plane(src, src, grid=4)
+    with pytest.raises(ValueError, match="shape_grid"):
+        PolicyConfig(shape_grid=3)
+
+
 def test_shape_refine_corrects_what_a_rotation_blind_flownet_cannot(scene):
     """An oracle FlowNet that always returns the flow to the unrotated goal shape, whatever small
     rotation the goal it is given has: RANSAC on its flow cannot see a residual rotation, the

@@ -10,13 +10,19 @@ from ffan_jax.align.ransac import (
     score_hypotheses,
     transform_points,
 )
-from ffan_jax.align.shape import chamfer_distance, kernel_correlation, shape_align_in_plane
+from ffan_jax.align.shape import (
+    chamfer_distance,
+    kernel_correlation,
+    kernel_field,
+    shape_align_in_plane,
+)
 
 __all__ = [
     "RansacConfig",
     "RansacResult",
     "chamfer_distance",
     "kernel_correlation",
+    "kernel_field",
     "ransac_align",
     "sample_triples",
     "score_hypotheses",

@@ -28,6 +28,7 @@ __all__ = [
     "chamfer_distance",
     "cloud_spacing",
     "kernel_correlation",
+    "kernel_field",
     "shape_align_in_plane",
     "top_layer",
 ]
@@ -85,13 +86,82 @@ def chamfer_distance(
     return 0.5 * (to_y + to_x)
 
 
-def _best_angle(s0, d0, angles, sigma, weights=None, d_mask=None):
-    """The angle of `angles` (a uniform grid) maximising the kernel correlation, refined by a
-    parabola through the best and its neighbours."""
+# The heights of `kernel_field`'s nodes: five across the clouds' heights, read by cubic
+# interpolation (the kernel is wider than a few stacked layers of cloth, so that is close:
+# within 0.1% of the exact sum on a bunched fold 4 cm tall).
+_FIELD_Z_NODES = 5
+
+
+def kernel_field(
+    dst: jax.Array,
+    sigma: float,
+    nodes: int,
+    radius: jax.Array,
+    z_range: tuple[jax.Array, jax.Array],
+    dst_mask: jax.Array | None = None,
+):
+    """`kernel_correlation` against a fixed cloud `dst` (M, 3), by its kernel field sampled on a
+    grid: f(p) = sum_j exp(-|p - y_j|^2 / (4 sigma^2)) / M on `nodes` x `nodes` nodes in the
+    plane, spanning the disc of `radius` (m) about the origin widened by three kernel widths,
+    at five heights across `z_range` (lo, hi), read at any point by bilinear interpolation in
+    the plane (`jax.scipy.ndimage.map_coordinates`) and cubic in height. The kernel is
+    separable, so the field is one matrix product, M x nodes^2 x 5 terms, after which each
+    point read costs a few lookups instead of M terms: scoring many turns of one source cloud
+    becomes cheap (`shape_align_in_plane(grid=)`). Its error is that of the interpolation: at
+    128 nodes, within 0.5% of the exact sum on a 10 x 10 mesh and 0.1% on camera clouds
+    (tests/test_policy.py). Returns corr(x (N, 3), weights (N,) | None) -> the correlation, as
+    `kernel_correlation`'s; points outside the grid read 0."""
+    dm = jnp.ones(dst.shape[0], dst.dtype) if dst_mask is None else jnp.asarray(dst_mask, dst.dtype)
+    half = radius + 3.0 * jnp.sqrt(2.0) * sigma
+    cell = 2.0 * half / (nodes - 1)
+    xs = -half + cell * jnp.arange(nodes, dtype=dst.dtype)
+    nz = _FIELD_Z_NODES
+    lo, hi = z_range
+    dz = jnp.maximum((hi - lo) / (nz - 1), 1e-6)
+    zs = lo + dz * jnp.arange(nz, dtype=dst.dtype)
+    inv = 1.0 / (4.0 * sigma * sigma)
+    gx = jnp.exp(-((xs[:, None] - dst[None, :, 0]) ** 2) * inv) * dm[None, :]  # (A, M)
+    gy = jnp.exp(-((xs[:, None] - dst[None, :, 1]) ** 2) * inv)
+    gz = jnp.exp(-((zs[:, None] - dst[None, :, 2]) ** 2) * inv)  # (Z, M)
+    zx = (gz[:, None, :] * gx[None, :, :]).reshape(nz * nodes, -1)
+    field = (zx @ gy.T).reshape(nz, nodes, nodes) / jnp.maximum(jnp.sum(dm), 1.0)
+
+    def corr(x: jax.Array, weights: jax.Array | None = None) -> jax.Array:
+        coords = [(x[:, 0] + half) / cell, (x[:, 1] + half) / cell]
+        by_height = jax.vmap(
+            lambda f: jax.scipy.ndimage.map_coordinates(f, coords, order=1, mode="constant")
+        )(field)  # (Z, N)
+        # Cubic (4-node Lagrange) interpolation in height.
+        u = jnp.clip((x[:, 2] - lo) / dz, 0.0, nz - 1.0)
+        i0 = jnp.clip(jnp.floor(u).astype(jnp.int32) - 1, 0, nz - 4)
+        t = u - i0
+        basis = jnp.stack(
+            [
+                -(t - 1.0) * (t - 2.0) * (t - 3.0) / 6.0,
+                t * (t - 2.0) * (t - 3.0) / 2.0,
+                -t * (t - 1.0) * (t - 3.0) / 2.0,
+                t * (t - 1.0) * (t - 2.0) / 6.0,
+            ]
+        )  # (4, N)
+        rows = i0[None, :] + jnp.arange(4)[:, None]
+        k = jnp.sum(basis * jnp.take_along_axis(by_height, rows, axis=0), axis=0)
+        if weights is None:
+            return jnp.mean(k)
+        return jnp.sum(weights * k) / jnp.maximum(jnp.sum(weights), 1e-12)
+
+    return corr
+
+
+def _best_angle(s0, d0, angles, sigma, weights=None, d_mask=None, corr=None):
+    """The angle of `angles` (a uniform grid) maximising the kernel correlation (or `corr`,
+    a `kernel_field`'s), refined by a parabola through the best and its neighbours."""
     n = angles.shape[0]
-    scores = jax.vmap(
-        lambda a: kernel_correlation(s0 @ rotation_z(a).T, d0, sigma, weights, d_mask)
-    )(angles)
+    if corr is None:
+        scores = jax.vmap(
+            lambda a: kernel_correlation(s0 @ rotation_z(a).T, d0, sigma, weights, d_mask)
+        )(angles)
+    else:
+        scores = jax.vmap(lambda a: corr(s0 @ rotation_z(a).T, weights))(angles)
     i = jnp.clip(jnp.argmax(scores), 1, n - 2)
     lo, mid, hi = scores[i - 1], scores[i], scores[i + 1]
     denom = lo - 2.0 * mid + hi
@@ -115,6 +185,7 @@ def shape_align_in_plane(
     weights: jax.Array | None = None,
     src_mask: jax.Array | None = None,
     dst_mask: jax.Array | None = None,
+    grid: int = 0,
 ) -> tuple[jax.Array, jax.Array]:
     """(R (3, 3), t (3,)) with dst ~ R src + t, R a rotation about z by at most `max_deg`:
     src's centroid goes onto dst's, and the angle maximises `kernel_correlation`, first over
@@ -122,20 +193,38 @@ def shape_align_in_plane(
     (each refined by a parabola). src (N, 3) and dst (M, 3) need not correspond point by point.
     `weights` (N,) weigh src's points in the correlation only (the centroids stay unweighted).
     `src_mask` (N,) and `dst_mask` (M,), optional: the real points of padded clouds (the others
-    count in neither the centroids nor the correlation)."""
+    count in neither the centroids nor the correlation). `grid` > 0: the correlation is read
+    from dst's `kernel_field` on that many nodes a side, built once for all the angles (N x M
+    terms per angle otherwise: 0, exact)."""
     if steps < 3 or max_deg <= 0.0 or sigma <= 0.0:
         raise InputError(
             f"need steps >= 3, max_deg > 0 and sigma > 0, got {steps}, {max_deg}, {sigma}"
         )
+    if grid != 0 and grid < 8:
+        raise InputError(f"grid must be 0 (exact) or at least 8 nodes, got {grid}")
     cs, cd = _masked_mean(src, src_mask), _masked_mean(dst, dst_mask)
     s0, d0 = src - cs, dst - cd
     if src_mask is not None:
         sm = jnp.asarray(src_mask, src.dtype)
         weights = sm if weights is None else weights * sm
+    corr = None
+    if grid:
+        # The field spans every real point of both clouds (a turn about the origin keeps each
+        # source point's distance from it) and both clouds' heights.
+        s_real = jnp.ones(src.shape[0], bool) if src_mask is None else jnp.asarray(src_mask, bool)
+        d_real = jnp.ones(dst.shape[0], bool) if dst_mask is None else jnp.asarray(dst_mask, bool)
+        radius = jnp.maximum(
+            jnp.max(jnp.where(s_real, jnp.linalg.norm(s0[:, :2], axis=-1), 0.0)),
+            jnp.max(jnp.where(d_real, jnp.linalg.norm(d0[:, :2], axis=-1), 0.0)),
+        )
+        z = jnp.concatenate([s0[:, 2], d0[:, 2]])
+        real = jnp.concatenate([s_real, d_real])
+        z_range = (jnp.min(jnp.where(real, z, jnp.inf)), jnp.max(jnp.where(real, z, -jnp.inf)))
+        corr = kernel_field(d0, sigma, grid, radius, z_range, dst_mask)
     coarse = jnp.deg2rad(jnp.linspace(-max_deg, max_deg, steps)).astype(src.dtype)
-    a0 = _best_angle(s0, d0, coarse, sigma, weights, dst_mask)
+    a0 = _best_angle(s0, d0, coarse, sigma, weights, dst_mask, corr)
     fine = a0 + jnp.linspace(-1.0, 1.0, 9).astype(src.dtype) * (coarse[1] - coarse[0])
-    angle = _best_angle(s0, d0, fine, sigma, weights, dst_mask)
+    angle = _best_angle(s0, d0, fine, sigma, weights, dst_mask, corr)
     rot = rotation_z(angle).astype(src.dtype)
     return rot, cd - rot @ cs
 

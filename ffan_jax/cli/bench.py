@@ -94,6 +94,8 @@ def _policy(args) -> None:
             "search_place": args.search_place,
             "search_points": args.search_points,
             "shape_rounds": args.shape_rounds,
+            "shape_grid": args.shape_grid,
+            "search_batch": args.search_batch,
             "fit_turns": args.fit_turns,
             "pick_reach": args.pick_reach,
         }
@@ -109,6 +111,8 @@ def _policy(args) -> None:
         first_pass=args.first_pass,
         shape_rounds=args.shape_rounds,
         search_place=args.search_place,
+        shape_grid=args.shape_grid,
+        search_batch=args.search_batch,
     )
     print_row(row, args.json)
 

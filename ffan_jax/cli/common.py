@@ -62,8 +62,9 @@ def int_list(text: str, flag: str) -> list[int]:
 
 
 def add_alignment_args(parser, what: str) -> None:
-    """--first-pass, --search-place and --shape-rounds (FFAN's estimated alignment), for `eval`
-    and `bench policy`; None keeps the checkpoint's policy.json (or the PolicyConfig default)."""
+    """--first-pass, --search-place, --shape-rounds, --search-batch and --shape-grid (FFAN's
+    estimated alignment), for `eval` and `bench policy`; None keeps the checkpoint's
+    policy.json (or the PolicyConfig default)."""
     parser.add_argument(
         "--first-pass",
         choices=["flow", "search"],
@@ -85,6 +86,20 @@ def add_alignment_args(parser, what: str) -> None:
         default=None,
         help=what + "shape-registration rounds after the first pass (default: the "
         "checkpoint's, or 0)",
+    )
+    parser.add_argument(
+        "--search-batch",
+        type=int,
+        default=None,
+        help=what + "--first-pass search: candidates whose flow is computed at once; 0 = all "
+        "(one vmap), 1 = one by one, faster on a CPU (default: the checkpoint's, or 0)",
+    )
+    parser.add_argument(
+        "--shape-grid",
+        type=int,
+        default=None,
+        help=what + "the shape rounds' kernel correlation read from the goal's kernel field "
+        "on this many grid nodes a side; 0 = exact (default: the checkpoint's, or 0)",
     )
 
 

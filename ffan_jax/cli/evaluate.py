@@ -14,6 +14,8 @@ POLICY_FLAGS = (
     "first_pass",
     "search_angles",
     "shape_rounds",
+    "shape_grid",
+    "search_batch",
     "search_place",
     "shape_static",
     "search_score",

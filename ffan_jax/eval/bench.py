@@ -63,11 +63,13 @@ def bench_policy(
     first_pass: str | None = None,
     shape_rounds: int | None = None,
     search_place: str | None = None,
+    shape_grid: int | None = None,
+    search_batch: int | None = None,
 ) -> dict:
-    """iterations, first_pass, shape_rounds, search_place: None = the checkpoint's policy.json
-    (or the PolicyConfig defaults, K = 3, with random weights). batch: scenes per batched call
-    (`vmap` and `lax.map`); 0 times the single call alone (a search with many candidates under
-    `vmap` multiplies its memory by the batch)."""
+    """iterations, first_pass, shape_rounds, search_place, shape_grid, search_batch: None = the
+    checkpoint's policy.json (or the PolicyConfig defaults, K = 3, with random weights). batch:
+    scenes per batched call (`vmap` and `lax.map`); 0 times the single call alone (a search
+    with many candidates under `vmap` multiplies its memory by the batch)."""
     if batch < 0 or repeats < 1:
         raise InputError(f"need batch >= 0 and repeats >= 1, got {batch} and {repeats}")
     rc = RansacConfig(hypotheses=hypotheses, in_plane=True)
@@ -78,6 +80,8 @@ def bench_policy(
             ("first_pass", first_pass),
             ("shape_rounds", shape_rounds),
             ("search_place", search_place),
+            ("shape_grid", shape_grid),
+            ("search_batch", search_batch),
         )
         if v is not None
     }
@@ -132,6 +136,8 @@ def bench_policy(
         "iterations": pcfg["iterations"],
         "first_pass": pcfg["first_pass"],
         "shape_rounds": pcfg["shape_rounds"],
+        "shape_grid": pcfg["shape_grid"],
+        "search_batch": pcfg["search_batch"],
         "search_place": pcfg["search_place"],
         "search_angles": pcfg["search_angles"],
         "search_score": pcfg["search_score"],
@@ -181,6 +187,8 @@ def bench_camera_policy(
                     "search_place",
                     "search_points",
                     "shape_rounds",
+                    "shape_grid",
+                    "search_batch",
                     "fit_turns",
                     "pick_reach",
                 )

@@ -102,6 +102,67 @@ class SearchCandidates(NamedTuple):
     score: jax.Array  # (C,): by cfg.search_score, higher is better
 
 
+def _candidate_goals(obs, goal, cfg: PolicyConfig, obs_mask=None, goal_mask=None):
+    """(angles (C,), shifts (C, 3), cands (C, N, 3), cg (2,)): the goal turned back by each of
+    cfg.search_angles angles about its centroid cg and put on the observation by each of
+    `_placements(cfg.search_place)`; candidate j = (angle j // P, placement j % P)."""
+    n_a = cfg.search_angles
+    angles = jnp.arange(n_a, dtype=jnp.float32) * (2 * jnp.pi / n_a)
+    cg = masked_stats(goal[:, :2], goal_mask)[0]
+    turned = jax.vmap(lambda a: rotate_xy(goal, -a, cg))(angles)  # (A, N, 3), about the centroid
+    shifts = jax.vmap(lambda t: _placements(t, obs, cfg.search_place, goal_mask, obs_mask))(
+        turned
+    )  # (A, P, 3)
+    n_p = shifts.shape[1]
+    angles = jnp.repeat(angles, n_p)
+    shifts = shifts.reshape(-1, 3)
+    cands = jnp.repeat(turned, n_p, axis=0) - shifts[:, None]  # (C, N, 3)
+    return angles, shifts, cands, cg
+
+
+def _candidate_fit(obs, flow, angle, shift, cg, key, cfg: PolicyConfig, obs_mask=None):
+    """One candidate's RANSAC fit (goal ~ R obs + t, in the goal's own frame): its
+    correspondence for obs_i, obs_i + f_i + shift turned forward by `angle` about the goal's
+    centroid cg, fitted with cfg.search_hypotheses hypotheses."""
+    target = rotate_xy(obs + flow + shift, angle, cg)
+    coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
+    return ransac_align(obs, target - obs, key, coarse, mask=obs_mask)
+
+
+# The search scores that read only a candidate's predicted shape, not its RANSAC fit: with
+# them (and `search_top` 1) the search fits RANSAC to the chosen candidate alone.
+_SHAPE_SCORES = ("shape", "shape-chamfer")
+
+
+def _shape_score(obs, flow, cand, cfg: PolicyConfig, obs_mask=None, goal_mask=None):
+    """A candidate's `search_score` "shape" or "shape-chamfer" (higher is better): how well the
+    predicted shape obs + flow matches the candidate it was predicted for (kernel correlation,
+    or minus the Chamfer distance)."""
+    if cfg.search_score == "shape":
+        return kernel_correlation(obs + flow, cand, cfg.shape_sigma)
+    return -chamfer_distance(obs + flow, cand, obs_mask, goal_mask)
+
+
+def _over_candidates(fn, xs, cfg: PolicyConfig):
+    """fn mapped over the candidates' leading axis: all at once (`jax.vmap`, `search_batch` 0)
+    or `search_batch` at a time (`jax.lax.map`; 1: one at a time). A vmap holds every
+    candidate's attention at once, which on a CPU is slower than taking them in turn."""
+    if cfg.search_batch == 0:
+        return jax.vmap(fn)(xs)
+    return jax.lax.map(fn, xs, batch_size=None if cfg.search_batch == 1 else cfg.search_batch)
+
+
+def _check_masked_score(cfg: PolicyConfig, obs_mask, goal_mask) -> None:
+    if (obs_mask is not None or goal_mask is not None) and cfg.search_score not in (
+        "inliers",
+        "shape-chamfer",
+    ):
+        raise InputError(
+            f"search_score {cfg.search_score!r} has no masked form; padded clouds take "
+            "'inliers' or 'shape-chamfer'"
+        )
+
+
 def search_candidates(
     flow_fn: Callable[[jax.Array, jax.Array], jax.Array],
     obs: jax.Array,
@@ -117,45 +178,26 @@ def search_candidates(
     `_placements(cfg.search_place)`, each one's flow, its RANSAC fit (goal ~ R obs + t, in the
     goal's own frame) and its `cfg.search_score`. `check_flow_fn` (default `flow_fn`) is the
     FlowNet of `search_score="chamfer"`'s check. `obs_mask` and `goal_mask`, optional: the
-    real points of padded clouds (camera input; the flow functions handle their own masks)."""
-    n_a = cfg.search_angles
-    angles = jnp.arange(n_a, dtype=jnp.float32) * (2 * jnp.pi / n_a)
-    cg = masked_stats(goal[:, :2], goal_mask)[0]
-    turned = jax.vmap(lambda a: rotate_xy(goal, -a, cg))(angles)  # (A, N, 3), about the centroid
-    shifts = jax.vmap(lambda t: _placements(t, obs, cfg.search_place, goal_mask, obs_mask))(
-        turned
-    )  # (A, P, 3)
-    n_p = shifts.shape[1]
-    angles = jnp.repeat(angles, n_p)  # candidate j = (angle j // P, placement j % P)
-    shifts = shifts.reshape(-1, 3)
-    cands = jnp.repeat(turned, n_p, axis=0) - shifts[:, None]  # (C, N, 3)
+    real points of padded clouds (camera input; the flow functions handle their own masks).
+    The candidates' flows and scores are computed `cfg.search_batch` at a time
+    (`_over_candidates`)."""
+    _check_masked_score(cfg, obs_mask, goal_mask)
+    angles, shifts, cands, cg = _candidate_goals(obs, goal, cfg, obs_mask, goal_mask)
     n_c = cands.shape[0]
-    flows = jax.vmap(lambda c: iterative_flow(flow_fn, obs, c, cfg.iterations))(cands)
-    # Candidate j's correspondence for obs_i, in the goal's frame: turn (obs_i + f_i + shift_j)
-    # forward by angle j about the goal's centroid.
-    targets = jax.vmap(lambda f, a, s: rotate_xy(obs + f + s, a, cg))(flows, angles, shifts)
-    coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
+    flows = _over_candidates(lambda c: iterative_flow(flow_fn, obs, c, cfg.iterations), cands, cfg)
     keys = jax.random.split(jax.random.fold_in(key, 1), n_c)
-    fits = jax.vmap(lambda t, k: ransac_align(obs, t - obs, k, coarse, mask=obs_mask))(
-        targets, keys
+    fits = jax.vmap(lambda f, a, s, k: _candidate_fit(obs, f, a, s, cg, k, cfg, obs_mask))(
+        flows, angles, shifts, keys
     )
-    masked = obs_mask is not None or goal_mask is not None
-    if masked and cfg.search_score not in ("inliers", "shape-chamfer"):
-        raise InputError(
-            f"search_score {cfg.search_score!r} has no masked form; padded clouds take "
-            "'inliers' or 'shape-chamfer'"
-        )
-    if cfg.search_score == "shape":
-        # How well the predicted shape obs + f matches the candidate it was predicted for: a
-        # FlowNet given a near-aligned goal predicts the goal's shape.
-        score = jax.vmap(lambda f, c: kernel_correlation(obs + f, c, cfg.shape_sigma))(flows, cands)
-    elif cfg.search_score == "shape-chamfer":
-        # The Chamfer distance of the predicted shape obs + f to the candidate it was predicted
-        # for, the lowest kept: with a FlowNet that ignores a residual turn, RANSAC's inliers
-        # count the part it predicts still, right angle or not; the shape it predicts matches
-        # the candidate best near the right one. No extra FlowNet pass.
-        score = -jax.vmap(lambda f, c: chamfer_distance(obs + f, c, obs_mask, goal_mask))(
-            flows, cands
+    if cfg.search_score in _SHAPE_SCORES:
+        # "shape": a FlowNet given a near-aligned goal predicts the goal's shape;
+        # "shape-chamfer": with a FlowNet that ignores a residual turn, RANSAC's inliers count
+        # the part it predicts still, right angle or not; the shape it predicts matches the
+        # candidate best near the right one. No extra FlowNet pass.
+        score = _over_candidates(
+            lambda fc: _shape_score(obs, fc[0], fc[1], cfg, obs_mask, goal_mask),
+            (flows, cands),
+            cfg,
         )
     elif cfg.search_score == "chamfer":
         check = flow_fn if check_flow_fn is None else check_flow_fn
@@ -182,7 +224,27 @@ def rotation_search(
     frame, and keep the best fit by `cfg.search_score` (default: the most inliers); then
     `search_refine` times align the goal by the fit so far, estimate the flow again and refit.
     `check_flow_fn` (default `flow_fn`) is the FlowNet of `search_score="chamfer"`'s check;
-    the masks as for `search_candidates`. Returns a RansacResult (goal ~ R obs + t)."""
+    the masks as for `search_candidates`. Returns a RansacResult (goal ~ R obs + t).
+
+    With `search_batch` >= 1, a shape score and `search_top` 1 no candidate's fit but the chosen
+    one's is read, so only that one is fitted, with the key it would have had among all: the
+    same result as `search_candidates`' choice to float rounding, without the other
+    candidates' RANSAC. `search_batch` 0 keeps the code path of the bundles' figures."""
+    if cfg.search_score in _SHAPE_SCORES and cfg.search_top == 1 and cfg.search_batch:
+        _check_masked_score(cfg, obs_mask, goal_mask)
+        angles, shifts, cands, cg = _candidate_goals(obs, goal, cfg, obs_mask, goal_mask)
+
+        def one(c):
+            f = iterative_flow(flow_fn, obs, c, cfg.iterations)
+            return f, _shape_score(obs, f, c, cfg, obs_mask, goal_mask)
+
+        flows, score = _over_candidates(one, cands, cfg)
+        best = jnp.argmax(score)
+        keys = jax.random.split(jax.random.fold_in(key, 1), cands.shape[0])
+        res = _candidate_fit(
+            obs, flows[best], angles[best], shifts[best], cg, keys[best], cfg, obs_mask
+        )
+        return refine_alignment(flow_fn, obs, goal, res, key, cfg, obs_mask)
     found = search_candidates(flow_fn, obs, goal, key, cfg, check_flow_fn, obs_mask, goal_mask)
     fits, score = found.fits, found.score
     coarse = dataclasses.replace(cfg.ransac, hypotheses=cfg.search_hypotheses)
@@ -247,7 +309,12 @@ def shape_refine(flow_fn, obs: jax.Array, goal: jax.Array, res, cfg: PolicyConfi
             still = (jnp.linalg.norm(flow[:, :2], axis=-1) < cfg.shape_static).astype(obs.dtype)
             weights = jnp.where(jnp.sum(still) >= 0.1 * obs.shape[0], still, jnp.ones_like(still))
         r_r, t_r = shape_align_in_plane(
-            obs + flow, aligned, max_deg=cfg.shape_max_deg, sigma=cfg.shape_sigma, weights=weights
+            obs + flow,
+            aligned,
+            max_deg=cfg.shape_max_deg,
+            sigma=cfg.shape_sigma,
+            weights=weights,
+            grid=cfg.shape_grid,
         )
         rot, t = rot @ r_r, rot @ t_r + t
     if best is not None:

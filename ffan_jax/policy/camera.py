@@ -229,6 +229,7 @@ def shape_rounds(flow_fn, obs, obs_mask, goal, goal_mask, rot, trans, cfg: Polic
             sigma=cfg.shape_sigma,
             src_mask=seen,
             dst_mask=goal_mask,
+            grid=cfg.shape_grid,
         )
         # The turn alone, about the aligned goal's centroid ca (aligned <- r_r^T (aligned - ca)
         # + ca): the shapes' centroids would move the goal onto the predicted shape, which a

@@ -67,6 +67,10 @@ class PolicyConfig:
     search_angles: int = 24
     search_refine: int = 2
     search_hypotheses: int = 1024  # RANSAC M per candidate (the refinements use `ransac`'s)
+    # How many candidates' flows the search computes at once: 0, all of them (one `vmap`); n >=
+    # 1, n at a time (`jax.lax.map`; 1: one by one). The results are the same to float
+    # rounding; on a CPU one by one is faster (docs/camera.md, "A faster search").
+    search_batch: int = 0
     # Where each turned candidate goal is put before its flow (`_placements`): "centroid" (its
     # centroid on the observation's), "box" (also its bounding box's centre on the
     # observation's), "edges" (also the box's low or high edge, in x or in y) or "outline"
@@ -93,6 +97,12 @@ class PolicyConfig:
     shape_rounds: int = 0
     shape_max_deg: float = 8.0
     shape_sigma: float = 0.01
+    # > 0: each round's kernel correlation is read from the goal's kernel field on that many
+    # grid nodes a side (`ffan_jax.align.shape.kernel_field`, built once per round), instead of
+    # summed over every pair of points for every angle tried (0: exact). 128 nodes keep the
+    # correlation within about 0.1% and cut a round's registration about fortyfold at 1,000
+    # points (docs/camera.md, "Shape rounds on a grid").
+    shape_grid: int = 0
     # > 0: the shape rounds weigh only the vertices whose predicted flow is under this (m, in
     # the plane), the part of the cloth the fold leaves in place, whose predicted shape is
     # exact; the whole cloth when fewer than a tenth of the vertices are that still. 0: all.
@@ -161,6 +171,8 @@ class PolicyConfig:
             raise InputError(f"unknown first_pass {self.first_pass!r}; choose from {FIRST_PASSES}")
         if not 1 <= self.search_top <= self.search_angles:
             raise InputError(f"search_top must be in [1, search_angles], got {self.search_top}")
+        if self.search_batch < 0:
+            raise InputError(f"search_batch must be >= 0, got {self.search_batch}")
         if self.search_angles < 1 or self.search_refine < 0 or self.search_hypotheses < 1:
             raise InputError(
                 "search_angles and search_hypotheses must be >= 1 and search_refine >= 0, got "
@@ -175,6 +187,8 @@ class PolicyConfig:
                 "shape_rounds must be >= 0 and shape_max_deg, shape_sigma > 0, got "
                 f"{self.shape_rounds}, {self.shape_max_deg}, {self.shape_sigma}"
             )
+        if self.shape_grid != 0 and self.shape_grid < 8:
+            raise InputError(f"shape_grid must be 0 (exact) or >= 8 nodes, got {self.shape_grid}")
         if self.flow_average not in FLOW_AVERAGES:
             raise InputError(
                 f"unknown flow_average {self.flow_average!r}; choose from {tuple(FLOW_AVERAGES)}"
