@@ -153,9 +153,9 @@ def add(sub) -> None:
         "--search-points",
         type=int,
         default=None,
-        help="--input camera, --first-pass search: points per cloud of the whole first pass "
-        "(the search's candidates, refinements and identity check; default: the checkpoint's "
-        "camera_policy.json, or all)",
+        help="--input camera, --first-pass search: points per cloud of the first pass (the "
+        "search's candidates and refinements; the identity check runs on the full clouds; "
+        "default: the checkpoint's camera_policy.json, or all)",
     )
     e.add_argument(
         "--fit-turns",

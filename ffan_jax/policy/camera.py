@@ -21,9 +21,9 @@ policy(params, obs, obs_mask, goal, goal_mask, key) -> `Action`, pure and jit-sa
    observed points, and place = pick + flow.
 
 With `cfg.keep_identity` the goal as given is kept when it explains the predicted shape at least
-as well as the aligned goal (the mesh policy's identity check, on the real points of the first
-pass's clouds, by the first pass's FlowNet when they are subsampled), each distance within half
-the goal cloud's spacing counting as none (`_tolerance`). The
+as well as the aligned goal (the mesh policy's identity check, on the full clouds by the main
+FlowNet, also when the first pass ran on a subsample), each distance within half the goal
+cloud's spacing counting as none (`_tolerance`). The
 second pass and the picks may be averaged over the scene's maps (`flow_average`,
 `pick_average`, `pick_combine`) as in the mesh policy. The shape rounds' static weighting and
 guard, turns and the identity tolerance are mesh-only: `cfg` must leave them at their
@@ -83,7 +83,8 @@ def make_camera_policy(
     """graphdefs: {"flownet", "picknet"} NNX graph definitions, and optionally
     "align_flownet", the first pass's FlowNet (the search's candidates and refinements; params
     then has it too); k: neighbours per point; search_points: the points per cloud of
-    `first_pass="search"`'s candidates, refinements and identity check (None: all);
+    `first_pass="search"`'s candidates and refinements (None: all; the identity check always
+    runs on the full clouds);
     fit_turns: > 1, the fit is also tried composed with that many evenly spaced turns of the
     observation about its centroid, the best kept (`best_turned_fit`); pick_reach: > 0, each
     pick on the cloud's outline moves out towards the cloth's edge, its place by the flow
@@ -147,7 +148,6 @@ def make_camera_policy(
         # The first pass's clouds: `search_points` of each cloud's points at random (on their own
         # graphs), or the full clouds on their graphs.
         sub, so, som, sg, sgm = first_full, obs, om, goal, gm
-        check = full  # the identity check's FlowNet: the main one on the full clouds
         search = cfg.align and cfg.first_pass == "search"
         if search and search_points is not None and search_points < max(len(obs), len(goal)):
             n_o, n_g = (min(search_points, x.shape[0]) for x in (obs, goal))
@@ -160,7 +160,6 @@ def make_camera_policy(
                 sgm,
                 align_net,
             )
-            check = sub
         if search:
             res = rotation_search(sub, so, sg, key, cfg, obs_mask=som, goal_mask=sgm)
             rot, trans, inl = res.rotation, res.translation, res.score
@@ -176,13 +175,13 @@ def make_camera_policy(
             rot, trans = best_turned_fit(full, obs, om, goal, gm, rot, trans, fit_turns, cfg)
         goal_aligned = (goal - trans) @ rot  # row-wise R^T (g - t)
         if cfg.align and cfg.keep_identity:
-            # The mesh policy's identity check (one pass to each goal, on the real points of the
-            # first pass's clouds: the full clouds, or the subsample with the first pass's
-            # FlowNet).
-            sg_aligned = (sg - trans) @ rot
-            f_al = iterative_flow(check, so, sg_aligned, cfg.iterations)
+            # The mesh policy's identity check (one pass to each goal), on the full clouds with
+            # the main FlowNet, whatever the first pass ran on: on a subsample the tolerance of
+            # half its spacing lets a turned goal pass as aligned (docs/camera.md, "The fast
+            # first pass again").
+            f_al = iterative_flow(full, obs, goal_aligned, cfg.iterations)
             keep, _ = identity_check(
-                check, so, sg, sg_aligned, f_al, cfg.iterations, som, sgm, _tolerance(sg, sgm)
+                full, obs, goal, goal_aligned, f_al, cfg.iterations, om, gm, _tolerance(goal, gm)
             )
             goal_aligned = jnp.where(keep, goal, goal_aligned)
             rot = jnp.where(keep, jnp.eye(3), rot)
