@@ -108,9 +108,9 @@ def kernel_field(
     separable, so the field is one matrix product, M x nodes^2 x 5 terms, after which each
     point read costs a few lookups instead of M terms: scoring many turns of one source cloud
     becomes cheap (`shape_align_in_plane(grid=)`). Its error is that of the interpolation: at
-    128 nodes, within 0.5% of the exact sum on a 10 x 10 mesh and 0.1% on camera clouds
-    (tests/test_policy.py). Returns corr(x (N, 3), weights (N,) | None) -> the correlation, as
-    `kernel_correlation`'s; points outside the grid read 0."""
+    128 nodes, within 0.5% of the exact sum on a bunched 10 x 10 mesh (tests/test_policy.py)
+    and about 0.1% on clouds as dense as the camera's. Returns corr(x (N, 3), weights (N,) |
+    None) -> the correlation, as `kernel_correlation`'s; points outside the grid read 0."""
     dm = jnp.ones(dst.shape[0], dst.dtype) if dst_mask is None else jnp.asarray(dst_mask, dst.dtype)
     half = radius + 3.0 * jnp.sqrt(2.0) * sigma
     cell = 2.0 * half / (nodes - 1)

@@ -100,8 +100,8 @@ class PolicyConfig:
     # > 0: each round's kernel correlation is read from the goal's kernel field on that many
     # grid nodes a side (`ffan_jax.align.shape.kernel_field`, built once per round), instead of
     # summed over every pair of points for every angle tried (0: exact). 128 nodes keep the
-    # correlation within about 0.1% and cut a round's registration about fortyfold at 1,000
-    # points (docs/camera.md, "Shape rounds on a grid").
+    # correlation within 0.5% (about 0.1% on camera clouds) and cut a round's registration
+    # about fortyfold at 1,000 points (docs/camera.md, "A faster search").
     shape_grid: int = 0
     # > 0: the shape rounds weigh only the vertices whose predicted flow is under this (m, in
     # the plane), the part of the cloth the fold leaves in place, whose predicted shape is
