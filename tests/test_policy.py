@@ -443,6 +443,19 @@ def test_kernel_field_matches_the_pairwise_correlation(scene):
         assert abs(ests[1] - deg) < 0.15 and abs(ests[1] - ests[0]) < 0.15, (deg, ests)
     with pytest.raises(ValueError, match="grid"):
         shape_align_in_plane(src, src, grid=4)
+    with pytest.raises(ValueError, match="nodes >= 8"):
+        kernel_field(dst, 0.01, 4, radius, (z.min(), z.max()))
+    with pytest.raises(ValueError, match=r"\(M, 3\)"):
+        kernel_field(dst[:, :2], 0.01, 32, radius, (z.min(), z.max()))
+    # `ffan bench shape`'s rows: the exact one first, the grid's ratio to it, the angle found.
+    from ffan_jax.align.bench import bench_shape
+
+    rows = bench_shape(n=400, grids=(128,), repeats=1)
+    assert [r["grid"] for r in rows] == [0, 128] and rows[0]["ratio_to_exact"] == 1.0
+    assert all(abs(r["angle_deg"] - 4.0) < 0.1 for r in rows), rows
+    assert abs(rows[1]["correlation_rel_error"]) < 0.005
+    with pytest.raises(ValueError, match="grids >= 8"):
+        bench_shape(n=64, grids=(4,))
     with pytest.raises(ValueError, match="shape_grid"):
         PolicyConfig(shape_grid=3)
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from ffan_jax.align.ransac import RansacConfig, ransac_align
 
-__all__ = ["bench_ransac", "make_scene"]
+__all__ = ["bench_ransac", "bench_shape", "make_scene"]
 
 OPS_PER_PAIR = 17
 LANES = 16  # float32 per AVX-512 vector
@@ -174,3 +174,51 @@ def bench_ransac(
             elif o3d_row is not None:
                 row["open3d_error"] = o3d_row["error"]
             yield row
+
+
+def bench_shape(n: int = 1000, grids=(64, 128), repeats: int = 20, seed: int = 0) -> list[dict]:
+    """`ffan bench shape`: one `shape_align_in_plane` call (the shape rounds' registration) on
+    the grid of `kernel_field` against the exact pairwise sum, timed in the same run. The scene
+    is `make_scene`'s wrinkled 0.3 m cloth of `n` points with a second layer 6 mm up on a third
+    of it, registered to itself turned by 4 deg about z, moved 1 cm and shuffled (no index
+    correspondence). Each row: the median ms over `repeats` jitted calls, its ratio to the exact
+    row's, the angle found (deg, the truth 4) and the correlation at the truth relative to the
+    exact sum's."""
+    from ffan_jax.align.shape import kernel_correlation, kernel_field, shape_align_in_plane
+    from ffan_jax.errors import InputError
+    from ffan_jax.geometry import rotation_z
+
+    if n < 16 or repeats < 1 or any(g < 8 for g in grids):
+        raise InputError(f"need n >= 16, repeats >= 1 and grids >= 8, got {n}, {repeats}, {grids}")
+    rng = np.random.default_rng(seed)
+    src = make_scene(n, seed)[0]
+    src[src[:, 0] > 0.05, 2] += 0.006
+    rot = np.asarray(rotation_z(np.deg2rad(4.0)), np.float32)
+    dst = (src @ rot.T + np.array([0.01, -0.01, 0.0], np.float32))[rng.permutation(n)]
+    src_c = src - src.mean(0)
+    dst_c = dst - dst.mean(0)
+    exact_corr = float(kernel_correlation(src_c @ rot.T, dst_c, 0.01))
+    rows, ref = [], None
+    for grid in (0, *grids):
+        fn = jax.jit(lambda a, b, g=grid: shape_align_in_plane(a, b, grid=g))
+        times = _time(lambda i, fn=fn: fn(src + 1e-9 * i, dst), repeats)
+        r, _ = fn(src, dst)
+        ms = 1e3 * statistics.median(times)
+        ref = ms if ref is None else ref
+        row = {
+            "bench": "shape",
+            "points": n,
+            "grid": grid,
+            "ms_median": ms,
+            "ratio_to_exact": ms / ref,
+            "angle_deg": float(np.degrees(np.arctan2(float(r[1, 0]), float(r[0, 0])))),
+            "true_angle_deg": 4.0,
+        }
+        if grid:
+            both = np.concatenate([src_c @ rot.T, dst_c])
+            radius = float(np.linalg.norm(both[:, :2], axis=-1).max())
+            z = (float(both[:, 2].min()), float(both[:, 2].max()))
+            corr = kernel_field(dst_c, 0.01, grid, radius, z)
+            row["correlation_rel_error"] = float(corr(src_c @ rot.T)) / exact_corr - 1.0
+        rows.append(row)
+    return rows

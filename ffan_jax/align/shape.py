@@ -88,7 +88,8 @@ def chamfer_distance(
 
 # The heights of `kernel_field`'s nodes: five across the clouds' heights, read by cubic
 # interpolation (the kernel is wider than a few stacked layers of cloth, so that is close:
-# within 0.1% of the exact sum on a bunched fold 4 cm tall).
+# with 128 nodes a side, within 0.5% of the exact sum on a bunched fold 4 cm tall,
+# tests/test_policy.py).
 _FIELD_Z_NODES = 5
 
 
@@ -111,6 +112,10 @@ def kernel_field(
     128 nodes, within 0.5% of the exact sum on a bunched 10 x 10 mesh (tests/test_policy.py)
     and about 0.1% on clouds as dense as the camera's. Returns corr(x (N, 3), weights (N,) |
     None) -> the correlation, as `kernel_correlation`'s; points outside the grid read 0."""
+    if nodes < 8 or sigma <= 0.0:
+        raise InputError(f"kernel_field needs nodes >= 8 and sigma > 0, got {nodes}, {sigma}")
+    if jnp.ndim(dst) != 2 or jnp.shape(dst)[-1] != 3:
+        raise InputError(f"dst must be (M, 3), got {jnp.shape(dst)}")
     dm = jnp.ones(dst.shape[0], dst.dtype) if dst_mask is None else jnp.asarray(dst_mask, dst.dtype)
     half = radius + 3.0 * jnp.sqrt(2.0) * sigma
     cell = 2.0 * half / (nodes - 1)

@@ -85,6 +85,15 @@ def _ransac(args) -> None:
         print_row(row, args.json)
 
 
+def _shape(args) -> None:
+    from ffan_jax.align.bench import bench_shape
+
+    for row in bench_shape(
+        n=args.points, grids=[int(g) for g in args.grids.split(",")], repeats=args.repeats
+    ):
+        print_row(row, args.json)
+
+
 def _policy(args) -> None:
     from ffan_jax.eval.bench import bench_camera_policy, bench_policy
 
@@ -186,6 +195,13 @@ def add(sub) -> None:
     p.add_argument("--eps", type=float, default=0.01, help="inlier threshold (m)")
     p.add_argument("--repeats", type=int, default=30, help="timed calls")
 
+    p = bench(
+        "shape", _shape, "the shape registration on the kernel field's grid against the exact sum"
+    )
+    p.add_argument("--points", type=int, default=1000, help="N")
+    p.add_argument("--grids", default="64,128", help="grid nodes a side, comma-separated")
+    p.add_argument("--repeats", type=int, default=20, help="timed calls")
+
     p = bench("policy", _policy, "the jitted policy call, single and batched")
     p.add_argument(
         "--input",
@@ -206,9 +222,9 @@ def add(sub) -> None:
         "--search-points",
         type=int,
         default=None,
-        help="--input camera, --first-pass search: points per cloud of the whole first pass "
-        "(the search's candidates, refinements and identity check; default: the checkpoint's "
-        "camera_policy.json, or all)",
+        help="--input camera, --first-pass search: points per cloud of the first pass (the "
+        "search's candidates and refinements; the identity check runs on the full clouds; "
+        "default: the checkpoint's camera_policy.json, or all)",
     )
     p.add_argument(
         "--fit-turns",
