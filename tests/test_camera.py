@@ -177,20 +177,23 @@ def test_surface_labels_equal_the_mesh_flow_at_vertices(sim):
     )
 
 
-@pytest.mark.parametrize("refine", [0, 4])
-def test_flow_for_a_camera_goal_ignores_its_point_order_and_size(refine):
+@pytest.mark.parametrize(
+    "extra", [{}, {"refine_neighbours": 4}, {"cross_blocks": 1}], ids=["plain", "refine", "blocks"]
+)
+def test_flow_for_a_camera_goal_ignores_its_point_order_and_size(extra):
     """FlowNet with the goal on its own graph: relabelling the goal's points by a random
     permutation changes the observation's flow by at most 1e-5 m, and observation and goal
     of different sizes run in one jitted function; also with a local refinement
-    (`refine_neighbours`, its parameters made random: its last layer starts at zero)."""
+    (`refine_neighbours`) or a second round of matching (`cross_blocks`), their parameters
+    made random (their last layers start at zero)."""
     from ffan_jax.models import create_model
     from ffan_jax.models.graphs import batch_neighbour_graph
 
     rng = np.random.default_rng(2)
-    model_cfg = {"width": 32, "heads": 4, "edge_features": True, "refine_neighbours": refine}
+    model_cfg = {"width": 32, "heads": 4, "edge_features": True, **extra}
     net = create_model("flownet", model_cfg, seed=0)
     gd, params = nnx.split(net)
-    if refine:
+    if extra:
         params = jax.tree.map(
             lambda x: x + 0.1 * jnp.asarray(rng.standard_normal(x.shape), x.dtype), params
         )
@@ -388,6 +391,14 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
     reach = jax.jit(make_camera_policy(gds, PolicyConfig(align=False), k=6, pick_reach=0.5))
     act = reach(params, o, om, g, gm, jax.random.key(0))
     assert np.isfinite(np.asarray(act.pick)[np.asarray(act.arms)]).all()
+    for bad in (-1, 1, 2):
+        with pytest.raises(ValueError, match="place_fit must be 0"):
+            make_camera_policy(gds, search, k=6, place_fit=bad)
+    fitted = jax.jit(make_camera_policy(gds, PolicyConfig(align=False), k=6, place_fit=12))
+    act = fitted(params, o, om, g, gm, jax.random.key(0))
+    for a in np.flatnonzero(np.asarray(act.arms)):
+        assert np.isfinite(np.asarray(act.place[a])).all()
+        assert np.linalg.norm(np.asarray(act.place[a]) - np.asarray(act.pick[a])) < 1.0
 
 
 def test_graph_and_camera_policy_refuse_bad_clouds():
@@ -830,3 +841,40 @@ def test_reach_out_moves_outline_picks_to_the_cloths_edge_with_the_flow_extrapol
     np.testing.assert_allclose(moves[99], [pixel / 2, pixel / 2, 0.0], atol=1e-6)
     assert abs(moves[5][0]) < 1e-6 and -pixel / 2 <= moves[5][1] < -pixel / 8
     np.testing.assert_allclose(moves[55], 0.0, atol=1e-6)
+
+
+def test_rigid_place_follows_a_flaps_rigid_motion_and_ignores_padding():
+    """Over a flap folded about the line x = 0.05 (a half turn about it, 4 mm up) the flow is
+    rigid: `rigid_place` takes a pick to the motion's image of it, to 1e-5 m, also a pick
+    outside its neighbours (the cloth's corner). With the flow 10% short at the picked point
+    only, the fit's other points outvote it: the place misses by under a quarter of that.
+    Padded points with garbage flow weigh nothing, and a cloud with fewer real points than
+    asked still fits."""
+    from ffan_jax.policy.camera import rigid_place
+
+    xs = np.arange(8, dtype=np.float32) * 0.01 + 0.06
+    pts = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    pts = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], 1)  # (64, 3), x > 0.05
+    rot = np.diag([-1.0, 1.0, -1.0]).astype(np.float32)  # a half turn about the y axis
+    line = np.array([0.05, 0.0, 0.002], np.float32)
+
+    def motion(p):
+        return (p - line) @ rot.T + line
+
+    o, om = pad_cloud(pts, 80)
+    flow = np.where(om[:, None], motion(o) - o, 0.0).astype(np.float32)
+    flow[~om] = 5.0  # garbage on the padded rows
+    j = 63  # the lattice's far corner
+    shrunk = flow.copy()
+    shrunk[j] *= 0.9
+    corner = pts[j] + np.array([0.004, 0.004, 0.0], np.float32)  # beyond the cloud
+    for pick in (pts[j], corner):
+        got = rigid_place(*map(jnp.asarray, (pick, o, om, flow)), 16)
+        np.testing.assert_allclose(np.asarray(got), motion(pick), atol=1e-5)
+    got = np.asarray(rigid_place(*map(jnp.asarray, (pts[j], o, om, shrunk)), 16))
+    miss = np.linalg.norm(got - motion(pts[j]))
+    assert miss < 0.25 * np.linalg.norm(0.1 * flow[j])  # its own flow alone misses by 10%
+    few = rigid_place(*map(jnp.asarray, (pts[0], o, om, flow)), 72)  # 64 real of 72 asked
+    np.testing.assert_allclose(np.asarray(few), motion(pts[0]), atol=1e-5)
+    off = np.asarray(rigid_place(*map(jnp.asarray, (pts[j], o, om, shrunk)), 3))
+    assert np.isfinite(off).all()

@@ -334,13 +334,21 @@ def test_local_refinement_matches_its_per_point_definition():
         np.testing.assert_allclose(got, reference(mask), rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="refine_neighbours must be an integer >= 1"):
         create_model("flownet", {"width": 16, "heads": 2, "refine_neighbours": -1})
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ValueError, match="cross_blocks must be an integer >= 0"):
+            create_model("flownet", {"width": 16, "heads": 2, "cross_blocks": bad})
+    with pytest.raises(ValueError, match="'cross_blocks' is a FlowNet field"):
+        create_model("picknet1", {"width": 16, "heads": 2, "cross_blocks": 1})
 
 
-def test_init_partial_carries_the_trained_parameters_over(tmp_path):
-    """A stage whose model adds a refinement to its init's starts from the init's trained
-    parameters, the refinement's left fresh, so it computes the trained model's flow (its last
-    layer is zero); without `init_partial` the configs must be equal, and a model that has no
-    place for a trained parameter is refused by name."""
+@pytest.mark.parametrize(
+    "added", [{"refine_neighbours": 4}, {"cross_blocks": 2}], ids=["refine", "blocks"]
+)
+def test_init_partial_carries_the_trained_parameters_over(tmp_path, added):
+    """A stage whose model adds a refinement or rounds of matching to its init's starts from
+    the init's trained parameters, the added ones left fresh, so it computes the trained
+    model's flow (their last layers are zero); without `init_partial` the configs must be
+    equal, and a model that has no place for a trained parameter is refused by name."""
     import json
 
     from flax import nnx
@@ -354,7 +362,7 @@ def test_init_partial_carries_the_trained_parameters_over(tmp_path):
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"seed": 0, "flownet": {"model": base_cfg}}))
     save_params(str(run), 10, nnx.split(trained)[1])
-    new_cfg = {**base_cfg, "refine_neighbours": 4}
+    new_cfg = {**base_cfg, **added}
     cfg = {
         "flownet": {"model": base_cfg},
         "camera_flownet": {"model": new_cfg, "init": "flownet", "init_partial": True},

@@ -12,7 +12,8 @@ the plane; under 1: the FlowNet under-folds); `--per-pick` also prints it for ea
 its goal's name and the exact flow's length.
 
 Usage: python experiments/tools/camera_goal_flow_error.py CKPT [--goals DIR] [--set aligned]
-       [--stages camera_flownet,flownet] [--image-size PX] [--pick-reach R] [--per-pick]
+       [--stages camera_flownet,flownet] [--image-size PX] [--pick-reach R] [--place-fit K]
+       [--per-pick]
 
 Each stage is the bundle's directory of that name (`camera_flownet`: trained on camera clouds;
 `flownet`: the mesh FlowNet, given the clouds on 8-neighbour graphs); one JSON line each.
@@ -28,7 +29,10 @@ vertex nearest it at its offset (`ClothConfig.grasp_at="point"`), so that vertex
 goal position by the flow's error there; `grasped_pick_vertex_pct` is how often that vertex is
 the expert's. With `--pick-reach R` the same for the pick moved out by `policy.camera.reach_out`
 (`reach_*`, the flow extrapolated by the predicted flow's gradient) and, as a bound, by the
-exact flow's (`reach_exact_gradient_grasp_error_mm`).
+exact flow's (`reach_exact_gradient_grasp_error_mm`). With `--place-fit K` also with the
+place in the plane where the rigid motion fitted to the predicted flow of the K observed points
+nearest the pick takes it (`policy.camera.rigid_place`, the camera policy's `place_fit`):
+`fit_grasp_error_mm` and, with `--pick-reach`, `reach_fit_grasp_error_mm`.
 """
 
 import argparse
@@ -45,7 +49,7 @@ from ffan_jax.data.camera import surface_flow
 from ffan_jax.data.goals import load_goal_set
 from ffan_jax.eval.closed_loop import CameraViews
 from ffan_jax.models.graphs import batch_neighbour_graph
-from ffan_jax.policy.camera import reach_out
+from ffan_jax.policy.camera import reach_out, rigid_place
 from ffan_jax.sim.cloth import ClothConfig
 from ffan_jax.sim.observe import cloud_for_pixel
 
@@ -89,6 +93,7 @@ def main() -> None:
     ap.add_argument("--stages", default="camera_flownet,flownet")
     ap.add_argument("--image-size", type=int, default=None, help="px, both clouds' camera")
     ap.add_argument("--pick-reach", type=float, default=None, help="the picks moved out so")
+    ap.add_argument("--place-fit", type=int, default=None, help="places by a rigid fit of K points")
     ap.add_argument("--per-pick", action="store_true", help="a JSON line per expert pick too")
     args = ap.parse_args()
     gs = load_goal_set(os.path.join(args.goals, f"{args.set}.npz"))
@@ -115,7 +120,7 @@ def main() -> None:
         pred = np.stack([np.asarray(one(*a)) for a in zip(obs, om, goal, gm, strict=True)])
         e = np.linalg.norm(pred - flow, axis=-1)
         pick_e, pick_d, ratio = [], [], []
-        grasp = {"": [], "reach_": [], "reach_exact_gradient_": []}
+        grasp = {"": [], "reach_": [], "reach_exact_gradient_": [], "fit_": [], "reach_fit_": []}
         hit = {"": [], "reach_": []}
         for i in range(len(obs)):
             true_flow = gs.final_goals[i] - gs.start[i]  # each vertex's
@@ -146,6 +151,14 @@ def main() -> None:
                 u, err = grasped(obs[i, j], pred[i, j])
                 grasp[""].append(err)
                 hit[""].append(u == v)
+
+                def fitted(point, point_flow, cloud=(obs[i], om[i], pred[i])):
+                    # the place in the plane by the rigid fit; the height from the point's flow
+                    to = rigid_place(*map(jnp.asarray, (point, *cloud)), args.place_fit)
+                    return np.concatenate([np.asarray(to)[:2] - point[:2], point_flow[2:]])
+
+                if args.place_fit:
+                    grasp["fit_"].append(grasped(obs[i, j], fitted(obs[i, j], pred[i, j]))[1])
                 if args.pick_reach is not None:
                     for name, f in (("reach_", pred[i]), ("reach_exact_gradient_", flow[i])):
                         p2, f2 = reach_out(
@@ -156,6 +169,9 @@ def main() -> None:
                         grasp[name].append(err2)
                         if name == "reach_":
                             hit[name].append(u2 == v)
+                            if args.place_fit:
+                                f3 = fitted(np.asarray(p2), f2)
+                                grasp["reach_fit_"].append(grasped(np.asarray(p2), f3)[1])
         along = _along_by_radius(obs, om, flow, pred)
         row = {
             "stage": stage,
@@ -176,6 +192,7 @@ def main() -> None:
             "observed_points_mean": float(om.sum(1).mean()),
             "image_size": cloud.image_size,
             **({"pick_reach": args.pick_reach} if args.pick_reach is not None else {}),
+            **({"place_fit": args.place_fit} if args.place_fit else {}),
         }
         print(json.dumps(row), flush=True)
 

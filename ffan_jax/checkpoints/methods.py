@@ -164,7 +164,7 @@ def _load_ffan(ckpt_dir: str, method: str, **overrides):
 
 
 # `make_camera_policy`'s own settings, which the mesh policy refuses.
-CAMERA_ONLY_FIELDS = ("search_points", "fit_turns", "pick_reach")
+CAMERA_ONLY_FIELDS = ("search_points", "fit_turns", "pick_reach", "place_fit")
 
 # The camera policy's settings a bundle may carry in CKPT/camera_policy.json: the
 # `PolicyConfig` fields the camera policy has and `CAMERA_ONLY_FIELDS`.
@@ -221,6 +221,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     search_points = settings.pop("search_points", None)
     fit_turns = int(settings.pop("fit_turns", 1))
     pick_reach = float(settings.pop("pick_reach", 0.0))
+    place_fit = int(settings.pop("place_fit", 0))
     cfg = PolicyConfig(
         gaussian_sigma=pcfg[pick_stage]["gaussian_sigma"],
         ransac=settings.pop("ransac", RansacConfig(in_plane=True)),
@@ -236,7 +237,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     if os.path.isdir(align_dir):  # the first pass's FlowNet, trained on near-aligned goals
         align_net, _ = load_trained(align_dir, "camera_align_flownet")
         graphdefs["align_flownet"], params["align_flownet"] = nnx.split(align_net)
-    policy = make_camera_policy(graphdefs, cfg, k, search_points, fit_turns, pick_reach)
+    policy = make_camera_policy(graphdefs, cfg, k, search_points, fit_turns, pick_reach, place_fit)
     info = {
         "ckpt": ckpt_dir,
         "method": method,
@@ -250,6 +251,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
             "search_points": search_points,
             "fit_turns": fit_turns,
             "pick_reach": pick_reach,
+            "place_fit": place_fit,
             "k": k,
         },
         "flow_stage": flow_stage,

@@ -107,6 +107,7 @@ def _policy(args) -> None:
             "search_batch": args.search_batch,
             "fit_turns": args.fit_turns,
             "pick_reach": args.pick_reach,
+            "place_fit": args.place_fit,
         }
         overrides = {k: v for k, v in given.items() if v is not None}
         row = bench_camera_policy(ckpt=args.ckpt, repeats=args.repeats, overrides=overrides)
@@ -237,6 +238,13 @@ def add(sub) -> None:
         type=float,
         default=None,
         help="--input camera: picks moved out to the cloth's edge by this (default: the "
+        "checkpoint's camera_policy.json)",
+    )
+    p.add_argument(
+        "--place-fit",
+        type=int,
+        default=None,
+        help="--input camera: places by the rigid fit of this many points' flow (default: the "
         "checkpoint's camera_policy.json)",
     )
 

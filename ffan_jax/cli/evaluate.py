@@ -7,7 +7,7 @@ import sys
 from ffan_jax.cli.common import FLOW_AVERAGES, SEARCH_SCORES, add_alignment_args
 
 # `ffan eval` flags that are `PolicyConfig` fields of the same name, and the camera policy's
-# `search_points`, `fit_turns` and `pick_reach` (None: the checkpoint's policy.json or
+# `search_points`, `fit_turns`, `pick_reach` and `place_fit` (None: the checkpoint's policy.json or
 # camera_policy.json, or the default); on/off flags become booleans.
 POLICY_FLAGS = (
     "iterations",
@@ -29,6 +29,7 @@ POLICY_FLAGS = (
     "search_points",
     "fit_turns",
     "pick_reach",
+    "place_fit",
 )
 
 
@@ -172,6 +173,14 @@ def add(sub) -> None:
         help="--input camera: move each pick on the cloud's outline out towards the cloth's edge "
         "by this times its offset from its neighbours' centroid, the place by the flow "
         "extrapolated there (0-2; default: the checkpoint's camera_policy.json, or 0: off)",
+    )
+    e.add_argument(
+        "--place-fit",
+        type=int,
+        default=None,
+        help="--input camera: each place where the rigid motion fitted to the flow of the "
+        "pick's this many nearest observed points takes it, not pick + its own flow "
+        "(default: the checkpoint's camera_policy.json, or 0: off)",
     )
     e.add_argument(
         "--shape-static",

@@ -191,6 +191,7 @@ def bench_camera_policy(
                     "search_batch",
                     "fit_turns",
                     "pick_reach",
+                    "place_fit",
                 )
             },
         }

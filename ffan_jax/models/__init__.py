@@ -54,6 +54,7 @@ _GRAPH_FIELDS = {
     "edge_features",
     "global_context",
     "refine_neighbours",
+    "cross_blocks",
 }
 
 
@@ -74,7 +75,7 @@ def _flownet(cfg: dict, rngs: nnx.Rngs) -> FlowNet3D:
 def _picknet(name: str, in_features: int) -> Callable[[dict, nnx.Rngs], PickNet3D]:
     def build(cfg: dict, rngs: nnx.Rngs) -> PickNet3D:
         cfg = _checked(name, cfg)
-        for field in ("transformer", "refine_neighbours"):
+        for field in ("transformer", "refine_neighbours", "cross_blocks"):
             if field in cfg:
                 raise InputError(f"{name}: {field!r} is a FlowNet field; PickNet has none")
         cfg.pop("query_block", None)

@@ -51,7 +51,17 @@ def attend(q, k, v, query_block: int = 0, kv_mask=None):
 class CrossAttention(nnx.Module):
     """obs (B, N, F), goal (B, M, F) -> (B, N, F): multi-head attention from obs to goal."""
 
-    def __init__(self, width: int, heads: int, *, rngs: nnx.Rngs, query_block: int = 0):
+    def __init__(
+        self,
+        width: int,
+        heads: int,
+        *,
+        rngs: nnx.Rngs,
+        query_block: int = 0,
+        zero_out: bool = False,
+    ):
+        """zero_out: the output projection starts at zero (a residual block that starts as the
+        identity)."""
         if width % heads:
             raise InputError(f"width {width} must be divisible by heads {heads}")
         self.heads, self.query_block = heads, query_block
@@ -61,7 +71,8 @@ class CrossAttention(nnx.Module):
         self.q = nnx.LinearGeneral(width, (heads, d), rngs=rngs)
         self.k = nnx.LinearGeneral(width, (heads, d), rngs=rngs)
         self.v = nnx.LinearGeneral(width, (heads, d), rngs=rngs)
-        self.out = nnx.LinearGeneral((heads, d), width, axis=(-2, -1), rngs=rngs)
+        init = {"kernel_init": nnx.initializers.zeros} if zero_out else {}
+        self.out = nnx.LinearGeneral((heads, d), width, axis=(-2, -1), rngs=rngs, **init)
 
     def __call__(
         self, obs: jax.Array, goal: jax.Array, goal_mask: jax.Array | None = None
@@ -74,10 +85,11 @@ class CrossAttention(nnx.Module):
 class FeedForward(nnx.Module):
     """x (B, N, F) -> (B, N, F): LayerNorm, Dense(F, mult F), ReLU, Dense(mult F, F)."""
 
-    def __init__(self, width: int, *, rngs: nnx.Rngs, mult: int = 2):
+    def __init__(self, width: int, *, rngs: nnx.Rngs, mult: int = 2, zero_out: bool = False):
         self.norm = nnx.LayerNorm(width, rngs=rngs)
         self.up = nnx.Linear(width, mult * width, rngs=rngs)
-        self.down = nnx.Linear(mult * width, width, rngs=rngs)
+        init = {"kernel_init": nnx.initializers.zeros} if zero_out else {}
+        self.down = nnx.Linear(mult * width, width, rngs=rngs, **init)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         return self.down(jax.nn.relu(self.up(self.norm(x))))
@@ -112,3 +124,18 @@ class DCPTransformer(nnx.Module):
         o = o + self.cross(o, g, mask)
         o = o + self.obs_ff(o)
         return o - obs
+
+
+class CrossBlock(nnx.Module):
+    """One more round of matching after T: o = o + CA(o, g); o = o + FF(o), both residual and
+    starting at zero, so that a FlowNet given blocks starts as the FlowNet it was (a
+    transformer decoder layer without the self-attention). The observation's features, already
+    informed by the goal, query the goal again."""
+
+    def __init__(self, width: int, heads: int, *, rngs: nnx.Rngs, query_block: int = 0):
+        self.cross = CrossAttention(width, heads, rngs=rngs, query_block=query_block, zero_out=True)
+        self.ff = FeedForward(width, rngs=rngs, zero_out=True)
+
+    def __call__(self, obs: jax.Array, goal: jax.Array, goal_mask: jax.Array | None = None):
+        o = obs + self.cross(obs, goal, goal_mask)
+        return o + self.ff(o)

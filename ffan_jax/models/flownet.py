@@ -11,6 +11,10 @@ A goal with its own graph (`goal_graph`, e.g. a camera cloud's neighbour graph o
 different sizes and orders; the cross-attention then ranges over the goal's real points
 (`goal_mask`), so the flow does not depend on the goal's point order.
 
+With `cross_blocks` > 0, c'' goes through that many more rounds of matching before M
+(`attention.CrossBlock`: cross-attention to the goal and a feed-forward layer, residual, each
+starting at zero so that a trained FlowNet given them starts as it was).
+
 With `refine_neighbours` > 0 the flow then gets a local correction (`refine.LocalRefine`): from
 the goal points nearest each point's predicted destination, as many as that.
 
@@ -29,7 +33,7 @@ import jraph
 from flax import nnx
 
 from ffan_jax.errors import InputError
-from ffan_jax.models.attention import CrossAttention, DCPTransformer
+from ffan_jax.models.attention import CrossAttention, CrossBlock, DCPTransformer
 from ffan_jax.models.gat import GATEncoder
 from ffan_jax.models.refine import LocalRefine
 
@@ -52,6 +56,7 @@ class FlowNet3D(nnx.Module):
         transformer: str = "cross",
         edge_features: bool = False,
         refine_neighbours: int = 0,
+        cross_blocks: int = 0,
         rngs: nnx.Rngs,
     ):
         if transformer not in TRANSFORMERS:
@@ -68,6 +73,14 @@ class FlowNet3D(nnx.Module):
         self.transformer = TRANSFORMERS[transformer](
             width, heads, rngs=rngs, query_block=query_block
         )
+        if not isinstance(cross_blocks, int) or isinstance(cross_blocks, bool) or cross_blocks < 0:
+            raise InputError(f"cross_blocks must be an integer >= 0, got {cross_blocks!r}")
+        self.blocks = nnx.List(
+            [
+                CrossBlock(width, heads, rngs=rngs, query_block=query_block)
+                for _ in range(cross_blocks)
+            ]
+        )
         self.head1 = nnx.Linear(width, width, rngs=rngs)
         self.head2 = nnx.Linear(width, 3, rngs=rngs)
         self.refine = (
@@ -75,8 +88,11 @@ class FlowNet3D(nnx.Module):
         )
 
     def _head(self, c, c_g, obs, goal, goal_mask):
-        """The flow (m) from the attended features c (B, N, F): the head M, then the local
-        correction at its destinations when the model has one."""
+        """The flow (m) from the attended features c (B, N, F): the `cross_blocks` rounds of
+        matching, the head M, then the local correction at its destinations when the model has
+        one."""
+        for block in self.blocks:
+            c = block(c, c_g, goal_mask)
         out = self.head2(jax.nn.relu(self.head1(c)))  # (B, N, 3), decimetres
         if self.refine is not None:
             g = POSITION_SCALE * goal[..., :3]

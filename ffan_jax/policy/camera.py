@@ -18,7 +18,9 @@ policy(params, obs, obs_mask, goal, goal_mask, key) -> `Action`, pure and jit-sa
    (`best_turned_fit`), and the goal cloud is moved by T^-1 onto the observation;
 3. iterative flow again, to the aligned goal;
 4. PickNet1 and PickNet2 on the observed cloud's graph (padded points never win), picks are
-   observed points, and place = pick + flow.
+   observed points, and place = pick + flow; with `pick_reach` each pick moves out to the
+   cloth's edge (`reach_out`), and with `place_fit` its place is set in the plane by the rigid
+   motion fitted to its neighbours' flow (`rigid_place`).
 
 With `cfg.keep_identity` the goal as given is kept when it explains the predicted shape at least
 as well as the aligned goal (the mesh policy's identity check, on the full clouds by the main
@@ -41,7 +43,7 @@ from flax import nnx
 from ffan_jax.align.ransac import ransac_align
 from ffan_jax.align.shape import chamfer_distance, cloud_spacing, shape_align_in_plane, top_layer
 from ffan_jax.errors import InputError
-from ffan_jax.geometry import check_clouds, rotation_z
+from ffan_jax.geometry import check_clouds, fit_rigid, rotation_z
 from ffan_jax.models.graphs import batch_neighbour_graph
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.policy import Action, make_action
@@ -54,7 +56,7 @@ from ffan_jax.policy.alignment import (
 from ffan_jax.policy.config import FLOW_AVERAGES, PolicyConfig
 from ffan_jax.policy.maps import flow_averaged, map_averaged, map_best_picks
 
-__all__ = ["best_turned_fit", "make_camera_policy", "reach_out", "shape_rounds"]
+__all__ = ["best_turned_fit", "make_camera_policy", "reach_out", "rigid_place", "shape_rounds"]
 
 _MESH_ONLY = (
     "shape_static",
@@ -79,6 +81,7 @@ def make_camera_policy(
     search_points: int | None = None,
     fit_turns: int = 1,
     pick_reach: float = 0.0,
+    place_fit: int = 0,
 ) -> Callable:
     """graphdefs: {"flownet", "picknet"} NNX graph definitions, and optionally
     "align_flownet", the first pass's FlowNet (the search's candidates and refinements; params
@@ -88,7 +91,9 @@ def make_camera_policy(
     fit_turns: > 1, the fit is also tried composed with that many evenly spaced turns of the
     observation about its centroid, the best kept (`best_turned_fit`); pick_reach: > 0, each
     pick on the cloud's outline moves out towards the cloth's edge, its place by the flow
-    extrapolated there (`reach_out`)."""
+    extrapolated there (`reach_out`); place_fit: > 0, each place (in the plane) is where the
+    rigid motion fitted to the flow of the pick's `place_fit` nearest observed points takes
+    the pick (`rigid_place`), not pick + its own flow."""
     default = PolicyConfig()
     changed = [f for f in _MESH_ONLY if getattr(cfg, f) != getattr(default, f)]
     if changed:
@@ -104,6 +109,8 @@ def make_camera_policy(
         raise InputError(f"fit_turns must be >= 1, got {fit_turns}")
     if not 0.0 <= pick_reach <= 2.0:
         raise InputError(f"pick_reach must be in [0, 2], got {pick_reach}")
+    if place_fit < 0 or 0 < place_fit < 3:
+        raise InputError(f"place_fit must be 0 (off) or at least 3 points, got {place_fit}")
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
     agd = graphdefs.get("align_flownet")
 
@@ -143,7 +150,18 @@ def make_camera_policy(
                 )
             flow = jnp.where(om[:, None], goal - obs, 0.0)
             return _act(
-                picknets, go, omf, obs, om, flow, cfg, jnp.eye(3), jnp.zeros(3), n, pick_reach
+                picknets,
+                go,
+                omf,
+                obs,
+                om,
+                flow,
+                cfg,
+                jnp.eye(3),
+                jnp.zeros(3),
+                n,
+                pick_reach,
+                place_fit,
             )
         # The first pass's clouds: `search_points` of each cloud's points at random (on their own
         # graphs), or the full clouds on their graphs.
@@ -198,7 +216,7 @@ def make_camera_policy(
 
         flow = flow_averaged(second, obs, goal_aligned, maps, centre)
         flow = jnp.where(om[:, None], flow, 0.0)
-        return _act(picknets, go, omf, obs, om, flow, cfg, rot, trans, inl, pick_reach)
+        return _act(picknets, go, omf, obs, om, flow, cfg, rot, trans, inl, pick_reach, place_fit)
 
     return policy
 
@@ -271,10 +289,13 @@ def best_turned_fit(flow_fn, obs, obs_mask, goal, goal_mask, rot, trans, turns: 
     return rots[best], ts[best]
 
 
-def _act(picknets, go, omf, obs, om, flow, cfg: PolicyConfig, rot, trans, inl, reach) -> Action:
+def _act(
+    picknets, go, omf, obs, om, flow, cfg: PolicyConfig, rot, trans, inl, reach, place_fit
+) -> Action:
     """Both PickNets on the observed cloud's graph `go` (averaged over `cfg.pick_average`'s
     maps), the picks observed points (moved out by `reach_out` when `reach` > 0), place = pick
-    + flow."""
+    + flow, or with `place_fit` > 0 the place in the plane where the rigid motion of its
+    neighbours' flow takes the pick (`rigid_place`)."""
     centre = masked_stats(obs[:, :2], om)[0]
 
     def logits1(o, f, _):
@@ -295,6 +316,9 @@ def _act(picknets, go, omf, obs, om, flow, cfg: PolicyConfig, rot, trans, inl, r
     pick, pick_flow = obs[verts], flow[verts]
     if reach > 0.0:
         pick, pick_flow = jax.vmap(lambda p: reach_out(p, obs, om, flow, reach))(pick)
+    if place_fit > 0:  # in the plane; the height stays the pick's own flow's (`rigid_place`)
+        fitted = jax.vmap(lambda p: rigid_place(p, obs, om, flow, place_fit))(pick)
+        pick_flow = pick_flow.at[:, :2].set(fitted[:, :2] - pick[:, :2])
     place = pick + pick_flow
     long_enough = jnp.linalg.norm(pick_flow[:, :2], axis=-1) >= cfg.min_action
     apart = (jnp.linalg.norm(pick[0, :2] - pick[1, :2]) >= cfg.min_pick_separation) & (v1 != v2)
@@ -331,3 +355,30 @@ def reach_out(point, obs, obs_mask, flow, reach: float):
     grad = jnp.linalg.solve(dx.T @ dx + 1e-6 * jnp.eye(2, dtype=dx.dtype), dx.T @ df)  # (2, 3)
     moved = point.at[:2].add(step)
     return moved, nb_flow[here] + step @ grad
+
+
+def rigid_place(point, obs, obs_mask, flow, count: int):
+    """Where the rigid motion that best explains the flow of the `count` real observed points
+    nearest `point` (in the plane) takes it: (3,).
+
+    A fold moves each part of the cloth nearly rigidly (a flap turns over about its fold line),
+    and the camera FlowNet's flow falls short most at the cloud's outline, where the picks are
+    (docs/camera.md). The motion fitted to the pick's neighbourhood, whose inner points' flow
+    is better, corrects the outline point's flow and carries it out to a pick moved past the
+    outline (`reach_out`). It is the weighted Kabsch fit (`ffan_jax.geometry.fit_rigid`) of the
+    neighbours to their flowed positions, weighted by a Gaussian of their distance with half
+    the farthest one's as its spread, so that the nearest weigh most and a neighbourhood that
+    reaches across a fold line counts the far side little. With fewer real points than `count`
+    the padded ones weigh nothing.
+
+    The policy takes only the place's position in the plane from it: the neighbours lie nearly
+    flat, so the fit pins their tilt down poorly, and at a pick moved out past them
+    (`reach_out`) a small tilt puts the place centimetres off in height."""
+    d = jnp.where(obs_mask, jnp.sum((obs[:, :2] - point[:2]) ** 2, -1), jnp.inf)
+    neg, idx = jax.lax.top_k(-d, count)
+    real = jnp.isfinite(neg)
+    dist = jnp.sqrt(jnp.where(real, -neg, 0.0))
+    spread = 0.5 * jnp.maximum(jnp.max(dist), 1e-6)
+    w = jnp.where(real, jnp.exp(-0.5 * (dist / spread) ** 2), 0.0)
+    rot, trans = fit_rigid(obs[idx], obs[idx] + flow[idx], w)
+    return rot @ point + trans
