@@ -109,14 +109,18 @@ eval-hard: setup
 # FFAN on camera clouds (issue 17, docs/camera.md; experiments/camera_long.py): the camera
 # FlowNet, fine-tuned from the bundle's FlowNet for 9,000 steps on procedural folds seen by the
 # top camera (no dataset; about 80 min on 2 cores), then its alignment copy, fine-tuned on goals
-# turned by up to 10 deg (about 8 min), added to checkpoints/ffan as camera_flownet/ and
-# camera_align_flownet/. Resumable (checkpoints every 500 steps). (experiments/camera.py is the
-# same with 3,000 steps; its camera_picknet stage is the experiment of docs/camera.md.)
+# turned by up to 10 deg (about 8 min), and the second pass's FlowNet, the camera FlowNet with
+# a local refinement trained 2,000 steps more (experiments/camera_final.py, about 26 min), added
+# to checkpoints/ffan as camera_flownet/, camera_align_flownet/ and camera_final_flownet/.
+# Resumable (checkpoints every 500 steps). (experiments/camera.py is the same with 3,000 steps;
+# its camera_picknet stage is the experiment of docs/camera.md.)
 train-camera: setup
 	$(BIN)/ffan train --config camera_long --stage camera_flownet --reuse flownet=checkpoints/ffan/flownet --resume --host-devices 2
 	$(BIN)/ffan train --config camera_long --stage camera_align_flownet --resume --host-devices 2
 	$(BIN)/ffan plot-train runs/camera_long
 	$(BIN)/ffan bundle runs/camera_long --out checkpoints/ffan --stages camera_flownet,camera_align_flownet
+	$(BIN)/ffan train --config camera_final --stage camera_final_flownet --reuse camera_flownet=checkpoints/ffan/camera_flownet --resume --host-devices 2
+	$(BIN)/ffan bundle runs/camera_final --out checkpoints/ffan --stages camera_final_flownet
 
 # The closed loop on camera clouds (the bundle's camera networks and camera_policy.json): the
 # aligned and hard sets, results/eval-camera/.

@@ -594,7 +594,9 @@ def test_camera_stages_train_validate_and_resume(tiny_data, tmp_path):
     `flownet`, draws camera clouds of procedural folds in the step, validates on the dataset's
     pairs seen as camera clouds next to zero flow, and a stopped run resumes to the same
     parameters; `camera_align_flownet` goes on from it on turned goals; `camera_picknet` trains
-    on the dataset's samples seen as clouds. Unsupported settings are refused."""
+    on the dataset's samples seen as clouds; `camera_final_flownet` adds a refinement to it, and
+    the camera policy's loader takes it for the second pass. Unsupported settings are
+    refused."""
     from ffan_jax.checkpoints import load_trained
     from ffan_jax.config import load_config
     from ffan_jax.train.trainer import train_stage
@@ -666,6 +668,23 @@ def test_camera_stages_train_validate_and_resume(tiny_data, tmp_path):
         progress=False,
     )
     assert np.isfinite(pv["loss"]) and 0 <= pv["pick1_accuracy"] <= 1
+    # The second pass's FlowNet: camera_flownet with a local refinement (init_partial), which
+    # the camera policy's loader takes for the second pass when the directory has it.
+    cfg["camera_final_flownet"] = {
+        **cfg["camera_flownet"],
+        "init": "camera_flownet",
+        "init_partial": True,
+        "steps": 4,
+        "model": {**cfg["camera_flownet"]["model"], "refine_neighbours": 4},
+    }
+    val = train_stage(cfg, str(run / "camera_final_flownet"), "camera_final_flownet", **kw_a)
+    assert np.isfinite(val["flow_error_mm"])
+    from ffan_jax.checkpoints import load_policy
+
+    _, params, info = load_policy(str(run), "ffan-camera")
+    assert info["final_flownet"] and info["align_flownet"]
+    assert any(path[0] == "refine" for path in dict(nnx.to_flat_state(params["final_flownet"])))
+    assert not any(path[0] == "refine" for path in dict(nnx.to_flat_state(params["flownet"])))
     cfg["camera_picknet"]["scene_maps"] = "mesh"
     with pytest.raises(ValueError, match="camera_picknet.scene_maps is not supported"):
         train_stage(cfg, str(tmp_path / "badpick"), "camera_picknet", progress=False)
@@ -878,3 +897,57 @@ def test_rigid_place_follows_a_flaps_rigid_motion_and_ignores_padding():
     np.testing.assert_allclose(np.asarray(few), motion(pts[0]), atol=1e-5)
     off = np.asarray(rigid_place(*map(jnp.asarray, (pts[j], o, om, shrunk)), 3))
     assert np.isfinite(off).all()
+
+
+def test_the_camera_policys_second_pass_may_have_a_flownet_of_its_own():
+    """With graphdefs["final_flownet"] the second pass (the flow the picks and places come
+    from) is that FlowNet's: without the alignment the action's flow is its flow to the goal,
+    not the main FlowNet's, and with the alignment the fit is the same as without it (the
+    alignment still reads the main FlowNet)."""
+    from ffan_jax.align.ransac import RansacConfig
+    from ffan_jax.models import create_model
+    from ffan_jax.models.graphs import batch_neighbour_graph
+    from ffan_jax.policy import PolicyConfig
+    from ffan_jax.policy.camera import make_camera_policy
+
+    rng = np.random.default_rng(4)
+    model_cfg = {"width": 32, "heads": 4, "edge_features": True}
+    fgd, fp = nnx.split(create_model("flownet", model_cfg, seed=0))
+    final = create_model("flownet", {**model_cfg, "refine_neighbours": 4}, seed=9)
+    ngd, npar = nnx.split(final)
+    npar = jax.tree.map(
+        lambda x: x + 0.1 * jnp.asarray(rng.standard_normal(x.shape), x.dtype), npar
+    )
+    p1 = create_model("picknet1", {"width": 16, "heads": 2}, seed=1)
+    p2 = create_model("picknet2", {"width": 16, "heads": 2}, seed=2)
+    pgd, pp = nnx.split(nnx.Dict({"picknet1": p1, "picknet2": p2}))
+    params = {"flownet": fp, "picknet": pp, "final_flownet": npar}
+    o, om = pad_cloud(rng.uniform(-0.1, 0.1, (40, 3)).astype(np.float32) * [1, 1, 0.05], 48)
+    g, gm = pad_cloud(rng.uniform(-0.1, 0.1, (55, 3)).astype(np.float32) * [1, 1, 0.05], 64)
+    gds = {"flownet": fgd, "picknet": pgd}
+    key = jax.random.key(0)
+    plain = make_camera_policy(
+        {**gds, "final_flownet": ngd},
+        PolicyConfig(align=False, iterations=1, flow_average="none"),
+        k=6,
+    )
+    act = jax.jit(plain)(params, o, om, g, gm, key)
+    model = nnx.merge(ngd, npar)
+    mf, gf = om[None].astype(np.float32), gm[None].astype(np.float32)
+    go = batch_neighbour_graph(jnp.asarray(o[None]), jnp.asarray(om[None]), 6)
+    gg = batch_neighbour_graph(jnp.asarray(g[None]), jnp.asarray(gm[None]), 6)
+    want = np.asarray(model(go, o[None], g[None], mf, gg, gf))[0]
+    np.testing.assert_allclose(np.asarray(act.flow), np.where(om[:, None], want, 0.0), atol=1e-5)
+    main_only = jax.jit(
+        make_camera_policy(gds, PolicyConfig(align=False, iterations=1, flow_average="none"), k=6)
+    )
+    other = main_only({"flownet": fp, "picknet": pp}, o, om, g, gm, key)
+    assert np.abs(np.asarray(other.flow) - np.asarray(act.flow)).max() > 1e-4
+    cfg = PolicyConfig(ransac=RansacConfig(hypotheses=64, in_plane=True))
+    with_final = make_camera_policy({**gds, "final_flownet": ngd}, cfg, k=6)
+    a1 = jax.jit(with_final)(params, o, om, g, gm, key)
+    a0 = jax.jit(make_camera_policy(gds, cfg, k=6))(
+        {"flownet": fp, "picknet": pp}, o, om, g, gm, key
+    )
+    np.testing.assert_allclose(np.asarray(a1.rotation), np.asarray(a0.rotation), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a1.translation), np.asarray(a0.translation), atol=1e-6)

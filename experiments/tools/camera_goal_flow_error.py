@@ -12,11 +12,12 @@ the plane; under 1: the FlowNet under-folds); `--per-pick` also prints it for ea
 its goal's name and the exact flow's length.
 
 Usage: python experiments/tools/camera_goal_flow_error.py CKPT [--goals DIR] [--set aligned]
-       [--stages camera_flownet,flownet] [--image-size PX] [--pick-reach R] [--place-fit K]
-       [--per-pick]
+       [--stages camera_flownet,camera_final_flownet,flownet] [--image-size PX]
+       [--pick-reach R] [--place-fit K] [--per-pick]
 
 Each stage is the bundle's directory of that name (`camera_flownet`: trained on camera clouds;
-`flownet`: the mesh FlowNet, given the clouds on 8-neighbour graphs); one JSON line each.
+`camera_final_flownet`: the second pass's, with a local refinement; `flownet`: the mesh
+FlowNet, given the clouds on 8-neighbour graphs); one JSON line each (a missing one says so).
 `along_flow_error_by_radius_mm` is the mean error along the exact flow's direction (under 0:
 short of it) over the observed points whose exact flow exceeds 5 cm, binned by each point's
 distance from its cloud's centroid over the cloud's largest (the bins' upper edges are the
@@ -90,7 +91,7 @@ def main() -> None:
     ap.add_argument("ckpt")
     ap.add_argument("--goals", default="datasets/goals")
     ap.add_argument("--set", default="aligned")
-    ap.add_argument("--stages", default="camera_flownet,flownet")
+    ap.add_argument("--stages", default="camera_flownet,camera_final_flownet,flownet")
     ap.add_argument("--image-size", type=int, default=None, help="px, both clouds' camera")
     ap.add_argument("--pick-reach", type=float, default=None, help="the picks moved out so")
     ap.add_argument("--place-fit", type=int, default=None, help="places by a rigid fit of K points")

@@ -191,9 +191,10 @@ def camera_policy_settings(ckpt_dir: str) -> dict:
 def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     """FFAN on camera clouds (`ffan_jax.policy.camera`, issue 17): the bundle's FlowNet and
     PickNets trained on camera clouds (CKPT/camera_flownet, CKPT/camera_picknet) when it has
-    them, else its mesh-trained ones, run on the observed and goal clouds' neighbour graphs,
-    with the settings of CKPT/camera_policy.json (else K from policy.json) under explicit
-    overrides."""
+    them, else its mesh-trained ones (and CKPT/camera_align_flownet, CKPT/camera_final_flownet
+    as the first and second passes' FlowNets when it has them), run on the observed and goal
+    clouds' neighbour graphs, with the settings of CKPT/camera_policy.json (else K from
+    policy.json) under explicit overrides."""
     from ffan_jax.policy.camera import make_camera_policy
     from ffan_jax.sim.observe import cloud_for_pixel
 
@@ -237,6 +238,10 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
     if os.path.isdir(align_dir):  # the first pass's FlowNet, trained on near-aligned goals
         align_net, _ = load_trained(align_dir, "camera_align_flownet")
         graphdefs["align_flownet"], params["align_flownet"] = nnx.split(align_net)
+    final_dir = os.path.join(ckpt_dir, "camera_final_flownet")
+    if os.path.isdir(final_dir):  # the second pass's FlowNet (the picks' and places' flow)
+        final_net, _ = load_trained(final_dir, "camera_final_flownet")
+        graphdefs["final_flownet"], params["final_flownet"] = nnx.split(final_net)
     policy = make_camera_policy(graphdefs, cfg, k, search_points, fit_turns, pick_reach, place_fit)
     info = {
         "ckpt": ckpt_dir,
@@ -261,6 +266,7 @@ def _load_ffan_camera(ckpt_dir: str, method: str, **overrides):
         "grid": fcfg["data"]["grid"],
     }
     info["align_flownet"] = "align_flownet" in params
+    info["final_flownet"] = "final_flownet" in params
     if oracle:  # `evaluate` gives it the goal as the observed points moved by their exact flow
         info["goal_input"] = "exact-flow"
     return policy, params, info

@@ -108,6 +108,8 @@ register_stage(Stage("picknet", pick_pair("", "picknet"), flow_stage="flownet"))
 # FFAN's FlowNet on camera clouds (issue 17, docs/camera.md): the `ffan-camera` method's.
 register_stage(Stage("camera_flownet", one_model("flownet", "camera_flownet")))
 register_stage(Stage("camera_align_flownet", one_model("flownet", "camera_align_flownet")))
+# The camera policy's second pass (the flow the picks and places come from), when it has its own.
+register_stage(Stage("camera_final_flownet", one_model("flownet", "camera_final_flownet")))
 register_stage(
     Stage("camera_picknet", pick_pair("", "camera_picknet"), flow_stage="camera_flownet")
 )

@@ -85,7 +85,9 @@ def make_camera_policy(
 ) -> Callable:
     """graphdefs: {"flownet", "picknet"} NNX graph definitions, and optionally
     "align_flownet", the first pass's FlowNet (the search's candidates and refinements; params
-    then has it too); k: neighbours per point; search_points: the points per cloud of
+    then has it too), and "final_flownet", the second pass's (the flow to the aligned goal that
+    the picks and places come from; the alignment's shape rounds, turned fits and identity
+    check still read "flownet"); k: neighbours per point; search_points: the points per cloud of
     `first_pass="search"`'s candidates and refinements (None: all; the identity check always
     runs on the full clouds);
     fit_turns: > 1, the fit is also tried composed with that many evenly spaced turns of the
@@ -113,6 +115,7 @@ def make_camera_policy(
         raise InputError(f"place_fit must be 0 (off) or at least 3 points, got {place_fit}")
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
     agd = graphdefs.get("align_flownet")
+    fngd = graphdefs.get("final_flownet")
 
     def policy(params, obs, obs_mask, goal, goal_mask, key) -> Action:
         check_clouds(3, obs=obs)
@@ -126,6 +129,7 @@ def make_camera_policy(
         om, gm = jnp.asarray(obs_mask, bool), jnp.asarray(goal_mask, bool)
         flownet = nnx.merge(fgd, params["flownet"])
         align_net = flownet if agd is None else nnx.merge(agd, params["align_flownet"])
+        final_net = flownet if fngd is None else nnx.merge(fngd, params["final_flownet"])
         picknets = nnx.merge(pgd, params["picknet"])
         go = batch_neighbour_graph(obs[None], om[None], k)
         gg = batch_neighbour_graph(goal[None], gm[None], k)
@@ -211,8 +215,10 @@ def make_camera_policy(
         centre = masked_stats(obs[:, :2], om)[0]
         maps = FLOW_AVERAGES[cfg.flow_average]
 
+        final = flow_fn(go, om, gg, gm, final_net)
+
         def second(o, g):
-            return iterative_flow(full, o, g, cfg.iterations)
+            return iterative_flow(final, o, g, cfg.iterations)
 
         flow = flow_averaged(second, obs, goal_aligned, maps, centre)
         flow = jnp.where(om[:, None], flow, 0.0)

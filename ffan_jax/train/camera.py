@@ -301,6 +301,8 @@ def _camera_flownet_steps(ctx: StageContext):
 register_steps("camera_flownet", StageSteps(_camera_flownet_steps, check=_check_camera_stage))
 # The camera policy's alignment FlowNet: camera_flownet fine-tuned on near-aligned goals.
 register_steps("camera_align_flownet", StageSteps(_camera_flownet_steps, check=_check_camera_stage))
+# The camera policy's second-pass FlowNet, when it has its own (e.g. with a local refinement).
+register_steps("camera_final_flownet", StageSteps(_camera_flownet_steps, check=_check_camera_stage))
 
 
 def _nearest_seen(cloud, mask, points):
