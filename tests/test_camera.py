@@ -391,7 +391,7 @@ def test_the_camera_policy_acts_on_clouds_of_their_own_sizes():
     reach = jax.jit(make_camera_policy(gds, PolicyConfig(align=False), k=6, pick_reach=0.5))
     act = reach(params, o, om, g, gm, jax.random.key(0))
     assert np.isfinite(np.asarray(act.pick)[np.asarray(act.arms)]).all()
-    for bad in (-1, 1, 2):
+    for bad in (-1, 1, 2, 16.5, True):
         with pytest.raises(ValueError, match="place_fit must be 0"):
             make_camera_policy(gds, search, k=6, place_fit=bad)
     fitted = jax.jit(make_camera_policy(gds, PolicyConfig(align=False), k=6, place_fit=12))
@@ -867,8 +867,8 @@ def test_rigid_place_follows_a_flaps_rigid_motion_and_ignores_padding():
     rigid: `rigid_place` takes a pick to the motion's image of it, to 1e-5 m, also a pick
     outside its neighbours (the cloth's corner). With the flow 10% short at the picked point
     only, the fit's other points outvote it: the place misses by under a quarter of that.
-    Padded points with garbage flow weigh nothing, and a cloud with fewer real points than
-    asked still fits."""
+    Padded points with garbage flow weigh nothing, and a cloud with fewer real points, or fewer
+    rows, than asked still fits."""
     from ffan_jax.policy.camera import rigid_place
 
     xs = np.arange(8, dtype=np.float32) * 0.01 + 0.06
@@ -895,6 +895,8 @@ def test_rigid_place_follows_a_flaps_rigid_motion_and_ignores_padding():
     assert miss < 0.25 * np.linalg.norm(0.1 * flow[j])  # its own flow alone misses by 10%
     few = rigid_place(*map(jnp.asarray, (pts[0], o, om, flow)), 72)  # 64 real of 72 asked
     np.testing.assert_allclose(np.asarray(few), motion(pts[0]), atol=1e-5)
+    more = rigid_place(*map(jnp.asarray, (pts[0], o, om, flow)), 200)  # more than the 80 rows
+    np.testing.assert_allclose(np.asarray(more), motion(pts[0]), atol=1e-5)
     off = np.asarray(rigid_place(*map(jnp.asarray, (pts[j], o, om, shrunk)), 3))
     assert np.isfinite(off).all()
 

@@ -111,7 +111,8 @@ def make_camera_policy(
         raise InputError(f"fit_turns must be >= 1, got {fit_turns}")
     if not 0.0 <= pick_reach <= 2.0:
         raise InputError(f"pick_reach must be in [0, 2], got {pick_reach}")
-    if place_fit < 0 or 0 < place_fit < 3:
+    bad_type = not isinstance(place_fit, int) or isinstance(place_fit, bool)
+    if bad_type or place_fit < 0 or 0 < place_fit < 3:
         raise InputError(f"place_fit must be 0 (off) or at least 3 points, got {place_fit}")
     fgd, pgd = graphdefs["flownet"], graphdefs["picknet"]
     agd = graphdefs.get("align_flownet")
@@ -381,7 +382,7 @@ def rigid_place(point, obs, obs_mask, flow, count: int):
     flat, so the fit pins their tilt down poorly, and at a pick moved out past them
     (`reach_out`) a small tilt puts the place centimetres off in height."""
     d = jnp.where(obs_mask, jnp.sum((obs[:, :2] - point[:2]) ** 2, -1), jnp.inf)
-    neg, idx = jax.lax.top_k(-d, count)
+    neg, idx = jax.lax.top_k(-d, min(count, obs.shape[0]))  # a smaller padded cloud: all of it
     real = jnp.isfinite(neg)
     dist = jnp.sqrt(jnp.where(real, -neg, 0.0))
     spread = 0.5 * jnp.maximum(jnp.max(dist), 1e-6)
