@@ -953,3 +953,37 @@ def test_the_camera_policys_second_pass_may_have_a_flownet_of_its_own():
     )
     np.testing.assert_allclose(np.asarray(a1.rotation), np.asarray(a0.rotation), atol=1e-6)
     np.testing.assert_allclose(np.asarray(a1.translation), np.asarray(a0.translation), atol=1e-6)
+
+
+def test_camera_clouds_turn_the_goals_lattice_with_goal_turn():
+    """`CameraSamples.goal_turn`: the goal cloud is seen on a pixel lattice turned by a random
+    angle about the goal's centroid (off the observation's lattice, as a goal the policy's fit
+    turned back is), its points still on the goal's surface and as many; without it both
+    lattices share the axes. The observation and its flow do not change."""
+    from ffan_jax.sim.folds import flat_cloth
+    from ffan_jax.train.camera import CameraSamples, camera_clouds
+
+    flat = jnp.asarray(flat_cloth(GRID))[None]
+    keys = jax.random.split(jax.random.key(6), 1)
+
+    def lattice_angle(pts):  # the pixel lattice's orientation mod 90 deg, from nearest pairs
+        d = pts[:, None, :2] - pts[None, :, :2]
+        n2 = np.sum(d**2, -1) + np.eye(len(pts)) * 1e9
+        j = np.argmin(n2, 1)
+        v = pts[j, :2] - pts[:, :2]
+        return np.median(np.degrees(np.arctan2(v[:, 1], v[:, 0])) % 90.0)
+
+    base = dict(grid=GRID, n_obs=600, n_goal=600, sampler="pixels", pixel=0.01)
+    plain = camera_clouds(keys, flat, flat, CameraSamples(**base))
+    turned = camera_clouds(keys, flat, flat, CameraSamples(**base, goal_turn=True))
+    np.testing.assert_array_equal(plain["obs"], turned["obs"])
+    np.testing.assert_array_equal(plain["flow"], turned["flow"])
+    g0 = np.asarray(plain["goal"][0])[np.asarray(plain["goal_mask"][0])]
+    g1 = np.asarray(turned["goal"][0])[np.asarray(turned["goal_mask"][0])]
+    a0, a1 = lattice_angle(g0), lattice_angle(g1)
+    assert min(a0, 90.0 - a0) < 1.0  # on the axes
+    assert 20.0 < a1 < 70.0, a1  # turned (this key's angle, 48.5 deg, is off a quarter turn)
+    assert np.abs(g1[:, 2] - float(flat[0, 0, 2])).max() < 1e-6  # on the flat cloth
+    half = 0.5 * np.ptp(np.asarray(flat[0, :, 0]))
+    assert np.abs(g1[:, :2] - np.asarray(flat[0, :, :2]).mean(0)).max() <= half + 1e-6
+    assert abs(len(g1) - len(g0)) <= 0.1 * len(g0)

@@ -719,6 +719,23 @@ def test_align_flownet_starts_from_flownet_is_bundled_and_runs_the_first_pass(
         "flownet": 6,
         "align_flownet": 3,
     }
+    # A run's stage bundled under another stage's name: the bundle's flownet is then the model
+    # align_flownet trained, loaded as flownet, and bundle.json names its source.
+    renamed = str(tmp_path / "renamed")
+    shutil.copytree(out, renamed)
+    assert add_stages(str(run), renamed, ["align_flownet=flownet"]) == {"flownet": 3}
+    got = leaves(os.path.join(renamed, "flownet"), "flownet")
+    want = leaves(os.path.join(str(run), "align_flownet"), "align_flownet")
+    assert len(got) == len(want) and all((x == y).all() for x, y in zip(got, want, strict=True))
+    with open(os.path.join(renamed, "flownet", "config.json")) as f:
+        copied = json.load(f)
+    assert copied["flownet"] == copied["align_flownet"] and copied["flownet"]["steps"] == 3
+    with open(os.path.join(renamed, "bundle.json")) as f:
+        assert json.load(f)["added"]["flownet"]["stage"] == "align_flownet"
+    with pytest.raises(ValueError, match="must both be FlowNet stages or both PickNet"):
+        add_stages(str(run), renamed, ["align_flownet=picknet"])
+    with pytest.raises(ValueError, match="bad stage 'align_flownet=nothing'"):
+        add_stages(str(run), renamed, ["align_flownet=nothing"])
     # Re-bundling a run without it drops the old bundle's align_flownet.
     bundle_run(tiny_ckpt, out)
     assert not os.path.exists(os.path.join(out, "align_flownet"))

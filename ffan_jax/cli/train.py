@@ -201,7 +201,8 @@ def add(sub) -> None:
         default=None,
         metavar="STAGE,...",
         help="copy only these stages into the existing bundle --out, the rest of it kept "
-        "(e.g. camera_flownet; docs/camera.md)",
+        "(e.g. camera_flownet; RUN_STAGE=BUNDLE_STAGE bundles a run's stage under another "
+        "stage's name, e.g. camera_final_flownet=camera_flownet; docs/camera.md)",
     )
     bu.add_argument(
         "--choose-k",

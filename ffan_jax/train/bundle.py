@@ -23,7 +23,7 @@ import shutil
 
 from flax import nnx
 
-from ffan_jax.checkpoints import flow_stages, load_trained, manager, save_params
+from ffan_jax.checkpoints import STAGES, flow_stages, load_trained, manager, save_params
 from ffan_jax.errors import InputError, MissingFileError
 
 __all__ = ["add_stages", "bundle_run"]
@@ -212,13 +212,36 @@ def bundle_run(
 def add_stages(run_dir: str, out_dir: str, stages: list[str]) -> dict:
     """Copy the final parameters of `stages` of the run at `run_dir` into the bundle at
     `out_dir`, whose other stages, policy.json and camera_policy.json are kept; bundle.json
-    records each one's run and step under "added". A stage that starts from another (`init`)
-    must have started from the bundle's own (the same config.json), or from the run's, added
-    in the same call. Returns {stage: step}."""
+    records each one's run and step under "added". An entry "SRC=DEST" bundles the run's stage
+    SRC as the bundle's stage DEST (a FlowNet trained further under another stage's name, e.g.
+    `experiments/camera_turn.py`'s): DEST/config.json then holds SRC's section under DEST as
+    well, so that DEST loads the model SRC trained, and "added" names SRC. A stage that starts
+    from another (`init`) must have started from the bundle's own (the same config.json), or
+    from the run's, added in the same call. Returns {stage in the bundle: step}."""
     if not os.path.exists(os.path.join(out_dir, "bundle.json")):
         raise MissingFileError(f"no bundle at {out_dir} (missing bundle.json) to add stages to")
+    pairs = []
+    for entry in stages:
+        src_stage, _, dest = entry.partition("=")
+        dest = dest or src_stage
+        if not src_stage or dest not in STAGES:
+            raise InputError(
+                f"bad stage {entry!r}: give STAGE or RUN_STAGE=BUNDLE_STAGE, the bundle's stage "
+                f"one of {sorted(STAGES)}"
+            )
+        if src_stage != dest and (
+            src_stage not in STAGES or STAGES[src_stage].is_flownet != STAGES[dest].is_flownet
+        ):
+            raise InputError(
+                f"bad stage {entry!r}: {src_stage} and {dest} must both be FlowNet stages or "
+                "both PickNet stages"
+            )
+        pairs.append((src_stage, dest))
+    if len({d for _, d in pairs}) != len(pairs):
+        raise InputError(f"each bundle stage may be given once, got {stages}")
+    sources = {s for s, _ in pairs}
     found = {}
-    for stage in stages:  # every stage is checked first
+    for stage, dest in pairs:  # every stage is checked first
         src = os.path.join(run_dir, stage)
         path = os.path.join(src, "config.json")
         if not os.path.exists(path):
@@ -231,35 +254,43 @@ def add_stages(run_dir: str, out_dir: str, stages: list[str]) -> dict:
         init = cfg[stage].get("init")
         if init:
             # The init as the bundle will hold it: the run's when it comes along.
-            init_dir = os.path.join(run_dir if init in stages else out_dir, init)
+            init_dir = os.path.join(run_dir if init in sources else out_dir, init)
             with open(os.path.join(init_dir, "config.json")) as f:
                 theirs = json.load(f)
             if theirs.get(init) != cfg.get(init):
                 raise InputError(
                     f"{stage} at {src} started from another {init} than the bundle's {init_dir}"
                 )
-        found[stage] = (src, step)
-    steps = {stage: _copy_stage(src, out_dir, stage, step) for stage, (src, step) in found.items()}
+        found[dest] = (src, stage, step)
+    steps = {
+        dest: _copy_stage(src, out_dir, stage, step, dest)
+        for dest, (src, stage, step) in found.items()
+    }
     with open(os.path.join(out_dir, "bundle.json")) as f:
         info = json.load(f)
     added = info.setdefault("added", {})
-    for stage, step in steps.items():
-        added[stage] = {"run": run_dir, "step": step}
+    for dest, step in steps.items():
+        stage = found[dest][1]
+        added[dest] = {"run": run_dir, "step": step, **({"stage": stage} if stage != dest else {})}
     _write_json(os.path.join(out_dir, "bundle.json"), info)
     return steps
 
 
-def _copy_stage(src: str, out_dir: str, stage: str, step: int) -> int:
-    """OUT/STAGE replaced by the stage at `src`: its config, metrics and curves, and its
-    parameters at `step` alone. Returns the step."""
-    dst = os.path.join(out_dir, stage)
+def _copy_stage(src: str, out_dir: str, stage: str, step: int, dest: str | None = None) -> int:
+    """OUT/DEST (default: STAGE) replaced by the stage at `src`: its config (with STAGE's
+    section also under DEST), metrics and curves, and its parameters at `step` alone. Returns
+    the step."""
+    dest = dest or stage
+    dst = os.path.join(out_dir, dest)
     if os.path.exists(dst):
         shutil.rmtree(dst)
     os.makedirs(dst)
     for name in KEEP:
         if os.path.exists(os.path.join(src, name)):
             shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
-    model, _ = load_trained(src, stage, step)
+    model, cfg = load_trained(src, stage, step)
+    if dest != stage:
+        _write_json(os.path.join(dst, "config.json"), {**cfg, dest: cfg[stage]})
     save_params(dst, step, nnx.split(model)[1])
     return step
 

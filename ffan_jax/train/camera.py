@@ -37,6 +37,7 @@ from flax import nnx
 from ffan_jax.data.camera import KEEPS, pixel_samples, surface_samples
 from ffan_jax.data.procedural import ProceduralConfig, procedural_config, procedural_samples
 from ffan_jax.errors import InputError
+from ffan_jax.geometry import rotation_z
 from ffan_jax.models.graphs import batch_neighbour_graph
 from ffan_jax.models.picknet import picknet1_features, picknet2_features
 from ffan_jax.train.batches import augment_goals, procedural_mix
@@ -76,6 +77,11 @@ class CameraSamples:
     # > 0: each cloud keeps a random count of its points, log-uniform in [min_points, all], so
     # the network learns sparser clouds too (the camera policy's search on `search_points`).
     min_points: int = 0
+    # True: the goal is seen by a camera turned about the vertical by a random angle (the
+    # "pixels" sampler's lattice turned about the goal's centroid, the points turned back), as
+    # a goal that the policy's fit turned onto the observation is: its points off the
+    # observation's pixel lattice. False: both clouds on lattices of the same orientation.
+    goal_turn: bool = False
 
     def __post_init__(self):
         if self.sampler not in SAMPLERS:
@@ -127,7 +133,14 @@ def camera_clouds(keys: jax.Array, obs_mesh, goal_mesh, cfg: CameraSamples) -> d
 
     def one(ko, kg, om, gm):
         o, f, m = sample(ko, om, gm, cfg.n_obs)
-        g, _, gmask = sample(kg, gm, gm, cfg.n_goal)
+        if cfg.goal_turn:  # the goal's camera turned by a: the state turned by -a, seen, back
+            rot = rotation_z(jax.random.uniform(jax.random.fold_in(kg, 5), (), maxval=2 * jnp.pi))
+            c = jnp.zeros(3).at[:2].set(jnp.mean(gm[:, :2], 0))
+            turned = (gm - c) @ rot + c  # row-wise R^T (x - c) + c
+            g, _, gmask = sample(kg, turned, turned, cfg.n_goal)
+            g = (g - c) @ rot.T + c
+        else:
+            g, _, gmask = sample(kg, gm, gm, cfg.n_goal)
         if cfg.min_points:
             m = thin_mask(jax.random.fold_in(ko, 3), m, cfg.min_points)
             gmask = thin_mask(jax.random.fold_in(kg, 3), gmask, cfg.min_points)
@@ -213,7 +226,7 @@ def make_camera_flownet_step(graphdef, tx, flat, cfg: CameraSamples, batch_size:
 
 
 # ---------------------------------------------------------------------------- the stage
-_CAMERA_FIELDS = ("n_obs", "n_goal", "k", "sampler", "pixel", "keep", "min_points")
+_CAMERA_FIELDS = ("n_obs", "n_goal", "k", "sampler", "pixel", "keep", "min_points", "goal_turn")
 
 
 def camera_samples_config(scfg: dict, grid: int) -> CameraSamples:
