@@ -987,3 +987,5 @@ def test_camera_clouds_turn_the_goals_lattice_with_goal_turn():
     half = 0.5 * np.ptp(np.asarray(flat[0, :, 0]))
     assert np.abs(g1[:, :2] - np.asarray(flat[0, :, :2]).mean(0)).max() <= half + 1e-6
     assert abs(len(g1) - len(g0)) <= 0.1 * len(g0)
+    with pytest.raises(ValueError, match="goal_turn must be true or false"):
+        CameraSamples(**base, goal_turn="yes")

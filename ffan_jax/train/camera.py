@@ -93,6 +93,8 @@ class CameraSamples:
             )
         if self.keep not in KEEPS:
             raise InputError(f"camera keep must be one of {KEEPS}, got {self.keep!r}")
+        if not isinstance(self.goal_turn, bool):
+            raise InputError(f"camera goal_turn must be true or false, got {self.goal_turn!r}")
         if not self.pixel > 0.0:
             raise InputError(f"camera pixel must be > 0 m, got {self.pixel}")
         if self.min_points and not self.k < self.min_points <= min(self.n_obs, self.n_goal):
